@@ -1,0 +1,137 @@
+"""The policy contract: what a trained policy expects of the sensor and promises about its action.
+
+It travels inside the ONNX file as ``metadata_props`` (string key → string value, all
+keys prefixed ``flightd.``). ``forestsim export`` writes it; the daemon reads it at
+start-up and refuses to fly a policy whose contract does not fit its sensor and config
+(:meth:`PolicyContract.check_against`). Pure Python: no onnx/onnxruntime import here.
+
+Conventions (see :mod:`flightd.frames`): beam ``k`` of ``n_beams`` looks at
+``beam0_deg + k·360/n`` degrees CCW from body forward (REP 103); the action is
+``(vx, vy)`` in body FLU, each in [−1, 1], multiplied by ``action_scale_m_s``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+PREFIX = "flightd."
+SCHEMA = "flightd.policy/1"
+
+
+class ContractError(ValueError):
+    """The policy's contract is missing, malformed, or does not fit the sensor/config."""
+
+
+@dataclass(frozen=True)
+class PolicyContract:
+    schema: str = SCHEMA
+    # observation
+    obs_input: str = "obs"
+    n_beams: int = 360
+    beam_angle_convention: str = "body_ccw_from_forward"
+    beam0_deg: float = 0.0
+    binning: str = "min_per_bin"
+    range_min_m: float = 0.15
+    range_max_m: float = 16.0
+    obs_offset_m: float = 8.0  # obs = (r - offset) / scale
+    obs_scale_m: float = 8.0
+    invalid_fill: str = "neighbour_then_max"
+    # action
+    action_output: str = "action"
+    action_meaning: str = "body_velocity_xy"
+    action_frame: str = "body_flu"
+    action_low: float = -1.0
+    action_high: float = 1.0
+    action_scale_m_s: float = 1.0
+    max_acc_m_s2: float = 0.6
+    # timing
+    decision_rate_hz: float = 10.0  # one decision per LiDAR revolution
+    control_rate_hz: float = 50.0  # simulator physics / setpoint rate the policy was trained with
+    scan_rate_hz: float = 10.0
+    # provenance
+    training_commit: str = "unknown"
+    training_seed: int = 0
+    training_steps: int = 0
+    created_by: str = "forestsim"
+
+    # ------------------------------------------------------------------ serialisation
+    def to_metadata(self) -> dict[str, str]:
+        return {PREFIX + k: json.dumps(v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_metadata(cls, meta: dict[str, str]) -> PolicyContract:
+        """Parse ``metadata_props``. Every missing or malformed key is named in the error."""
+        schema = meta.get(PREFIX + "schema")
+        if schema is None:
+            raise ContractError(
+                "policy has no flightd contract in its ONNX metadata (key 'flightd.schema' "
+                "missing): export it with 'forestsim export'"
+            )
+        kwargs: dict[str, Any] = {}
+        problems: list[str] = []
+        for f in fields(cls):
+            key = PREFIX + f.name
+            if key not in meta:
+                problems.append(f"missing key {key!r}")
+                continue
+            try:
+                value = json.loads(meta[key])
+            except json.JSONDecodeError:
+                problems.append(f"key {key!r} is not JSON: {meta[key]!r}")
+                continue
+            want = {"str": str, "int": int, "float": (int, float)}[str(f.type)]
+            if not isinstance(value, want) or isinstance(value, bool):
+                problems.append(f"key {key!r} should be {f.type}, got {value!r}")
+                continue
+            kwargs[f.name] = float(value) if f.type == "float" else value
+        if problems:
+            raise ContractError("policy contract is malformed: " + "; ".join(problems))
+        contract = cls(**kwargs)
+        if contract.schema != SCHEMA:
+            raise ContractError(f"policy contract schema {contract.schema!r} is not {SCHEMA!r}")
+        return contract
+
+    # ------------------------------------------------------------------ checks
+    def check_against(
+        self,
+        *,
+        n_beams: int | None = None,
+        range_max_m: float | None = None,
+        scan_rate_hz: float | None = None,
+        max_speed_m_s: float | None = None,
+    ) -> None:
+        """Raise :class:`ContractError` naming every mismatch with the sensor/config."""
+        problems: list[str] = []
+        if self.beam_angle_convention != "body_ccw_from_forward":
+            problems.append(f"unknown beam angle convention {self.beam_angle_convention!r}")
+        if self.action_meaning != "body_velocity_xy" or self.action_frame != "body_flu":
+            problems.append(
+                f"action {self.action_meaning!r} in frame {self.action_frame!r} is not "
+                "'body_velocity_xy' in 'body_flu'"
+            )
+        if self.binning != "min_per_bin":
+            problems.append(f"unknown binning {self.binning!r}")
+        if n_beams is not None and n_beams != self.n_beams:
+            problems.append(f"policy expects {self.n_beams} beams, perception gives {n_beams}")
+        if range_max_m is not None and abs(range_max_m - self.range_max_m) > 1e-6:
+            problems.append(
+                f"policy was trained with range_max {self.range_max_m} m, "
+                f"config says {range_max_m} m"
+            )
+        if abs(self.obs_offset_m - self.range_max_m / 2) > 1e-6 or abs(
+            self.obs_scale_m - self.range_max_m / 2
+        ) > 1e-6:
+            problems.append(
+                f"normalisation (r - {self.obs_offset_m}) / {self.obs_scale_m} is not "
+                f"the half-range rule for range_max {self.range_max_m}"
+            )
+        if scan_rate_hz is not None and scan_rate_hz < 0.5 * self.scan_rate_hz:
+            problems.append(
+                f"sensor scans at {scan_rate_hz} Hz, policy was trained at {self.scan_rate_hz} Hz"
+            )
+        if max_speed_m_s is not None and max_speed_m_s <= 0:
+            problems.append(f"max_speed_m_s must be > 0, got {max_speed_m_s}")
+        if problems:
+            raise ContractError("policy does not fit this drone: " + "; ".join(problems))
