@@ -51,7 +51,7 @@ def body_ccw_to_lidar_cw_deg(
 def flu_to_frd(
     forward: float, left: float, up: float = 0.0, yaw_rate_ccw: float = 0.0
 ) -> tuple[float, float, float, float]:
-    """Body FLU velocity (m/s) and CCW yaw rate → MAVSDK body FRD (forward, right, down, yawspeed)."""
+    """Body FLU velocity (m/s), CCW yaw rate → MAVSDK body FRD (forward, right, down, yawspeed)."""
     return (float(forward), float(-left), float(-up), float(-yaw_rate_ccw))
 
 

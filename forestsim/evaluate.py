@@ -1,0 +1,151 @@
+"""``forestsim evaluate POLICY``: deterministic flights over held-out forests.
+
+A policy is an ONNX file (the file the drone flies, run through onnxruntime exactly as
+the daemon runs it) or an SB3 checkpoint (``.zip``). Forest ``k`` of an evaluation
+with seed ``S`` is drawn from ``SeedSequence([EVAL_DOMAIN, S, k])`` — a domain no
+training forest uses — so the same seed gives the same forests and the same result,
+whatever the batch size.
+
+Every flight runs to 48 m (or its end); "success" is the paper's criterion, reaching
+``goal_x_m`` (30 m) without a collision, and ``success_rate_48m`` is the same flight
+judged at 48 m (the original code's criterion).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from forestsim.config import WorldConfig
+from forestsim.env import EVAL_DOMAIN
+from forestsim.world import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, BatchWorld
+
+ActFn = Callable[[np.ndarray], np.ndarray]
+
+
+def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """Wilson score interval for k successes in n trials."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def load_policy(path: str | Path) -> ActFn:
+    """An action function ``obs (B, n_beams) -> actions (B, 2)`` for ONNX or SB3 files."""
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"policy file not found: {p}")
+    if p.suffix == ".onnx":
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = 1
+        sess = ort.InferenceSession(str(p), so, providers=["CPUExecutionProvider"])
+        name = sess.get_inputs()[0].name
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            return sess.run(None, {name: obs.astype(np.float32)})[0]
+
+        return act
+    if p.suffix == ".zip":
+        from stable_baselines3 import PPO
+
+        model = PPO.load(str(p), device="cpu")
+
+        def act_sb3(obs: np.ndarray) -> np.ndarray:
+            a, _ = model.predict(obs, deterministic=True)
+            return np.clip(a, -1.0, 1.0)
+
+        return act_sb3
+    raise ValueError(f"unknown policy format {p.suffix!r}: expected .onnx or .zip")
+
+
+def evaluate(
+    act: ActFn,
+    cfg: WorldConfig,
+    episodes: int = 100,
+    seed: int = 0,
+    batch: int = 50,
+) -> dict:
+    goal = cfg.task.goal_x_m
+    run_cfg = replace(cfg, task=replace(cfg.task, goal_x_m=max(48.0, goal)))
+    n_batch = min(batch, episodes)
+    world = BatchWorld(run_cfg, n_batch)
+    world.milestone_x_m = goal
+    outcomes: list[int] = []
+    results: list[dict] = []
+    next_ep = 0
+    slot_ep = np.full(n_batch, -1)
+    for i in range(n_batch):
+        world.reset_env(i, np.random.SeedSequence([EVAL_DOMAIN, seed, next_ep]))
+        slot_ep[i] = next_ep
+        next_ep += 1
+    while (slot_ep >= 0).any():
+        actions = np.zeros((n_batch, 2))
+        live = slot_ep >= 0
+        actions[live] = act(world.obs[live])
+        world.step(actions)
+        for i in np.nonzero(live & (world.outcome != RUNNING))[0]:
+            o = int(world.outcome[i])
+            results.append({
+                "episode": int(slot_ep[i]), "outcome48": o,
+                "crossed30": bool(world.crossed_30[i]),
+                "t30": float(world.t30_s[i]), "path30": float(world.path30_m[i]),
+                "x": float(world.pos[i, 0]), "min_clearance": float(world.min_clearance[i]),
+            })
+            if next_ep < episodes:
+                world.reset_env(i, np.random.SeedSequence([EVAL_DOMAIN, seed, next_ep]))
+                slot_ep[i] = next_ep
+                next_ep += 1
+            else:
+                slot_ep[i] = -1
+                world.outcome[i] = SUCCESS  # parked: never stepped again
+    results.sort(key=lambda r: r["episode"])
+    n = len(results)
+    # the 30 m verdict of each flight
+    names = {SUCCESS: "success", COLLISION: "collision", OUT_OF_BOUNDS: "out_of_bounds",
+             TIMEOUT: "timeout"}
+    counts = {"success": 0, "collision": 0, "out_of_bounds": 0, "timeout": 0}
+    for r in results:
+        if r["crossed30"]:
+            counts["success"] += 1
+        else:
+            counts[names[r["outcome48"]]] += 1
+        outcomes.append(r["outcome48"])
+    succ = counts["success"]
+    succ48 = sum(o == SUCCESS for o in outcomes)
+    ok = [r for r in results if r["crossed30"]]
+    return {
+        "episodes": n,
+        **counts,
+        "success_rate": succ / n if n else 0.0,
+        "ci95": list(wilson(succ, n)),
+        "success_rate_48m": succ48 / n if n else 0.0,
+        "mean_time_s": float(np.mean([r["t30"] for r in ok])) if ok else None,
+        "mean_path_m": float(np.mean([r["path30"] for r in ok])) if ok else None,
+        "min_clearance_m_median": float(np.median([r["min_clearance"] for r in results])),
+    }
+
+
+def format_table(res: dict) -> str:
+    lo, hi = res["ci95"]
+    return (
+        f"episodes {res['episodes']}: success {res['success']} ({100 * res['success_rate']:.1f} %,"
+        f" 95 % CI {100 * lo:.1f}–{100 * hi:.1f}), collision {res['collision']}, "
+        f"out of bounds {res['out_of_bounds']}, timeout {res['timeout']}; "
+        f"48 m: {100 * res['success_rate_48m']:.1f} %; mean time {res['mean_time_s']} s, "
+        f"mean path {res['mean_path_m']} m"
+    )
+
+
+def to_json(res: dict) -> str:
+    return json.dumps(res)

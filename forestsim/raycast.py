@@ -1,0 +1,113 @@
+"""Exact 2D ray–circle casting, vectorised over a batch of worlds.
+
+Brute force would test every beam against every tree in range (≈ 140 trees × 360
+beams per world). A tree of radius r at distance d covers only the beams whose angle is
+within ``asin(r/d)`` of its bearing, so we first compute each tree's angular interval,
+expand (tree, beam) pairs for just those beams, and solve the exact intersection for
+each pair — about 50× fewer tests, with the same answer as brute force (tests check it,
+including at 0/90/180/270°). The nearest hit per beam is a ``minimum.at`` scatter.
+
+Intersection: ray ``o + t·u`` (|u| = 1) and circle ``|p − c| = r``: with ``w = c − o``,
+``b = w·u``, ``q = |w|² − r²``, the first hit is ``t = b − √(b² − q)`` when ``b² ≥ q``
+and ``t ≥ 0``; an origin inside a trunk (q < 0) sees it at 0.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def ray_circle_t(
+    ox: np.ndarray, oy: np.ndarray, ux: np.ndarray, uy: np.ndarray,
+    cx: np.ndarray, cy: np.ndarray, r: np.ndarray,
+) -> np.ndarray:
+    """Distance along each ray to its circle, ``inf`` on a miss (element-wise)."""
+    wx, wy = cx - ox, cy - oy
+    b = wx * ux + wy * uy
+    q = wx * wx + wy * wy - r * r
+    disc = b * b - q
+    with np.errstate(invalid="ignore"):
+        t = b - np.sqrt(disc)
+    hit = (disc >= 0) & ((t >= 0) | (q < 0))
+    return np.where(hit, np.maximum(t, 0.0), np.inf)
+
+
+def cast_brute(
+    origins: np.ndarray, angles_rad: np.ndarray, tree_xy: np.ndarray, tree_r: np.ndarray
+) -> np.ndarray:
+    """Reference: every beam against every tree. ``origins`` (S, M, 2) or (S, 2);
+    ``angles_rad`` (S, M) body CCW; trees (S, K, 2) and (S, K). Returns (S, M)."""
+    o = np.broadcast_to(origins[:, None, :] if origins.ndim == 2 else origins,
+                        (*angles_rad.shape, 2))
+    ux, uy = np.cos(angles_rad)[..., None], np.sin(angles_rad)[..., None]
+    t = ray_circle_t(o[..., 0:1], o[..., 1:2], ux, uy,
+                     tree_xy[:, None, :, 0], tree_xy[:, None, :, 1], tree_r[:, None, :])
+    return t.min(axis=-1) if t.shape[-1] else np.full(angles_rad.shape, np.inf)
+
+
+def cast_intervals(
+    origin_mid: np.ndarray,
+    move_radius: np.ndarray | float,
+    sample_origins: np.ndarray | None,
+    angles_rad: np.ndarray,
+    index_of_angle,
+    index_margin: float,
+    tree_xy: np.ndarray,
+    tree_r: np.ndarray,
+    range_max: float,
+) -> np.ndarray:
+    """Interval-pruned exact cast.
+
+    ``origin_mid`` (S, 2): a point within ``move_radius`` of every sample's origin;
+    ``sample_origins`` (S, M, 2) or None (= origin_mid for every sample);
+    ``angles_rad`` (S, M): each sample's true body CCW angle;
+    ``index_of_angle(angle_rad (P,), world (P,)) -> float index (P,)``: the (fractional)
+    sample index whose nominal angle is ``angle`` in that world — linear in angle, unwrapped;
+    ``index_margin``: how far (in samples) a true angle may stray from its nominal index
+    (the floor/ceil of the interval ends already round outwards).
+    Returns ranges (S, M), ``inf`` where nothing within ``range_max`` is hit.
+    """
+    S, M = angles_rad.shape
+    K = tree_r.shape[1]
+    out = np.full(S * M, np.inf)
+    mr = np.broadcast_to(np.asarray(move_radius, dtype=np.float64).reshape(-1, 1), (S, 1))
+    dx = tree_xy[..., 0] - origin_mid[:, 0:1]
+    dy = tree_xy[..., 1] - origin_mid[:, 1:2]
+    d2 = dx * dx + dy * dy
+    reach = tree_r + mr
+    lim = range_max + reach
+    # compress to the trees that can be seen at all
+    s_i, k_i = np.nonzero((tree_r > 0) & (d2 < lim * lim))
+    if len(s_i) == 0:
+        return out.reshape(S, M)
+    dx, dy, reach_c = dx[s_i, k_i], dy[s_i, k_i], reach[s_i, k_i]
+    d = np.sqrt(d2[s_i, k_i])
+    phi = np.arctan2(dy, dx)
+    alpha = np.arcsin(np.minimum(reach_c / np.maximum(d, 1e-12), 1.0))
+    enclosing = d <= reach_c  # the origin may be inside/at the tree: every beam
+    i_a = index_of_angle(phi - alpha, s_i)
+    i_b = index_of_angle(phi + alpha, s_i)
+    lo = np.floor(np.minimum(i_a, i_b) - index_margin).astype(np.int64)
+    hi = np.ceil(np.maximum(i_a, i_b) + index_margin).astype(np.int64)
+    count = np.where(enclosing, M, np.minimum(hi - lo + 1, M))
+    lo = np.where(enclosing, 0, lo)
+    total = int(count.sum())
+    tree_idx = np.repeat(np.arange(len(s_i)), count)
+    start = np.cumsum(count) - count
+    offs = np.arange(total) - np.repeat(start, count)
+    s_idx = s_i[tree_idx]
+    j = (lo[tree_idx] + offs) % M
+    beam = s_idx * M + j
+    ang = angles_rad.ravel()[beam]
+    if sample_origins is None:
+        bx, by = origin_mid[s_idx, 0], origin_mid[s_idx, 1]
+    else:
+        so = sample_origins.reshape(S * M, 2)
+        bx, by = so[beam, 0], so[beam, 1]
+    flat = s_i * K + k_i
+    txy = tree_xy.reshape(S * K, 2)[flat]
+    t = ray_circle_t(bx, by, np.cos(ang), np.sin(ang),
+                     txy[tree_idx, 0], txy[tree_idx, 1], tree_r.ravel()[flat][tree_idx])
+    np.minimum.at(out, beam, t)
+    out[out > range_max] = np.inf
+    return out.reshape(S, M)

@@ -1,0 +1,210 @@
+"""``forestsim train``: PPO (stable-baselines3) on the batched forest, read top to bottom.
+
+All hyper-parameters live in :class:`TrainConfig` (defaults = ``configs/ppo.yaml``);
+a YAML file and ``--set key=value`` overrides change them. The networks default to the
+paper's: policy [128, 128], value [256, 256], ReLU, separate.
+
+The agent decides once per LiDAR revolution (``world.action_repeat = 5`` physics steps
+of 20 ms = 10 Hz), which is exactly what the daemon does on the drone: the observation
+only changes per revolution, so a 50 Hz decision would repeat itself four times in five.
+
+A run directory holds ``config.yaml``, ``checkpoints/step_<n>.zip``, ``latest.zip``,
+``best.zip`` (by held-out success rate), ``evals.jsonl`` and ``vecnormalize.pkl``;
+``--resume DIR`` continues from ``latest.zip``.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from forestsim.config import WorldConfig
+
+DEFAULT_CONFIG = Path(__file__).with_name("configs") / "ppo.yaml"
+
+
+@dataclass
+class TrainConfig:
+    total_timesteps: int = 3_000_000  # agent decisions (10 Hz), all envs together
+    n_envs: int = 32
+    n_steps: int = 128
+    batch_size: int = 512
+    n_epochs: int = 10
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    log_std_init: float = -0.5
+    pi_layers: list[int] = field(default_factory=lambda: [128, 128])
+    vf_layers: list[int] = field(default_factory=lambda: [256, 256])
+    activation: str = "relu"
+    normalize_reward: bool = True
+    seed: int = 1
+    torch_threads: int = 1
+    eval_every: int = 250_000
+    eval_episodes: int = 100
+    eval_seed: int = 12345
+    checkpoint_every: int = 250_000
+    tensorboard: bool = False
+    progress_bar: bool = True
+    world: dict[str, Any] = field(default_factory=dict)  # WorldConfig.from_dict overrides
+
+    def world_config(self) -> WorldConfig:
+        return WorldConfig.from_dict(self.world)
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, overrides: list[str] | None = None):
+        data: dict[str, Any] = {}
+        if path is not None:
+            text = Path(path).read_text()
+            data = yaml.safe_load(text) or {}
+            if not isinstance(data, dict):
+                raise ValueError(f"{path}: top level must be a mapping")
+        names = {f.name for f in fields(cls)}
+        unknown = set(data) - names
+        if unknown:
+            raise ValueError(f"{path}: unknown keys {sorted(unknown)}")
+        cfg = cls(**data)
+        for item in overrides or []:
+            cfg = cfg.override(item)
+        return cfg
+
+    def override(self, item: str) -> TrainConfig:
+        """``key=value`` (YAML value); ``world.task.goal_x_m=48`` reaches into the world."""
+        if "=" not in item:
+            raise ValueError(f"override {item!r} is not key=value")
+        key, raw = item.split("=", 1)
+        value = yaml.safe_load(raw)
+        parts = key.split(".")
+        if parts[0] == "world":
+            world = json.loads(json.dumps(self.world))
+            node = world
+            for p in parts[1:-1]:
+                node = node.setdefault(p, {})
+            node[parts[-1]] = value
+            WorldConfig.from_dict(world)  # validate
+            return replace(self, world=world)
+        if parts[0] not in {f.name for f in fields(self)} or len(parts) != 1:
+            raise ValueError(f"unknown training parameter {key!r}")
+        return replace(self, **{key: value})
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, cwd=Path(__file__).parent, timeout=5)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from forestsim.env import ForestVecEnv
+    from forestsim.evaluate import evaluate
+
+    torch.set_num_threads(cfg.torch_threads)
+    run = Path(run_dir)
+    (run / "checkpoints").mkdir(parents=True, exist_ok=True)
+    world_cfg = cfg.world_config()
+    meta = {"train": asdict(cfg), "commit": git_commit(), "started": time.time()}
+    if not resume:
+        (run / "config.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
+
+    venv = ForestVecEnv(cfg.n_envs, world_cfg, seed=cfg.seed)
+    if resume and (run / "vecnormalize.pkl").exists():
+        venv = VecNormalize.load(str(run / "vecnormalize.pkl"), venv)
+    elif cfg.normalize_reward:
+        venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=cfg.gamma)
+
+    act = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}[cfg.activation]
+    if resume:
+        model = PPO.load(str(run / "latest.zip"), env=venv, device="cpu")
+    else:
+        model = PPO(
+            "MlpPolicy", venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
+            n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate, gamma=cfg.gamma,
+            gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
+            vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm, seed=cfg.seed,
+            device="cpu", verbose=0,
+            tensorboard_log=str(run / "tb") if cfg.tensorboard else None,
+            policy_kwargs={
+                "net_arch": {"pi": list(cfg.pi_layers), "vf": list(cfg.vf_layers)},
+                "activation_fn": act, "log_std_init": cfg.log_std_init,
+            },
+        )
+
+    class Periodic(BaseCallback):
+        """Checkpoints and held-out evaluation; keeps ``best.zip``."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            every = cfg.checkpoint_every
+            self.next_ckpt = (model.num_timesteps // every + 1) * every
+            self.next_eval = (model.num_timesteps // cfg.eval_every + 1) * cfg.eval_every
+            self.best = -1.0
+            self.t0 = time.time()
+            self.outcomes: list[str] = []
+            best_file = run / "best.json"
+            if best_file.exists():
+                self.best = json.loads(best_file.read_text())["success_rate"]
+
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                if "outcome" in info:
+                    self.outcomes.append(info["outcome"])
+            n = self.num_timesteps
+            if n >= self.next_ckpt:
+                self.next_ckpt += cfg.checkpoint_every
+                self._save(run / "checkpoints" / f"step_{n}.zip")
+            if n >= self.next_eval:
+                self.next_eval += cfg.eval_every
+                self._evaluate(n)
+            return True
+
+        def _save(self, path: Path) -> None:
+            model.save(str(path))
+            model.save(str(run / "latest.zip"))
+            if isinstance(venv, VecNormalize):
+                venv.save(str(run / "vecnormalize.pkl"))
+
+        def _evaluate(self, n: int) -> None:
+            def act_fn(obs: np.ndarray) -> np.ndarray:
+                a, _ = model.predict(obs, deterministic=True)
+                return np.clip(a, -1, 1)
+
+            res = evaluate(act_fn, world_cfg, episodes=cfg.eval_episodes, seed=cfg.eval_seed)
+            recent = self.outcomes[-500:]
+            res.update(timesteps=n, wall_s=time.time() - self.t0,
+                       train_success=(recent.count("success") / len(recent)) if recent else None)
+            with open(run / "evals.jsonl", "a") as f:
+                f.write(json.dumps(res) + "\n")
+            print(f"[eval] step {n}: success {res['success_rate']:.3f} "
+                  f"(48 m {res['success_rate_48m']:.3f}), train {res['train_success']}",
+                  flush=True)
+            if res["success_rate"] >= self.best:
+                self.best = res["success_rate"]
+                model.save(str(run / "best.zip"))
+                (run / "best.json").write_text(json.dumps(res))
+
+    cb = Periodic()
+    remaining = max(0, cfg.total_timesteps - model.num_timesteps)
+    model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=not resume,
+                progress_bar=cfg.progress_bar)
+    cb._save(run / "latest.zip")
+    cb._evaluate(model.num_timesteps)
+    return run
