@@ -1,0 +1,216 @@
+"""``forestsim`` command line: train, evaluate, export, render (and sitl, see forestsim.sitl)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from forestsim.config import WorldConfig
+
+
+class UserError(Exception):
+    """A problem with the user's input: printed as one line, exit status 2."""
+
+
+def _world_for(policy: str | None, overrides: list[str], clean_sensor: bool) -> WorldConfig:
+    """The world a policy was trained in (from its ONNX metadata), with overrides."""
+    from dataclasses import replace
+
+    from forestsim.config import SensorConfig
+    from forestsim.train import TrainConfig
+
+    world: dict = {}
+    if policy and policy.endswith(".onnx") and Path(policy).exists():
+        import onnxruntime as ort
+
+        meta = ort.InferenceSession(policy, providers=["CPUExecutionProvider"]) \
+            .get_modelmeta().custom_metadata_map
+        if "forestsim.world" in meta:
+            world = json.loads(meta["forestsim.world"])
+    elif policy and policy.endswith(".zip"):
+        cfg_file = Path(policy).parent / "config.yaml"
+        if not cfg_file.exists():
+            cfg_file = Path(policy).parent.parent / "config.yaml"
+        if cfg_file.exists():
+            import yaml
+
+            world = (yaml.safe_load(cfg_file.read_text()) or {}).get("train", {}).get("world", {})
+    tc = TrainConfig(world=world)
+    for item in overrides:
+        tc = tc.override(item if item.startswith("world.") else "world." + item)
+    wc = tc.world_config()
+    if clean_sensor:
+        wc = replace(wc, sensor=SensorConfig(samples_per_rev=wc.sensor.samples_per_rev))
+    return wc
+
+
+def cmd_train(a: argparse.Namespace) -> int:
+    from forestsim.train import DEFAULT_CONFIG, TrainConfig, train
+
+    if a.resume:
+        run = Path(a.resume)
+        if not (run / "latest.zip").exists():
+            raise UserError(f"cannot resume: {run / 'latest.zip'} does not exist")
+        import yaml
+
+        saved = yaml.safe_load((run / "config.yaml").read_text())["train"]
+        cfg = TrainConfig(**saved)
+        for item in a.set or []:
+            cfg = cfg.override(item)
+        train(cfg, run, resume=True)
+        return 0
+    cfg = TrainConfig.load(a.config or DEFAULT_CONFIG, a.set)
+    run = Path(a.run_dir)
+    train(cfg, run)
+    print(f"trained: {run}/best.zip  (export with: forestsim export {run}/best.zip --out P.onnx)")
+    return 0
+
+
+def cmd_evaluate(a: argparse.Namespace) -> int:
+    from forestsim.evaluate import evaluate, format_table, load_policy
+
+    if not Path(a.policy).exists():
+        raise UserError(f"policy file not found: {a.policy}")
+    world = _world_for(a.policy, a.world or [], a.clean_sensor)
+    if a.goal is not None:
+        from dataclasses import replace
+
+        world = replace(world, task=replace(world.task, goal_x_m=a.goal))
+    act = load_policy(a.policy)
+    res = evaluate(act, world, episodes=a.episodes, seed=a.seed, batch=a.batch)
+    if a.json:
+        print(json.dumps(res))
+    else:
+        print(format_table(res))
+    return 0
+
+
+def cmd_export(a: argparse.Namespace) -> int:
+    import yaml
+
+    from forestsim.export import export_onnx, max_abs_difference
+    from forestsim.train import TrainConfig
+
+    ckpt = Path(a.checkpoint)
+    if not ckpt.exists():
+        raise UserError(f"checkpoint not found: {ckpt}")
+    cfg_file = next((p for p in (ckpt.parent / "config.yaml", ckpt.parent.parent / "config.yaml")
+                     if p.exists()), None)
+    train_cfg: dict = {}
+    commit = "unknown"
+    if cfg_file is not None:
+        meta = yaml.safe_load(cfg_file.read_text()) or {}
+        train_cfg = meta.get("train", {})
+        commit = meta.get("commit", "unknown")
+    tc = TrainConfig(**train_cfg) if train_cfg else TrainConfig()
+    contract = export_onnx(ckpt, a.out, tc.world_config(), commit=commit, seed=tc.seed,
+                           train_config=train_cfg or None)
+    diff = max_abs_difference(ckpt, a.out)
+    print(f"exported {a.out}: {contract.n_beams} beams, {contract.decision_rate_hz:g} Hz, "
+          f"max |torch - onnx| = {diff:.2e}")
+    return 0 if diff <= 1e-5 else 1
+
+
+def cmd_render(a: argparse.Namespace) -> int:
+    from forestsim.env import EVAL_DOMAIN
+    from forestsim.evaluate import load_policy
+    from forestsim.render import render_frame, save_flight_png, save_gif
+    from forestsim.world import OUTCOMES, RUNNING, BatchWorld
+
+    world_cfg = _world_for(a.policy, a.world or [], a.clean_sensor)
+    act = load_policy(a.policy)
+    w = BatchWorld(world_cfg, 1)
+    w.reset_env(0, np.random.SeedSequence([EVAL_DOMAIN, a.seed, a.episode]))
+    path = [w.pos[0].copy()]
+    frames = []
+    gif = a.out.endswith(".gif")
+    k = 0
+    while w.outcome[0] == RUNNING:
+        w.step(act(w.obs[:1]))
+        path.append(w.pos[0].copy())
+        if gif and k % a.every == 0:
+            frames.append(render_frame(w, 0, np.array(path), dpi=60))
+        k += 1
+    outcome = OUTCOMES[int(w.outcome[0])]
+    xy, r = w.forest_of(0)
+    if gif:
+        frames.append(render_frame(w, 0, np.array(path), dpi=60))
+        save_gif(a.out, frames)
+    else:
+        from forestsim.render import _rays
+
+        save_flight_png(a.out, xy, r, np.array(path), outcome, world_cfg.task.goal_x_m,
+                        title=f"{Path(a.policy).name}: forest {a.seed}/{a.episode} — {outcome}, "
+                              f"{w.steps[0] * world_cfg.drone.dt_s:.1f} s",
+                        radius=world_cfg.drone.drone_radius_m, rays=_rays(w, 0))
+    print(f"{a.out}: {outcome} at x = {w.pos[0, 0]:.1f} m")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="forestsim", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    t = sub.add_parser("train", help="PPO training (stable-baselines3)")
+    t.add_argument("--config", help="TrainConfig YAML (default: configs/ppo.yaml)")
+    t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter")
+    t.add_argument("--run-dir", default="runs/ppo", help="where checkpoints and logs go")
+    t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its latest.zip")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("evaluate", help="success rate over held-out forests")
+    e.add_argument("policy", help="ONNX file or SB3 .zip checkpoint")
+    e.add_argument("--episodes", type=int, default=100)
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--batch", type=int, default=50)
+    e.add_argument("--goal", type=float, default=None, help="success distance (default 30 m)")
+    e.add_argument("--world", action="append", metavar="KEY=VALUE",
+                   help="world override, e.g. sensor.noise_std_m=0.05")
+    e.add_argument("--clean-sensor", action="store_true", help="turn all sensor realism off")
+    e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.set_defaults(func=cmd_evaluate)
+
+    x = sub.add_parser("export", help="SB3 checkpoint -> ONNX with the policy contract")
+    x.add_argument("checkpoint")
+    x.add_argument("--out", required=True)
+    x.set_defaults(func=cmd_export)
+
+    r = sub.add_parser("render", help="PNG or GIF of one evaluation flight")
+    r.add_argument("policy")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--episode", type=int, default=0)
+    r.add_argument("--out", default="flight.png", help=".png (still) or .gif (animation)")
+    r.add_argument("--every", type=int, default=2, help="GIF: one frame every N decisions")
+    r.add_argument("--world", action="append", metavar="KEY=VALUE")
+    r.add_argument("--clean-sensor", action="store_true")
+    r.set_defaults(func=cmd_render)
+
+    try:
+        from forestsim.sitl.cli import add_sitl_parser
+    except ImportError:
+        pass
+    else:
+        add_sitl_parser(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UserError as exc:
+        print(f"forestsim: error: {exc}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"forestsim: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,111 @@
+"""``forestsim export``: SB3 checkpoint → ONNX of the deterministic actor, with the contract.
+
+The exported graph is ``obs (B, n_beams) float32 → action (B, 2) float32``: the policy
+MLP and action head (the Gaussian's mean), clipped to the action box [−1, 1] — the
+action the drone flies. The policy contract (:class:`flightd.contract.PolicyContract`)
+is written into the model's ``metadata_props``, plus the full world and training
+configuration as JSON under ``forestsim.world`` / ``forestsim.train`` for provenance.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flightd.contract import PolicyContract
+from forestsim.config import WorldConfig
+
+
+def contract_for(world: WorldConfig, *, commit: str, seed: int, steps: int,
+                 n_beams: int = 360) -> PolicyContract:
+    s, d = world.sensor, world.drone
+    return PolicyContract(
+        n_beams=n_beams,
+        range_min_m=s.range_min_m,
+        range_max_m=s.range_max_m,
+        obs_offset_m=s.range_max_m / 2,
+        obs_scale_m=s.range_max_m / 2,
+        action_scale_m_s=d.max_speed_m_s,
+        max_acc_m_s2=d.max_acc_m_s2,
+        decision_rate_hz=1.0 / (d.dt_s * world.action_repeat),
+        control_rate_hz=1.0 / d.dt_s,
+        scan_rate_hz=1.0 / s.scan_period_s,
+        training_commit=commit,
+        training_seed=seed,
+        training_steps=steps,
+    )
+
+
+def actor_module(model: Any):
+    """The deterministic actor of an SB3 PPO model as a plain torch module."""
+    import torch
+
+    policy = model.policy
+
+    class Actor(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.features = policy.pi_features_extractor
+            self.body = policy.mlp_extractor.policy_net
+            self.head = policy.action_net
+
+        def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            return torch.clamp(self.head(self.body(self.features(obs))), -1.0, 1.0)
+
+    return Actor().eval()
+
+
+def export_onnx(model_path: str | Path, out_path: str | Path, world: WorldConfig,
+                *, commit: str = "unknown", seed: int = 0,
+                train_config: dict | None = None) -> PolicyContract:
+    import onnx
+    import torch
+    from stable_baselines3 import PPO
+
+    model = PPO.load(str(model_path), device="cpu")
+    actor = actor_module(model)
+    n_beams = int(model.observation_space.shape[0])
+    dummy = torch.zeros(1, n_beams, dtype=torch.float32)
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(
+        actor, (dummy,), str(out), input_names=["obs"], output_names=["action"],
+        dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}}, opset_version=17,
+        dynamo=False,
+    )
+    contract = contract_for(world, commit=commit, seed=seed, steps=int(model.num_timesteps),
+                            n_beams=n_beams)
+    proto = onnx.load(str(out))
+    meta = contract.to_metadata()
+    meta["forestsim.world"] = json.dumps(world.to_dict())
+    if train_config is not None:
+        meta["forestsim.train"] = json.dumps(train_config)
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = k, v
+    proto.producer_name = "forestsim"
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(out))
+    return contract
+
+
+def max_abs_difference(model_path: str | Path, onnx_path: str | Path, n: int = 256,
+                       seed: int = 0) -> float:
+    """Largest |torch − onnxruntime| over random observations in [−1, 1]."""
+    import onnxruntime as ort
+    import torch
+    from stable_baselines3 import PPO
+
+    model = PPO.load(str(model_path), device="cpu")
+    actor = actor_module(model)
+    obs = np.random.default_rng(seed).uniform(
+        -1, 1, (n, model.observation_space.shape[0])).astype(np.float32)
+    with torch.no_grad():
+        ref = actor(torch.from_numpy(obs)).numpy()
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    got = sess.run(None, {"obs": obs})[0]
+    return float(np.abs(ref - got).max())
