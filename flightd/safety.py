@@ -1,0 +1,544 @@
+"""The safety supervisor: a pure, synchronous state machine between the policy and the vehicle.
+
+Why pure: it is the part that must never be wrong, so it has no I/O, no asyncio and no
+clock of its own — every input is an event carrying its time, every output a
+:class:`Decision`. That makes it deterministic and lets the tests drive it through
+millions of random event sequences (``tests/test_flightd_safety.py``).
+
+Inputs (:data:`Event`): vehicle state updates and link loss, LiDAR revolutions / faults,
+policy outputs / failures, abort requests and clock ticks. Output: what to command —
+nothing, a hover (zero-velocity) stream, or the policy's velocity after speed,
+acceleration and altitude limits — an optional mode request (OFFBOARD, hold, land,
+return) and the list of transitions, each with a reason, for the log and telemetry.
+
+States::
+
+    IDLE ──armed & in air──▶ STANDBY ──pilot selects OFFBOARD──▶ ENGAGED
+                               │ (auto: ENGAGING, we request OFFBOARD)   │ breach / goal /
+                               ▲                                         ▼ fault / abort
+                               └──mode left OFFBOARD── HANDING_BACK ◀── STOPPING
+    (auto: every disengagement ends in LOCKED_OUT until restart)
+
+Rules (issue 4 §4):
+
+* ``pilot`` engagement never arms or takes off. While armed and in the air it streams a
+  hover setpoint so PX4 will accept OFFBOARD, and it engages only on the pilot's switch
+  *into* OFFBOARD (an edge; a vehicle found already in OFFBOARD is handed back to hold).
+* ``auto`` engagement requests OFFBOARD itself once armed, in the air, healthy and with
+  fresh LiDAR, after streaming for ``offboard_stream_s``; once it has disengaged for any
+  reason it never takes control again until restart (LOCKED_OUT).
+* RC override: the moment the mode leaves OFFBOARD without our request, the command is
+  NONE. Re-engagement needs a new switch into OFFBOARD (pilot) or never happens (auto).
+* Geofence (engage frame, shrunk by the margin, plus the altitude band): breach → zero
+  velocity for ``stop_s``, then the breach action. The geofence always wins: it replaces a
+  pending goal or fault action, and no policy velocity is commanded while breached.
+* Stale LiDAR, driver fault, policy failure → hover for ``fault_hover_s``, then hold.
+* Link lost (explicit, ``connected=False`` or no state for ``link_timeout_s``) → NONE.
+* Goal reached (distance along the engage heading) → zero velocity, then hold or land.
+* Abort (from telemetry, only if enabled there) → stop, hold, and never engage again.
+* A policy velocity is only ever commanded in ENGAGED with the vehicle in OFFBOARD.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from flightd.config import Config
+from flightd.control import (
+    ZERO,
+    Velocity,
+    altitude_hold_up,
+    inside_box,
+    limit_acceleration,
+    limit_speed,
+    point_in_polygon,
+    to_engage_frame,
+)
+
+OFFBOARD = "OFFBOARD"
+
+
+# ---------------------------------------------------------------------------- events
+@dataclass(frozen=True)
+class VehicleUpdate:
+    """A vehicle state sample (see :func:`from_vehicle_state` for ``flightd.vehicle``'s)."""
+
+    t: float
+    connected: bool = True
+    armed: bool = False
+    in_air: bool = False
+    flight_mode: str = "UNKNOWN"
+    north_m: float = 0.0
+    east_m: float = 0.0
+    down_m: float = 0.0
+    yaw_deg: float = 0.0
+    health_ok: bool = True
+
+
+@dataclass(frozen=True)
+class LinkLost:
+    t: float
+    reason: str = "vehicle link lost"
+
+
+@dataclass(frozen=True)
+class LidarRevolution:
+    t: float
+
+
+@dataclass(frozen=True)
+class LidarFault:
+    t: float
+    reason: str = "LiDAR driver fault"
+
+
+@dataclass(frozen=True)
+class PolicyOutput:
+    """The policy's velocity in body FLU, m/s (already multiplied by the action scale)."""
+
+    t: float
+    forward: float
+    left: float
+
+
+@dataclass(frozen=True)
+class PolicyFailure:
+    t: float
+    reason: str = "policy failure"
+
+
+@dataclass(frozen=True)
+class AbortRequest:
+    t: float
+    reason: str = "abort requested"
+
+
+@dataclass(frozen=True)
+class Tick:
+    t: float
+
+
+Event = (VehicleUpdate | LinkLost | LidarRevolution | LidarFault | PolicyOutput
+         | PolicyFailure | AbortRequest | Tick)
+
+
+def from_vehicle_state(state: Any) -> VehicleUpdate:
+    """Adapt a ``flightd.vehicle.VehicleState`` (duck-typed) into a :class:`VehicleUpdate`."""
+    return VehicleUpdate(
+        t=float(state.t), connected=bool(state.connected), armed=bool(state.armed),
+        in_air=bool(state.in_air), flight_mode=str(state.flight_mode),
+        north_m=float(state.north_m), east_m=float(state.east_m), down_m=float(state.down_m),
+        yaw_deg=float(state.yaw_deg), health_ok=bool(state.health_ok),
+    )
+
+
+# ---------------------------------------------------------------------------- outputs
+class State(str, enum.Enum):
+    IDLE = "idle"  # no link, or not armed and in the air: nothing to do
+    STANDBY = "standby"  # armed, in the air: hover stream, waiting to engage
+    ENGAGING = "engaging"  # auto: OFFBOARD requested, waiting for it
+    ENGAGED = "engaged"  # the policy flies
+    STOPPING = "stopping"  # zero velocity before the mode request
+    HANDING_BACK = "handing_back"  # mode requested, still in OFFBOARD: zero velocity
+    LOCKED_OUT = "locked_out"  # auto after a disengagement, or after abort: never again
+
+
+class Command(str, enum.Enum):
+    NONE = "none"  # send nothing (stop commanding)
+    HOVER = "hover"  # zero-velocity setpoint stream
+    POLICY = "policy"  # the (limited) policy velocity
+
+
+class Request(str, enum.Enum):
+    START_OFFBOARD = "start_offboard"
+    HOLD = "hold"
+    LAND = "land"
+    RETURN = "return"
+
+
+_ACTIONS = {"hold": Request.HOLD, "land": Request.LAND, "return": Request.RETURN}
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One event of the supervisor's log: a state change or a notable decision."""
+
+    t: float
+    kind: str  # machine-readable: engaged, rc_override, geofence_breach, lidar_stale, ...
+    old: State
+    new: State
+    reason: str  # for humans
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"t": self.t, "kind": self.kind, "from": self.old.value, "to": self.new.value,
+                "reason": self.reason}
+
+
+@dataclass(frozen=True)
+class Decision:
+    state: State
+    command: Command
+    velocity: Velocity | None  # body FLU; None with Command.NONE
+    request: Request | None = None
+    events: tuple[Transition, ...] = ()
+
+
+# ---------------------------------------------------------------------------- supervisor
+@dataclass
+class _Vehicle:
+    t: float = -math.inf
+    connected: bool = False
+    armed: bool = False
+    in_air: bool = False
+    mode: str = "UNKNOWN"
+    north: float = 0.0
+    east: float = 0.0
+    down: float = 0.0
+    yaw: float = 0.0
+    health_ok: bool = False
+
+
+@dataclass
+class _Status:
+    """Everything the supervisor remembers between events."""
+
+    state: State = State.IDLE
+    vehicle: _Vehicle = field(default_factory=_Vehicle)
+    link_up: bool = False
+    last_rev_t: float = -math.inf
+    lidar_fault: str | None = None
+    policy_failure: str | None = None
+    aborted: str | None = None
+    standby_since: float = 0.0
+    # engagement
+    origin: tuple[float, float] = (0.0, 0.0)
+    heading_deg: float = 0.0
+    desired: tuple[float, float] | None = None
+    cmd: tuple[float, float] = (0.0, 0.0)
+    last_cmd_t: float | None = None
+    # stopping / handing back
+    stop_until: float = 0.0
+    pending: Request | None = None
+    pending_kind: str = ""
+    last_request_t: float = -math.inf
+
+
+class Supervisor:
+    """Feed it events with :meth:`handle`; act on the returned :class:`Decision`."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.auto = cfg.vehicle.engagement == "auto"
+        self.s = _Status()
+
+    # ------------------------------------------------------------------ public
+    @property
+    def state(self) -> State:
+        return self.s.state
+
+    def handle(self, event: Event) -> Decision:
+        """Apply one event and return what to do now. ``event.t`` must not go backwards."""
+        ev: list[Transition] = []
+        request: Request | None = None
+        s = self.s
+        t = event.t
+
+        if isinstance(event, VehicleUpdate):
+            request = self._on_vehicle(event, ev)
+        elif isinstance(event, LinkLost):
+            self._link_down(t, event.reason, ev)
+        elif isinstance(event, LidarRevolution):
+            s.last_rev_t = t
+            s.lidar_fault = None  # the driver recovered: revolutions flow again
+        elif isinstance(event, LidarFault):
+            s.lidar_fault = event.reason
+            self._fault(t, "lidar_fault", event.reason, ev)
+        elif isinstance(event, PolicyFailure):
+            s.policy_failure = event.reason
+            self._fault(t, "policy_failure", event.reason, ev)
+        elif isinstance(event, PolicyOutput):
+            if not (math.isfinite(event.forward) and math.isfinite(event.left)):
+                s.policy_failure = f"policy output not finite: ({event.forward}, {event.left})"
+                self._fault(t, "policy_failure", s.policy_failure, ev)
+            else:
+                s.policy_failure = None
+                s.desired = (float(event.forward), float(event.left))
+        elif isinstance(event, AbortRequest):
+            self._abort(t, event.reason, ev)
+        elif not isinstance(event, Tick):
+            raise TypeError(f"not a supervisor event: {event!r}")
+
+        # timers, checked on every event
+        if s.link_up and t - s.vehicle.t > self.cfg.vehicle.link_timeout_s:
+            self._link_down(t, f"no vehicle state for {t - s.vehicle.t:.2f} s", ev)
+        age = t - s.last_rev_t
+        if s.state in (State.ENGAGED, State.ENGAGING) and age > self.cfg.lidar.stale_timeout_s:
+            self._fault(t, "lidar_stale", f"no LiDAR revolution for {age:.2f} s", ev)
+        if s.state == State.ENGAGED:
+            self._check_mission(t, ev)
+        request = self._timers(t, ev) or request
+        return self._decide(t, request, ev)
+
+    # ------------------------------------------------------------------ transitions
+    def _go(self, t: float, new: State, kind: str, reason: str, ev: list[Transition]) -> None:
+        ev.append(Transition(t, kind, self.s.state, new, reason))
+        self.s.state = new
+        if new == State.STANDBY:
+            self.s.standby_since = t
+
+    def _disengaged(self, t: float, kind: str, reason: str, ev: list[Transition]) -> None:
+        """Control is gone from us (mode left OFFBOARD): where to go next."""
+        s = self.s
+        s.pending = None
+        if self.auto or s.aborted:
+            self._go(t, State.LOCKED_OUT, kind, reason + "; will not take control again", ev)
+        elif s.vehicle.armed and s.vehicle.in_air and s.link_up:
+            self._go(t, State.STANDBY, kind, reason, ev)
+        else:
+            self._go(t, State.IDLE, kind, reason, ev)
+
+    def _link_down(self, t: float, reason: str, ev: list[Transition]) -> None:
+        s = self.s
+        if s.state == State.LOCKED_OUT or (not s.link_up and s.state == State.IDLE):
+            s.link_up = False  # nothing to stop: no new event
+            return
+        s.link_up = False
+        s.vehicle.connected = False
+        was_in_control = s.state in (State.ENGAGED, State.STOPPING, State.HANDING_BACK)
+        s.pending = None
+        if s.state == State.LOCKED_OUT or (self.auto and was_in_control):
+            self._go(t, State.LOCKED_OUT, "link_lost", reason + "; stopped commanding", ev)
+        else:
+            self._go(t, State.IDLE, "link_lost", reason + "; stopped commanding", ev)
+
+    def _stop(self, t: float, kind: str, reason: str, hold_s: float, action: Request,
+              ev: list[Transition]) -> None:
+        """Zero velocity now; request ``action`` after ``hold_s``."""
+        s = self.s
+        s.stop_until = t + hold_s
+        s.pending = action
+        s.pending_kind = kind
+        s.desired = None
+        s.cmd = (0.0, 0.0)
+        self._go(t, State.STOPPING, kind, f"{reason}; zero velocity, then {action.value}", ev)
+
+    def _fault(self, t: float, kind: str, reason: str, ev: list[Transition]) -> None:
+        s = self.s
+        if s.state == State.ENGAGED:
+            self._stop(t, kind, reason, self.cfg.safety.fault_hover_s, Request.HOLD, ev)
+        elif s.state == State.ENGAGING:
+            self._go(t, State.STANDBY, kind, reason + "; not engaging", ev)
+
+    def _abort(self, t: float, reason: str, ev: list[Transition]) -> None:
+        s = self.s
+        first = s.aborted is None
+        s.aborted = reason
+        if s.state == State.ENGAGED:
+            self._stop(t, "abort", reason, self.cfg.safety.stop_s, Request.HOLD, ev)
+        elif s.state in (State.STANDBY, State.ENGAGING, State.IDLE):
+            self._go(t, State.LOCKED_OUT, "abort", reason + "; will not take control", ev)
+        elif first:
+            ev.append(Transition(t, "abort", s.state, s.state, reason))
+
+    # ------------------------------------------------------------------ vehicle updates
+    def _on_vehicle(self, u: VehicleUpdate, ev: list[Transition]) -> Request | None:
+        s = self.s
+        t = u.t
+        prev_mode = s.vehicle.mode if s.link_up else None
+        if not u.connected:
+            s.vehicle.t = t
+            self._link_down(t, "vehicle reports link down", ev)
+            return None
+        s.vehicle = _Vehicle(t, True, u.armed, u.in_air, u.flight_mode, u.north_m, u.east_m,
+                             u.down_m, u.yaw_deg, u.health_ok)
+        restored = not s.link_up
+        s.link_up = True
+        flying = u.armed and u.in_air
+        in_offboard = u.flight_mode == OFFBOARD
+        st = s.state
+
+        if st == State.LOCKED_OUT:
+            return None
+        if st in (State.ENGAGED, State.STOPPING, State.HANDING_BACK):
+            if not in_offboard:
+                if st == State.HANDING_BACK:
+                    self._disengaged(t, "handed_back",
+                                     f"vehicle in {u.flight_mode} after our "
+                                     f"{s.pending.value if s.pending else 'request'}", ev)
+                else:
+                    self._disengaged(t, "rc_override",
+                                     f"flight mode left OFFBOARD (now {u.flight_mode}): "
+                                     "pilot or PX4 took over", ev)
+                return None
+            if not flying:
+                self._go(t, State.IDLE, "landed", "vehicle disarmed or on the ground", ev)
+                return None
+            return None
+        if not flying:
+            if st != State.IDLE:
+                self._go(t, State.IDLE, "landed", "vehicle disarmed or on the ground", ev)
+            return None
+        # flying, not in control
+        if st == State.IDLE:
+            self._go(t, State.STANDBY, "standby",
+                     "armed and in the air: streaming hover setpoints"
+                     + ("" if self.auto else "; waiting for the pilot to select OFFBOARD"), ev)
+            st = State.STANDBY
+        if in_offboard:
+            if st == State.ENGAGING or (
+                st == State.STANDBY and not self.auto and prev_mode is not None
+                and prev_mode != OFFBOARD and not restored
+            ):
+                return self._engage(t, ev)
+            # OFFBOARD that we did not see being selected (start-up, link restored, or
+            # auto without our request): hover and hand back rather than fly.
+            s.stop_until = t
+            s.pending = Request.HOLD
+            s.pending_kind = "unexpected_offboard"
+            s.last_request_t = t
+            self._go(t, State.HANDING_BACK, "unexpected_offboard",
+                     "vehicle is in OFFBOARD without an engagement we saw; hover, request hold",
+                     ev)
+            return Request.HOLD
+        return None
+
+    def _engage(self, t: float, ev: list[Transition]) -> Request | None:
+        s = self.s
+        v = s.vehicle
+        refuse = None
+        if s.aborted:
+            refuse = ("abort", f"engagement refused: {s.aborted}")
+        elif t - s.last_rev_t > self.cfg.lidar.stale_timeout_s:
+            refuse = ("lidar_stale", "engagement refused: no fresh LiDAR revolution")
+        elif s.lidar_fault:
+            refuse = ("lidar_fault", f"engagement refused: {s.lidar_fault}")
+        elif s.policy_failure:
+            refuse = ("policy_failure", f"engagement refused: {s.policy_failure}")
+        elif not v.health_ok:
+            refuse = ("unhealthy", "engagement refused: vehicle health not ok")
+        s.origin = (v.north, v.east)
+        s.heading_deg = v.yaw
+        s.desired = None
+        s.cmd = (0.0, 0.0)
+        s.last_cmd_t = None
+        if refuse:
+            self._go(t, State.ENGAGED, "engaged", "OFFBOARD selected", ev)
+            self._stop(t, refuse[0], refuse[1], self.cfg.safety.fault_hover_s, Request.HOLD, ev)
+            return None
+        self._go(t, State.ENGAGED, "engaged",
+                 f"OFFBOARD: policy in control at N {v.north:.1f} E {v.east:.1f}, "
+                 f"heading {v.yaw:.0f}°", ev)
+        self._check_mission(t, ev)
+        return None
+
+    # ------------------------------------------------------------------ mission checks
+    def breach(self) -> str | None:
+        """Why the current position is outside the fence (shrunk by its margin), or None."""
+        s, g = self.s, self.cfg.geofence
+        p = to_engage_frame(s.vehicle.north, s.vehicle.east, s.origin, s.heading_deg)
+        alt = -s.vehicle.down
+        if not (math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(alt)):
+            return "vehicle position unknown (not finite)"
+        if g.shape == "box":
+            inside = inside_box(p, (g.forward_min_m, g.forward_max_m),
+                                (g.left_min_m, g.left_max_m), g.margin_m)
+        else:
+            inside = point_in_polygon(p, g.polygon, g.margin_m)
+        if not inside:
+            return (f"position forward {p[0]:.1f} m, left {p[1]:.1f} m is outside the "
+                    f"{g.shape} fence less its {g.margin_m} m margin")
+        if not (g.min_altitude_m + g.margin_m <= alt <= g.max_altitude_m - g.margin_m):
+            return (f"altitude {alt:.1f} m is outside [{g.min_altitude_m}, "
+                    f"{g.max_altitude_m}] m less its {g.margin_m} m margin")
+        return None
+
+    def distance_along(self) -> float:
+        """Distance flown along the engage heading since engagement (m)."""
+        s = self.s
+        return to_engage_frame(s.vehicle.north, s.vehicle.east, s.origin, s.heading_deg)[0]
+
+    def _check_mission(self, t: float, ev: list[Transition]) -> None:
+        s = self.s
+        why = self.breach()
+        if why is not None:
+            self._stop(t, "geofence_breach", "geofence breach: " + why, self.cfg.safety.stop_s,
+                       _ACTIONS[self.cfg.geofence.breach_action], ev)
+            return
+        goal = self.cfg.goal
+        if goal.distance_m > 0 and s.state == State.ENGAGED:
+            d = self.distance_along()
+            if d >= goal.distance_m:
+                self._stop(t, "goal_reached", f"goal reached: {d:.1f} m along the engage heading",
+                           self.cfg.safety.stop_s, _ACTIONS[goal.action], ev)
+
+    # ------------------------------------------------------------------ timers
+    def _timers(self, t: float, ev: list[Transition]) -> Request | None:
+        s = self.s
+        retry = self.cfg.safety.request_retry_s
+        if s.state in (State.STOPPING, State.HANDING_BACK) and s.pending_kind not in (
+            "geofence_breach", "unexpected_offboard"
+        ):
+            why = self.breach()
+            if why is not None:  # the geofence always wins over a goal / fault / abort action
+                s.pending = _ACTIONS[self.cfg.geofence.breach_action]
+                s.pending_kind = "geofence_breach"
+                ev.append(Transition(t, "geofence_breach", s.state, s.state,
+                                     f"geofence breach while stopping: {why}; "
+                                     f"action is now {s.pending.value}"))
+                if s.state == State.HANDING_BACK:
+                    s.last_request_t = t
+                    return s.pending
+        if s.state == State.STOPPING and t >= s.stop_until and s.pending is not None:
+            s.last_request_t = t
+            self._go(t, State.HANDING_BACK, "request", f"requesting {s.pending.value}", ev)
+            return s.pending
+        if s.state == State.HANDING_BACK and s.pending and t - s.last_request_t >= retry:
+            s.last_request_t = t
+            return s.pending
+        if (s.state == State.STANDBY and self.auto and s.link_up
+                and t - s.standby_since >= self.cfg.safety.offboard_stream_s
+                and s.vehicle.health_ok and t - s.last_rev_t <= self.cfg.lidar.stale_timeout_s
+                and not s.lidar_fault and not s.policy_failure and not s.aborted):
+            s.last_request_t = t
+            self._go(t, State.ENGAGING, "request", "auto engagement: requesting OFFBOARD", ev)
+            return Request.START_OFFBOARD
+        if s.state == State.ENGAGING and t - s.last_request_t >= 2 * retry:
+            s.last_request_t = t
+            return Request.START_OFFBOARD
+        return None
+
+    # ------------------------------------------------------------------ output
+    def _decide(self, t: float, request: Request | None, ev: list[Transition]) -> Decision:
+        s = self.s
+        st = s.state
+        if st in (State.IDLE, State.LOCKED_OUT) or not s.link_up:
+            return Decision(st, Command.NONE, None, None, tuple(ev))
+        if st in (State.STANDBY, State.ENGAGING, State.STOPPING, State.HANDING_BACK):
+            return Decision(st, Command.HOVER, ZERO, request, tuple(ev))
+        # ENGAGED (and by construction in OFFBOARD, link up, armed, in air, inside the fence)
+        if s.desired is None:
+            s.last_cmd_t = t
+            return Decision(st, Command.HOVER, ZERO, request, tuple(ev))
+        vc = self.cfg.vehicle
+        want = limit_speed(s.desired[0], s.desired[1], vc.max_speed_m_s)
+        dt = 0.0 if s.last_cmd_t is None else min(0.5, max(0.0, t - s.last_cmd_t))
+        s.cmd = limit_acceleration(want, s.cmd, dt, vc.max_acc_m_s2)
+        s.last_cmd_t = t
+        up = altitude_hold_up(-s.vehicle.down, vc.target_altitude_m, vc.altitude_gain_per_s,
+                              vc.max_vertical_speed_m_s)
+        return Decision(st, Command.POLICY, Velocity(s.cmd[0], s.cmd[1], up, 0.0), request,
+                        tuple(ev))
+
+    # ------------------------------------------------------------------ introspection
+    def snapshot(self) -> dict[str, Any]:
+        """A JSON-friendly view for telemetry and the status line."""
+        s = self.s
+        return {
+            "state": s.state.value, "engagement": self.cfg.vehicle.engagement,
+            "flight_mode": s.vehicle.mode, "link_up": s.link_up,
+            "distance_m": self.distance_along() if s.state != State.IDLE else 0.0,
+            "pending": s.pending.value if s.pending else None, "aborted": s.aborted,
+        }
