@@ -68,8 +68,11 @@ safety:
 telemetry:                    # Zenoh; publish-only unless abort_enabled
   enabled: true
   mode: peer                  # peer or client
-  endpoints: []               # connect to, e.g. [tcp/192.168.1.10:7447]
   listen: []                  # listen on, e.g. [tcp/0.0.0.0:7447]
+  connect: []                 # connect to, e.g. [tcp/192.168.1.10:7447]
   scouting: false             # multicast scouting off: explicit endpoints only
-  abort_enabled: false        # true: flightd/<vehicle_id>/abort can stop (never move) the drone
+  abort_enabled: false        # true: flightd/<vehicle_id>/abort can stop (never move) the drone;
+                              # protect that key with zenoh access control (config_file)
+  queue_size: 256             # publish queue; when full the oldest sample is dropped
+  config_file: null           # optional full zenoh JSON5 config (TLS, users, access control)
   scan_every: 1               # publish every n-th scan

@@ -19,6 +19,7 @@ the local NED frame, whose origin is normally the take-off point).
 from __future__ import annotations
 
 import math
+import re
 import types
 import typing
 from collections.abc import Mapping
@@ -227,19 +228,33 @@ class SafetyConfig:
         _check(self.request_retry_s > 0, "request_retry_s", "must be > 0")
 
 
+_ZENOH_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+")
+
+
 @dataclass(frozen=True)
 class TelemetryConfig:
-    """Zenoh telemetry (publish-only unless ``abort_enabled``)."""
+    """Zenoh telemetry (publish-only unless ``abort_enabled``). Field names match
+    :class:`flightd.telemetry.TelemetryConfig`; :meth:`Config.telemetry_config` builds it."""
 
     enabled: bool = True
     mode: Literal["peer", "client"] = "peer"
-    endpoints: tuple[str, ...] = ()  # Zenoh endpoints to connect to, e.g. tcp/192.168.1.10:7447
     listen: tuple[str, ...] = ()  # Zenoh endpoints to listen on, e.g. tcp/0.0.0.0:7447
+    connect: tuple[str, ...] = ()  # Zenoh endpoints to connect to, e.g. tcp/192.168.1.10:7447
     scouting: bool = False
     abort_enabled: bool = False  # if true, a message on flightd/<id>/abort can stop the drone
+    queue_size: int = 256  # publish queue; the oldest sample is dropped when it is full
+    config_file: str | None = None  # full zenoh JSON5 config (TLS, access control), optional
     scan_every: int = 1  # publish every n-th scan (1 = all)
 
     def __post_init__(self) -> None:
+        for name in ("listen", "connect"):
+            for ep in getattr(self, name):
+                _check(bool(_ZENOH_ENDPOINT.match(ep)), name,
+                       f"endpoint {ep!r} is not a zenoh endpoint such as tcp/192.168.1.10:7447")
+        _check(self.mode != "client" or bool(self.connect), "connect",
+               "mode 'client' needs at least one connect endpoint")
+        _check(1 <= self.queue_size <= 100_000, "queue_size",
+               f"must be in [1, 100000], got {self.queue_size}")
         _check(self.scan_every >= 1, "scan_every", f"must be >= 1, got {self.scan_every}")
 
 
@@ -266,6 +281,16 @@ class Config:
                <= g.max_altitude_m - g.margin_m, "vehicle.target_altitude_m",
                f"{self.vehicle.target_altitude_m} m is outside the geofence altitude band "
                f"[{g.min_altitude_m}, {g.max_altitude_m}] m shrunk by its margin {g.margin_m} m")
+
+    def telemetry_config(self) -> Any:
+        """The :class:`flightd.telemetry.TelemetryConfig` for this config (lazy import)."""
+        from flightd.telemetry import TelemetryConfig as ZenohTelemetryConfig
+
+        t = self.telemetry
+        return ZenohTelemetryConfig(
+            vehicle_id=self.vehicle_id, enabled=t.enabled, mode=t.mode, listen=t.listen,
+            connect=t.connect, scouting=t.scouting, abort_enabled=t.abort_enabled,
+            queue_size=t.queue_size, config_file=t.config_file)
 
     def perception_config(self) -> PerceptionConfig:
         """The :class:`flightd.perception.PerceptionConfig` this config describes."""

@@ -1,0 +1,122 @@
+"""The ONNX policy at run time: load, check its contract, infer, guard the output.
+
+Why the checks: a policy trained for another sensor layout (180 beams instead of 360, a
+different range normalisation) still *runs* — it just flies badly. So at start-up the
+contract stored in the ONNX metadata (:mod:`flightd.contract`) is compared with the
+perception config, and a mismatch is refused with a message naming it. At run time an
+output that is not finite raises :class:`PolicyFailure`, which the daemon turns into a
+supervisor event (hover, then hold) — a NaN must never become a velocity.
+
+The session runs on the CPU with one intra-op and one inter-op thread: the model is tiny,
+and on the Jetson the other cores belong to the driver and MAVSDK.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+from flightd.contract import ContractError, PolicyContract
+from flightd.perception import PerceptionConfig
+
+
+class PolicyError(ValueError):
+    """The policy file cannot be used (unreadable, not ONNX, wrong inputs, bad contract)."""
+
+
+class PolicyFailure(RuntimeError):
+    """An inference failed or produced a non-finite action. The daemon hovers, then holds."""
+
+
+class Policy:
+    """An onnxruntime session plus its contract. ``act(obs)`` → body FLU velocity (m/s)."""
+
+    def __init__(self, path: str | Path, perception: PerceptionConfig | None = None, *,
+                 max_speed_m_s: float | None = None, scan_rate_hz: float | None = None,
+                 timing_window: int = 1000) -> None:
+        import onnxruntime as ort  # heavy; imported only when a policy is loaded
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise PolicyError(f"{self.path}: policy file not found")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 1
+        opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(self.path), sess_options=opts,
+                                                providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own (Fail, InvalidProtobuf, ...)
+            raise PolicyError(f"{self.path}: not a loadable ONNX model ({e})") from None
+        meta = dict(self.session.get_modelmeta().custom_metadata_map)
+        try:
+            self.contract = PolicyContract.from_metadata(meta)
+            if perception is not None:
+                self.contract.check_against(n_beams=perception.n_beams,
+                                            range_max_m=perception.range_max_m,
+                                            scan_rate_hz=scan_rate_hz,
+                                            max_speed_m_s=max_speed_m_s)
+                if abs(perception.range_min_m - self.contract.range_min_m) > 1e-6:
+                    raise ContractError(
+                        f"policy does not fit this drone: policy was trained with range_min "
+                        f"{self.contract.range_min_m} m, config says {perception.range_min_m} m")
+        except ContractError as e:
+            raise PolicyError(f"{self.path}: {e}") from None
+        inputs = {i.name: i for i in self.session.get_inputs()}
+        outputs = {o.name: o for o in self.session.get_outputs()}
+        c = self.contract
+        if c.obs_input not in inputs:
+            raise PolicyError(f"{self.path}: contract names input {c.obs_input!r}, the model has "
+                              f"{sorted(inputs)}")
+        if c.action_output not in outputs:
+            raise PolicyError(f"{self.path}: contract names output {c.action_output!r}, the "
+                              f"model has {sorted(outputs)}")
+        shape = inputs[c.obs_input].shape
+        if not shape or not isinstance(shape[-1], int) or shape[-1] != c.n_beams:
+            raise PolicyError(f"{self.path}: input {c.obs_input!r} has shape {shape}, the "
+                              f"contract says {c.n_beams} beams")
+        self._in, self._out = c.obs_input, c.action_output
+        self._batched = len(shape) == 2
+        self.inference_ms: deque[float] = deque(maxlen=timing_window)
+        self.failures = 0
+
+    @property
+    def action_scale_m_s(self) -> float:
+        return self.contract.action_scale_m_s
+
+    def act(self, obs: np.ndarray) -> tuple[float, float]:
+        """One decision: observation ``(n_beams,)`` → ``(forward, left)`` m/s in body FLU.
+
+        The raw action is clipped to the contract's [low, high] and multiplied by its
+        ``action_scale_m_s``. Raises :class:`PolicyFailure` on any inference error or a
+        non-finite output (counted in :attr:`failures`).
+        """
+        x = np.asarray(obs, dtype=np.float32).reshape(1, -1) if self._batched else np.asarray(
+            obs, dtype=np.float32).reshape(-1)
+        t0 = time.perf_counter()
+        try:
+            out = self.session.run([self._out], {self._in: x})[0]
+        except Exception as e:
+            self.failures += 1
+            raise PolicyFailure(f"inference failed: {e}") from None
+        finally:
+            self.inference_ms.append((time.perf_counter() - t0) * 1e3)
+        a = np.asarray(out, dtype=np.float64).reshape(-1)
+        if a.size < 2 or not np.all(np.isfinite(a[:2])):
+            self.failures += 1
+            raise PolicyFailure(f"policy output not finite or too short: {a[:4].tolist()}")
+        c = self.contract
+        a = np.clip(a[:2], c.action_low, c.action_high) * c.action_scale_m_s
+        return float(a[0]), float(a[1])
+
+    def timing(self) -> dict[str, float]:
+        """Inference time statistics over the recent window (ms)."""
+        if not self.inference_ms:
+            return {"inference_ms_p50": 0.0, "inference_ms_p99": 0.0, "inference_ms_max": 0.0}
+        arr = np.asarray(self.inference_ms)
+        return {"inference_ms_p50": float(np.percentile(arr, 50)),
+                "inference_ms_p99": float(np.percentile(arr, 99)),
+                "inference_ms_max": float(arr.max())}

@@ -1,0 +1,133 @@
+"""The ONNX policy runner: real onnxruntime on small ONNX files built here with onnx.helper."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from onnx import TensorProto, helper, numpy_helper
+
+from flightd.config import SHIPPED_POLICY
+from flightd.contract import PREFIX, PolicyContract
+from flightd.perception import PerceptionConfig
+from flightd.policy import Policy, PolicyError, PolicyFailure
+
+
+def write_model(path: Path, contract: PolicyContract | None, *, n_in: int | None = None,
+                bias: tuple[float, float] = (0.2, -0.1), scale_out: float = 1.0,
+                meta: dict[str, str] | None = None, add_nan: bool = False) -> Path:
+    """obs (batch, n) → action = tanh(obs·0 + bias)·scale_out (optionally + obs·NaN)."""
+    c = contract or PolicyContract()
+    n = n_in or c.n_beams
+    w = np.zeros((n, 2), dtype=np.float32)
+    if add_nan:
+        w[:] = np.nan
+    nodes = [helper.make_node("MatMul", ["obs", "W"], ["xw"]),
+             helper.make_node("Add", ["xw", "b"], ["z"]),
+             helper.make_node("Tanh", ["z"], ["t"]),
+             helper.make_node("Mul", ["t", "s"], ["action"])]
+    graph = helper.make_graph(
+        nodes, "g", [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["batch", n])],
+        [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["batch", 2])],
+        initializer=[numpy_helper.from_array(w, "W"),
+                     numpy_helper.from_array(np.array(bias, dtype=np.float32), "b"),
+                     numpy_helper.from_array(np.array(scale_out, dtype=np.float32), "s")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    props = meta if meta is not None else (contract.to_metadata() if contract else {})
+    if props:
+        helper.set_model_props(model, props)
+    onnx.save(model, str(path))
+    return path
+
+
+def test_shipped_policy_loads_and_acts() -> None:
+    p = Policy(SHIPPED_POLICY, PerceptionConfig())
+    f, left = p.act(np.ones(360, dtype=np.float32))  # all open: fly forward
+    assert f > 0.5 and abs(left) < 1e-6
+    assert p.timing()["inference_ms_p50"] > 0
+
+
+def test_action_is_clipped_and_scaled(tmp_path: Path) -> None:
+    c = PolicyContract(action_scale_m_s=2.0)
+    path = write_model(tmp_path / "p.onnx", c, bias=(10.0, -0.5), scale_out=3.0)
+    f, left = Policy(path, PerceptionConfig()).act(np.zeros(360))
+    assert f == pytest.approx(2.0)  # tanh(10)·3 → clipped to 1 → ×2 m/s
+    assert left == pytest.approx(np.clip(np.tanh(-0.5) * 3, -1, 1) * 2.0, rel=1e-5)
+
+
+def test_beam_mismatch_is_refused_naming_it(tmp_path: Path) -> None:
+    path = write_model(tmp_path / "p180.onnx", PolicyContract(n_beams=180))
+    with pytest.raises(PolicyError, match="policy expects 180 beams, perception gives 360"):
+        Policy(path, PerceptionConfig(n_beams=360))
+    assert Policy(path, PerceptionConfig(n_beams=180)).contract.n_beams == 180
+
+
+def test_range_mismatch_is_refused(tmp_path: Path) -> None:
+    path = write_model(tmp_path / "p.onnx", PolicyContract())
+    with pytest.raises(PolicyError, match=r"range_max 16\.0 m, config says 12\.0 m"):
+        Policy(path, PerceptionConfig(range_max_m=12.0))
+    with pytest.raises(PolicyError, match=r"range_min 0\.15 m, config says 0\.3 m"):
+        Policy(path, PerceptionConfig(range_min_m=0.3))
+
+
+def test_missing_contract_is_refused(tmp_path: Path) -> None:
+    path = write_model(tmp_path / "bare.onnx", None)
+    with pytest.raises(PolicyError, match="no flightd contract"):
+        Policy(path, PerceptionConfig())
+
+
+def test_malformed_contract_names_the_keys(tmp_path: Path) -> None:
+    meta = PolicyContract().to_metadata()
+    meta[PREFIX + "n_beams"] = '"many"'
+    del meta[PREFIX + "range_max_m"]
+    path = write_model(tmp_path / "bad.onnx", None, meta=meta)
+    with pytest.raises(PolicyError) as e:
+        Policy(path, PerceptionConfig())
+    assert "flightd.n_beams" in str(e.value) and "flightd.range_max_m" in str(e.value)
+
+
+def test_contract_that_lies_about_the_input_shape(tmp_path: Path) -> None:
+    path = write_model(tmp_path / "lie.onnx", PolicyContract(n_beams=360), n_in=180)
+    with pytest.raises(PolicyError, match="shape"):
+        Policy(path, PerceptionConfig())
+
+
+def test_nan_output_raises_policy_failure(tmp_path: Path) -> None:
+    path = write_model(tmp_path / "nan.onnx", PolicyContract(), add_nan=True)
+    p = Policy(path, PerceptionConfig())
+    with pytest.raises(PolicyFailure, match="not finite"):
+        p.act(np.zeros(360))
+    assert p.failures == 1
+
+
+def test_wrong_observation_size_is_a_policy_failure(tmp_path: Path) -> None:
+    p = Policy(write_model(tmp_path / "p.onnx", PolicyContract()), PerceptionConfig())
+    with pytest.raises(PolicyFailure, match="inference failed"):
+        p.act(np.zeros(100))
+
+
+def test_not_a_model_and_missing_file(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not a protobuf at all")
+    with pytest.raises(PolicyError, match="not a loadable ONNX model"):
+        Policy(junk)
+    with pytest.raises(PolicyError, match="not found"):
+        Policy(tmp_path / "nope.onnx")
+
+
+def test_placeholder_tool_reproduces_the_shipped_file(tmp_path: Path) -> None:
+    """The committed placeholder is what the tool writes (unless the lead replaced it)."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "p.onnx"
+    repo = Path(__file__).resolve().parents[1]
+    subprocess.run([sys.executable, str(repo / "tools" / "make_placeholder_policy.py"), str(out)],
+                   check=True, capture_output=True, timeout=60)
+    shipped = Policy(SHIPPED_POLICY, PerceptionConfig())
+    if shipped.contract.created_by != "placeholder":
+        pytest.skip("the trained policy has replaced the placeholder")
+    assert out.read_bytes() == SHIPPED_POLICY.read_bytes()
