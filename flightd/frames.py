@@ -24,8 +24,9 @@ import numpy as np
 
 
 def wrap_deg(angle_deg: np.ndarray | float) -> np.ndarray | float:
-    """Wrap to [0, 360)."""
-    return np.mod(angle_deg, 360.0)
+    """Wrap to [0, 360). (``np.mod(-1e-60, 360)`` rounds to 360.0, hence the second step.)"""
+    w = np.mod(angle_deg, 360.0)
+    return np.where(w >= 360.0, 0.0, w) if isinstance(w, np.ndarray) else (0.0 if w >= 360.0 else w)
 
 
 def lidar_cw_to_body_ccw_deg(

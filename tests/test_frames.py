@@ -1,0 +1,53 @@
+"""The two convention edges: RPLIDAR clockwise angles and MAVSDK FRD velocities."""
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from flightd.frames import (
+    body_ccw_to_lidar_cw_deg,
+    flu_to_frd,
+    frd_to_flu,
+    lidar_cw_to_body_ccw_deg,
+)
+
+
+@pytest.mark.parametrize(
+    ("cw", "ccw"),
+    [(0.0, 0.0), (90.0, 270.0), (180.0, 180.0), (270.0, 90.0), (359.0, 1.0), (1.0, 359.0)],
+)
+def test_upright_sensor_clockwise_becomes_counter_clockwise(cw, ccw):
+    # a return at 90° clockwise (the drone's right) is at 270° CCW (= -90°, right in FLU)
+    assert lidar_cw_to_body_ccw_deg(cw) == pytest.approx(ccw)
+
+
+def test_mount_yaw_rotates_the_sensor_zero():
+    # sensor 0° mark pointing left (body +90° CCW): its 0° return is at body 90°
+    assert lidar_cw_to_body_ccw_deg(0.0, mount_yaw_deg=90.0) == pytest.approx(90.0)
+    # and its 90° clockwise return points forward
+    assert lidar_cw_to_body_ccw_deg(90.0, mount_yaw_deg=90.0) == pytest.approx(0.0)
+
+
+def test_upside_down_sensor_turns_the_other_way():
+    assert lidar_cw_to_body_ccw_deg(90.0, upside_down=True) == pytest.approx(90.0)
+    assert lidar_cw_to_body_ccw_deg(90.0, mount_yaw_deg=180.0, upside_down=True) == pytest.approx(
+        270.0
+    )
+
+
+@given(
+    st.floats(0, 360, exclude_max=True),
+    st.floats(-720, 720),
+    st.booleans(),
+)
+def test_angle_conversion_round_trips(cw, mount, flip):
+    ccw = lidar_cw_to_body_ccw_deg(cw, mount, flip)
+    assert 0.0 <= ccw < 360.0
+    back = body_ccw_to_lidar_cw_deg(ccw, mount, flip)
+    assert np.isclose(np.mod(back - cw + 180.0, 360.0) - 180.0, 0.0, atol=1e-9)
+
+
+def test_flu_to_frd_left_is_negative_right_up_is_negative_down():
+    assert flu_to_frd(1.0, 0.5, 0.2, 10.0) == (1.0, -0.5, -0.2, -10.0)
+    assert frd_to_flu(*flu_to_frd(0.3, -0.7, 0.1, -5.0)) == pytest.approx((0.3, -0.7, 0.1, -5.0))
