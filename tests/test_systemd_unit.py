@@ -1,0 +1,89 @@
+"""systemd/flightd.service: clean `systemd-analyze verify` and offline security exposure <= 2.0.
+
+Skipped (with the reason) where systemd-analyze is not installed; CI installs it
+(`apt-get install -y systemd`). It needs no running systemd (not PID 1 is fine).
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+UNIT = Path(__file__).resolve().parents[1] / "systemd" / "flightd.service"
+ANALYZE = shutil.which("systemd-analyze")
+needs_analyze = pytest.mark.skipif(
+    ANALYZE is None,
+    reason="systemd-analyze not installed (apt-get install -y systemd); unit not checked",
+)
+
+
+def directives(text: str) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for line in text.splitlines():
+        line = line.strip()
+        if line and not line.startswith(("#", "[")) and "=" in line:
+            k, v = line.split("=", 1)
+            out.setdefault(k, []).append(v)
+    return out
+
+
+@pytest.fixture
+def checkable_unit(tmp_path) -> Path:
+    """The unit with ExecStart pointed at an existing interpreter (verify checks that the
+    binary exists; on the drone it is /opt/flightd/venv/bin/flightd)."""
+    text = UNIT.read_text()
+    fixed, n = re.subn(
+        r"^ExecStart=/opt/flightd/venv/bin/flightd ",
+        f"ExecStart={sys.executable} -m flightd.cli ",
+        text,
+        flags=re.M,
+    )
+    assert n == 1, "ExecStart no longer points at /opt/flightd/venv/bin/flightd"
+    p = tmp_path / "flightd.service"
+    p.write_text(fixed)
+    return p
+
+
+def test_unit_has_the_required_service_settings():
+    d = directives(UNIT.read_text())
+    assert d["Type"] == ["notify"]
+    assert d["Restart"] == ["on-failure"]
+    assert d["WatchdogSec"] and d["WatchdogSec"][0].endswith("s")
+    assert d["SupplementaryGroups"] == ["dialout"]
+    assert "/etc/flightd/flightd.yaml" in d["ExecStart"][0]
+    assert d["ConfigurationDirectory"] == ["flightd"]
+    assert "PrivateNetwork" not in d  # MAVLink over UDP and Zenoh need the network
+    assert "PrivateUsers" not in d  # would map dialout to nobody and lose the serial ports
+    assert d["NoNewPrivileges"] == ["yes"] and d["ProtectSystem"] == ["strict"]
+
+
+@needs_analyze
+def test_systemd_analyze_verify_is_clean(checkable_unit):
+    r = subprocess.run(
+        [ANALYZE, "verify", "--man=no", str(checkable_unit)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    # verify returns 0 on unknown keys and bad values too, so any output counts as a failure
+    assert r.returncode == 0 and r.stderr.strip() == "" and r.stdout.strip() == "", r.stderr
+
+
+@needs_analyze
+def test_security_exposure_at_most_2(checkable_unit):
+    r = subprocess.run(
+        # --threshold is on the internal 0-100 scale: 20 = exposure 2.0
+        [ANALYZE, "security", "--offline=true", "--threshold=20", str(checkable_unit)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    m = re.search(r"Overall exposure level for \S+: (\d+\.\d+)", r.stdout + r.stderr)
+    assert m, r.stdout + r.stderr
+    assert float(m.group(1)) <= 2.0
+    assert r.returncode == 0, r.stdout[-2000:]
