@@ -147,6 +147,11 @@ class AsyncLidar:
         await self._run(start_scan_script(self.proto, self.device, self.mode, self.motor_pwm))
         self._last_ok = time.monotonic()
 
+    async def stop(self) -> None:
+        """STOP the scan (motor keeps spinning)."""
+        if self._transport is not None:
+            await self._run(stop_script(self.proto, self.device, motor_off=False))
+
     async def scans(self, max_count: int | None = None, *, reconnect: bool = False,
                     reconnect_timeout: float | None = 30.0) -> AsyncIterator[Scan]:
         """Yield one :class:`Scan` per revolution; raises :class:`LidarDisconnected` on

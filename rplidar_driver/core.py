@@ -117,6 +117,7 @@ class LidarProtocol:
         self._banner = bytearray()
         self._collect_banner = False
         self._last_valid_t: float | None = None
+        self._last_t: float | None = None
         self._mode_for_scan: P.ScanMode | None = None
 
     # -- host → device --------------------------------------------------------------------------
@@ -313,6 +314,7 @@ class LidarProtocol:
         self._mode_name = name
         self._period = us * 1e-6
         self._lag = self._decoder.lag_samples
+        self._last_t = None
         self._assembler = RevolutionAssembler(name, self.stats, self.max_revolution_samples)
         self._events.append(ScanStarted(d, name))
 
@@ -329,8 +331,14 @@ class LidarProtocol:
         n = len(batch)
         if not n:
             return
-        back = (self._lag + n - 1 - np.arange(n)) * self._period
-        t_sample = t - back
+        # back-date from the arrival time at the nominal period, but never before the
+        # previous batch's last sample, so times are monotonic across jittery reads
+        t_end = t - self._lag * self._period
+        last = self._last_t if self._last_t is not None else -np.inf
+        start = min(max(t_end - (n - 1) * self._period, last), t_end)
+        step = (t_end - start) / (n - 1) if n > 1 else 0.0
+        t_sample = start + np.arange(n) * step
+        self._last_t = t_end
         valid = np.flatnonzero(batch.dist_q2)
         if valid.shape[0]:
             self._last_valid_t = float(t_sample[valid[-1]])

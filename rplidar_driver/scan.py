@@ -63,8 +63,12 @@ class Scan:
                 "quality": self.quality.astype(int).tolist()}
 
 
+_Q14_90 = 16384
+_Q14_350 = 350 * 16384 // 90
+
+
 class RevolutionAssembler:
-    """Cuts decoded samples into revolutions at each start flag.
+    """Cuts decoded samples into revolutions at each start flag where the angle wraps.
 
     The samples before the first start flag (a partial revolution after the scan began or
     after a restart; a start flag on the very first sample does not count, since the
@@ -83,6 +87,7 @@ class RevolutionAssembler:
         self._count = 0
         self._started = False
         self._seen = 0  # samples seen since the (re)start
+        self._last_angle: int | None = None
 
     def reset(self) -> None:
         """Forget the partial revolution (the scan was restarted)."""
@@ -92,12 +97,23 @@ class RevolutionAssembler:
         self._count = 0
         self._started = False
         self._seen = 0
+        self._last_angle = None
 
     def push(self, batch: NodeBatch, t_sample: np.ndarray) -> list[Scan]:
         out: list[Scan] = []
         if len(batch) == 0:
             return out
-        cuts = np.flatnonzero(batch.start).tolist()
+        a = batch.angle_q14
+        prev = np.empty_like(a)
+        prev[1:] = a[:-1]
+        prev[0] = self._last_angle if self._last_angle is not None else -1
+        drop = prev - a
+        # a revolution starts where the device says so *and* the angle really wrapped, or
+        # where it wrapped by almost 360° even though the flagged sample was lost; a stray
+        # start flag from a misaligned standard node (no checksum) then cannot split a scan
+        cut = (batch.start & ((drop > _Q14_90) | (prev < 0))) | (drop > _Q14_350)
+        self._last_angle = int(a[-1])
+        cuts = np.flatnonzero(cut).tolist()
         if cuts and cuts[0] == 0 and self._seen == 0:
             # the device flags the very first sample after a start: that revolution is
             # partial (it begins wherever the rotor happened to be), so it is not a cut
