@@ -1,0 +1,729 @@
+"""The daemon: LiDAR source → perception → policy → safety supervisor → vehicle, on asyncio.
+
+Structure: one :class:`asyncio.TaskGroup` with three tasks and a one-way flow —
+
+* **lidar** — revolutions from the live driver (``rplidar_driver.AsyncLidar``) or a replay
+  (:mod:`flightd.replay`) → :class:`Pipeline` (perception, policy, supervisor) → the sink;
+* **vehicle** — vehicle states → supervisor → the sink (RC override is seen here first);
+* **ticker** — 20 Hz clock ticks (stale LiDAR, link timeout, stop timers), the abort flag
+  from telemetry, the systemd watchdog and the status line.
+
+Telemetry (:mod:`flightd.telemetry`) only watches from the side: publishing is a
+non-blocking queue put, and nothing received can move the drone (abort can only stop it).
+
+The supervisor (:mod:`flightd.safety`) is pure; this module is the only place where its
+decisions become vehicle calls (:class:`VehicleSink`). Mode requests run as background
+tasks so that a slow ``start_offboard`` (PX4 wants a 1 s stream first) never stalls the
+setpoint path.
+
+``--dry-run`` swaps the vehicle for :class:`DryRunVehicle` — a simulated drone whose pilot
+switches to OFFBOARD once the hover stream has run for a second — so the whole decision
+path runs and nothing is ever sent to a real vehicle. Other modules of the package
+(``vehicle``, ``telemetry``, ``notify``, ``rplidar_driver``) are imported lazily, so a
+dry-run needs none of the flight hardware libraries to be importable beyond onnxruntime.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import os
+import resource
+import signal
+import sys
+import time
+from collections import deque
+from collections.abc import AsyncIterator, Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from flightd.config import DATA_DIR, Config
+from flightd.control import Velocity
+from flightd.perception import PerceptionError, normalise, scan_to_ranges
+from flightd.policy import Policy, PolicyFailure
+from flightd.replay import Revolution, detect_format, open_replay
+from flightd.safety import (
+    AbortRequest,
+    Command,
+    Decision,
+    LidarFault,
+    LidarRevolution,
+    PolicyOutput,
+    Request,
+    State,
+    Supervisor,
+    Tick,
+    Transition,
+    from_vehicle_state,
+)
+from flightd.safety import PolicyFailure as PolicyFailureEvent
+
+log = logging.getLogger("flightd")
+
+SAMPLE_RECORDING = DATA_DIR / "sample.rplcap"
+TICK_S = 0.05
+
+
+class AppError(RuntimeError):
+    """A start-up problem to report in one line (vehicle unreachable, LiDAR missing, ...)."""
+
+
+# ---------------------------------------------------------------------------- statistics
+@dataclass
+class Stats:
+    revolutions: int = 0
+    commands: int = 0  # setpoints handed to the vehicle layer
+    policy_commands: int = 0
+    requests: int = 0
+    safety_events: int = 0
+    policy_failures: int = 0
+    lidar_faults: int = 0
+    latency_ms: deque = field(default_factory=lambda: deque(maxlen=100_000))
+    nearest_m: float = math.inf
+    last_velocity: Velocity | None = None
+    events: list[Transition] = field(default_factory=list)
+
+    def latency(self, q: float) -> float:
+        return float(np.percentile(np.asarray(self.latency_ms), q)) if self.latency_ms else 0.0
+
+
+# ---------------------------------------------------------------------------- pipeline
+class Pipeline:
+    """The synchronous core of one decision: revolution → observation → policy → supervisor."""
+
+    def __init__(self, cfg: Config, policy: Policy, supervisor: Supervisor | None = None) -> None:
+        self.cfg = cfg
+        self.pcfg = cfg.perception_config()
+        self.policy = policy
+        self.supervisor = supervisor or Supervisor(cfg)
+        self.stats = Stats()
+        self.last_ranges: np.ndarray | None = None
+
+    def on_revolution(self, rev: Revolution, t: float) -> list[Decision]:
+        sup = self.supervisor
+        self.stats.revolutions += 1
+        out = [sup.handle(LidarRevolution(t))]
+        try:
+            if len(rev.distance_m) == 0:
+                raise PerceptionError("empty revolution")
+            ranges = scan_to_ranges(rev.angle_cw_deg, rev.distance_m, self.pcfg)
+        except PerceptionError as e:
+            self.stats.lidar_faults += 1
+            out.append(sup.handle(LidarFault(t, f"bad revolution: {e}")))
+            return self._count(out)
+        self.last_ranges = ranges
+        self.stats.nearest_m = float(np.min(ranges))
+        obs = normalise(ranges, self.pcfg.range_max_m)
+        try:
+            forward, left = self.policy.act(obs)
+        except PolicyFailure as e:
+            self.stats.policy_failures += 1
+            out.append(sup.handle(PolicyFailureEvent(t, str(e))))
+        else:
+            out.append(sup.handle(PolicyOutput(t, forward, left)))
+        return self._count(out)
+
+    def on_vehicle(self, state: Any) -> Decision:
+        return self._count([self.supervisor.handle(from_vehicle_state(state))])[0]
+
+    def on_tick(self, t: float) -> Decision:
+        return self._count([self.supervisor.handle(Tick(t))])[0]
+
+    def on_abort(self, t: float, reason: str) -> Decision:
+        return self._count([self.supervisor.handle(AbortRequest(t, reason))])[0]
+
+    def on_lidar_fault(self, t: float, reason: str) -> Decision:
+        self.stats.lidar_faults += 1
+        return self._count([self.supervisor.handle(LidarFault(t, reason))])[0]
+
+    def _count(self, decisions: list[Decision]) -> list[Decision]:
+        for d in decisions:
+            self.stats.safety_events += len(d.events)
+            self.stats.events.extend(d.events)
+        return decisions
+
+
+# ---------------------------------------------------------------------------- vehicles
+@dataclass
+class SimState:
+    """Duck-types ``flightd.vehicle.VehicleState`` for the dry-run."""
+
+    connected: bool = True
+    armed: bool = True
+    in_air: bool = True
+    flight_mode: str = "POSCTL"
+    north_m: float = 0.0
+    east_m: float = 0.0
+    down_m: float = -2.0
+    vn: float = 0.0
+    ve: float = 0.0
+    vd: float = 0.0
+    yaw_deg: float = 0.0
+    health_ok: bool = True
+    t: float = 0.0
+
+
+class DryRunVehicle:
+    """A simulated, already flying drone. Never talks to anything.
+
+    Its pilot selects OFFBOARD once setpoints have streamed for ``pilot_engage_after_s``
+    (PX4's rule), once; mode requests are obeyed at once; commanded velocities are integrated
+    (first-order, like a velocity-controlled multicopter) while in OFFBOARD.
+    """
+
+    def __init__(self, cfg: Config, *, pilot_engage_after_s: float = 1.0,
+                 rate_hz: float = 20.0, clock: Callable[[], float] = time.monotonic) -> None:
+        self.clock = clock
+        self.rate_hz = rate_hz
+        self.engage_after = pilot_engage_after_s
+        self.auto = cfg.vehicle.engagement == "auto"
+        self.s = SimState(down_m=-cfg.vehicle.target_altitude_m, t=clock())
+        self.cmd = (0.0, 0.0, 0.0, 0.0)
+        self.stream_since: float | None = None
+        self.pilot_engaged = False
+        self.setpoints = 0
+        self.requests: list[str] = []
+        self.closed = False
+        self.on_setpoint: Callable[[], None] | None = None
+
+    async def connect(self, url: str, timeout_s: float = 10.0) -> None:
+        return None
+
+    async def wait_healthy(self, timeout_s: float = 10.0) -> None:
+        return None
+
+    def _advance(self) -> SimState:
+        now = self.clock()
+        dt = max(0.0, now - self.s.t)
+        s = self.s
+        if (not self.auto and not self.pilot_engaged and self.stream_since is not None
+                and now - self.stream_since >= self.engage_after and s.flight_mode == "POSCTL"):
+            s.flight_mode = "OFFBOARD"
+            self.pilot_engaged = True
+        if s.flight_mode == "OFFBOARD":
+            f, left, up, _ = self.cmd
+            psi = math.radians(s.yaw_deg)
+            vn = f * math.cos(psi) + left * math.sin(psi)
+            ve = f * math.sin(psi) - left * math.cos(psi)
+            k = min(1.0, dt / 0.3)
+            s.vn += (vn - s.vn) * k
+            s.ve += (ve - s.ve) * k
+            s.vd += (-up - s.vd) * k
+        else:
+            s.vn = s.ve = s.vd = 0.0
+        s.north_m += s.vn * dt
+        s.east_m += s.ve * dt
+        s.down_m += s.vd * dt
+        if s.flight_mode == "LAND" and s.in_air:
+            s.down_m = min(0.0, s.down_m + 0.7 * dt)
+            if s.down_m >= -0.05:
+                s.in_air = False
+        s.t = now
+        return SimState(**vars(s))
+
+    async def states(self) -> AsyncIterator[SimState]:
+        while not self.closed:
+            yield self._advance()
+            await asyncio.sleep(1.0 / self.rate_hz)
+
+    async def set_velocity_body_flu(self, forward: float, left: float, up: float,
+                                    yaw_rate_ccw_deg_s: float) -> None:
+        if not all(math.isfinite(v) for v in (forward, left, up, yaw_rate_ccw_deg_s)):
+            raise ValueError("non-finite setpoint")  # the real Vehicle refuses these too
+        if self.on_setpoint is not None:
+            self.on_setpoint()
+        self.cmd = (forward, left, up, yaw_rate_ccw_deg_s)
+        self.setpoints += 1
+        if self.stream_since is None:
+            self.stream_since = self.clock()
+
+    async def start_offboard(self) -> None:
+        self.requests.append("start_offboard")
+        self.s.flight_mode = "OFFBOARD"
+
+    async def hold(self) -> None:
+        self.requests.append("hold")
+        self.s.flight_mode = "HOLD"
+
+    async def land(self) -> None:
+        self.requests.append("land")
+        self.s.flight_mode = "LAND"
+
+    async def return_to_launch(self) -> None:
+        self.requests.append("return")
+        self.s.flight_mode = "RETURN_TO_LAUNCH"
+
+    async def close(self) -> None:
+        self.closed = True
+
+
+class VehicleSink:
+    """Turns decisions into vehicle calls; the only place that does."""
+
+    def __init__(self, vehicle: Any, stats: Stats, publish: Callable[[str, Any], None],
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.vehicle = vehicle
+        self.clock = clock
+        self.stats = stats
+        self.publish = publish
+        self.last: tuple[float, float, float, float] | None = None
+        self.last_sent_t = 0.0
+        self._request_tasks: set[asyncio.Task] = set()
+
+    async def apply(self, d: Decision, *, t_rev: float | None = None) -> None:
+        for e in d.events:
+            log.info("safety: %s → %s (%s): %s", e.old.value, e.new.value, e.kind, e.reason)
+            self.publish("event", e.as_dict())
+        if d.events:
+            self.publish("safety", {"state": d.state.value, "command": d.command.value})
+        if d.command != Command.NONE and d.velocity is not None:
+            v = d.velocity
+            sp = (v.forward, v.left, v.up, v.yaw_rate_ccw_deg_s)
+            now = self.clock()
+            # MAVSDK repeats the last setpoint at 20 Hz: send on change, on every revolution
+            # (fresh decision) and at least every 0.5 s
+            if sp != self.last or t_rev is not None or now - self.last_sent_t > 0.5:
+                try:
+                    await self.vehicle.set_velocity_body_flu(*sp)
+                except Exception as e:  # a refused setpoint must not kill the loop
+                    log.warning("vehicle refused setpoint %s: %s", sp, e)
+                else:
+                    if t_rev is not None:
+                        self.stats.latency_ms.append((time.perf_counter() - t_rev) * 1e3)
+                    self.stats.commands += 1
+                    self.stats.policy_commands += d.command == Command.POLICY
+                    self.stats.last_velocity = v
+                    self.last, self.last_sent_t = sp, now
+                    self.publish("command", {"kind": d.command.value, "forward": v.forward,
+                                             "left": v.left, "up": v.up,
+                                             "yaw_rate_ccw_deg_s": v.yaw_rate_ccw_deg_s})
+        else:
+            self.last = None
+        if d.request is not None:
+            self.stats.requests += 1
+            task = asyncio.get_running_loop().create_task(self._request(d.request))
+            self._request_tasks.add(task)
+            task.add_done_callback(self._request_tasks.discard)
+
+    async def _request(self, r: Request) -> None:
+        fn = {Request.START_OFFBOARD: "start_offboard", Request.HOLD: "hold",
+              Request.LAND: "land", Request.RETURN: "return_to_launch"}[r]
+        try:
+            await getattr(self.vehicle, fn)()
+            log.info("vehicle: %s requested", r.value)
+        except Exception as e:  # the supervisor retries; just report it
+            log.warning("vehicle: %s request failed: %s", r.value, e)
+            self.publish("event", {"kind": "request_failed", "request": r.value,
+                                   "reason": str(e)})
+
+    async def drain(self, timeout_s: float = 3.0) -> None:
+        if self._request_tasks:
+            await asyncio.wait(list(self._request_tasks), timeout=timeout_s)
+
+
+# ---------------------------------------------------------------------------- sources
+async def paced(revs: Iterator[Revolution], speed: float,
+                stop: asyncio.Event) -> AsyncIterator[Revolution]:
+    """Yield revolutions at their recorded pace × ``speed`` (0 = as fast as possible)."""
+    t0_rec: float | None = None
+    t0 = time.monotonic()
+    for rev in revs:
+        if stop.is_set():
+            return
+        if t0_rec is None:
+            t0_rec = rev.t
+        if speed > 0:
+            delay = (rev.t - t0_rec) / speed - (time.monotonic() - t0)
+            if delay > 0:
+                await asyncio.sleep(delay)
+        else:
+            await asyncio.sleep(0)
+        yield rev
+
+
+class _GatherGroup:
+    """``asyncio.TaskGroup`` for Python 3.10 (the Jetson's Python): same use, first error wins."""
+
+    def __init__(self) -> None:
+        self._tasks: list[asyncio.Task] = []
+
+    def create_task(self, coro: Any) -> asyncio.Task:
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.append(task)
+        return task
+
+    async def __aenter__(self) -> _GatherGroup:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        try:
+            await asyncio.gather(*self._tasks)
+        except BaseException:
+            for t in self._tasks:
+                t.cancel()
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+            raise
+
+
+def task_group() -> Any:
+    """``asyncio.TaskGroup`` where it exists (3.11+), else :class:`_GatherGroup`."""
+    tg = getattr(asyncio, "TaskGroup", None)
+    return tg() if tg is not None else _GatherGroup()
+
+
+def first_error(exc: BaseException) -> BaseException:
+    """The first leaf of an exception group (a TaskGroup wraps its children's errors)."""
+    while hasattr(exc, "exceptions") and getattr(exc, "exceptions", None):
+        exc = exc.exceptions[0]  # type: ignore[attr-defined]
+    return exc
+
+
+class _Null:
+    """No-op stand-in for telemetry / notifier when they are off or not installed."""
+
+    abort_requested = False
+    abort_reason = ""
+
+    def __getattr__(self, name: str) -> Callable[..., None]:
+        return lambda *a, **k: None
+
+
+# ---------------------------------------------------------------------------- the daemon
+@dataclass
+class RunOptions:
+    dry_run: bool = False
+    replay: Path | None = None  # dry-run recording (default: the shipped sample)
+    topic: str | None = None
+    speed: float = 1.0  # replay pace; 0 = as fast as possible
+    telemetry: bool | None = None  # None: config (real runs) / off (dry-run)
+    max_revolutions: int | None = None
+    status: TextIO | None = None  # where the live status line goes (None: silent)
+    status_interval_s: float = 1.0
+
+
+@dataclass
+class Summary:
+    revolutions: int
+    commands: int
+    safety_events: int
+    latency_ms_p50: float
+    latency_ms_p99: float
+    policy_commands: int
+    requests: int
+    policy_failures: int
+    lidar_faults: int
+    final_state: str
+    distance_m: float
+    inference_ms_p50: float
+    cpu_s: float
+    wall_s: float
+    max_rss_mb: float
+    events: list[dict] = field(default_factory=list)
+
+    def as_json_dict(self) -> dict[str, Any]:
+        d = {k: v for k, v in vars(self).items() if k != "events"}
+        return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in d.items()}
+
+
+class VirtualClock:
+    """Dry-run time when replaying as fast as possible (``speed=0``): it follows the
+    recording's own timestamps, so timers (stale LiDAR, stop/hover times, the simulated
+    pilot) behave as in real time and the run is deterministic."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class Daemon:
+    def __init__(self, cfg: Config, opts: RunOptions) -> None:
+        self.cfg = cfg
+        self.opts = opts
+        self.virtual = opts.dry_run and opts.speed == 0
+        self.clock: Callable[[], float] = VirtualClock() if self.virtual else time.monotonic
+        self.stop = asyncio.Event()
+        self.policy = Policy(cfg.policy.resolved_path, cfg.perception_config(),
+                             max_speed_m_s=cfg.vehicle.max_speed_m_s)
+        self.pipeline = Pipeline(cfg, self.policy)
+        if opts.dry_run:
+            detect_format(opts.replay or SAMPLE_RECORDING)  # a bad path fails here, clearly
+        self.stats = self.pipeline.stats
+        self.telemetry: Any = _Null()
+        self.notifier: Any = _Null()
+        self.vehicle: Any = None
+        self.sink: VehicleSink | None = None
+        self._aborted = False
+        self._last_status = 0.0
+
+    # -------------------------------------------------------------- side channels
+    def _open_side_channels(self) -> None:
+        use_tel = self.opts.telemetry
+        if use_tel is None:
+            use_tel = self.cfg.telemetry.enabled and not self.opts.dry_run
+        if use_tel:
+            try:
+                from flightd.telemetry import Telemetry
+
+                self.telemetry = Telemetry(self.cfg.telemetry_config())
+            except ImportError as e:
+                log.warning("telemetry unavailable (%s); flying without it", e)
+        try:
+            from flightd.notify import Notifier
+
+            self.notifier = Notifier()
+        except ImportError:
+            self.notifier = _Null()
+
+    def publish(self, kind: str, payload: Any) -> None:
+        try:
+            self.telemetry.publish(kind, payload)
+        except Exception as e:  # telemetry must never break the loop
+            log.debug("telemetry publish failed: %s", e)
+
+    # -------------------------------------------------------------- tasks
+    async def _lidar_task(self) -> None:
+        assert self.sink is not None
+        every = self.cfg.telemetry.scan_every
+        t0_rec: float | None = None
+        async for rev in self._revolutions():
+            if self.virtual:
+                t0_rec = rev.t if t0_rec is None else t0_rec
+                await self._advance_virtual(rev.t - t0_rec)
+            t_rev = time.perf_counter()
+            decisions = self.pipeline.on_revolution(rev, self.clock())
+            for i, d in enumerate(decisions):
+                await self.sink.apply(d, t_rev=t_rev if i == len(decisions) - 1 else None)
+            if self.stats.revolutions % every == 0 and self.pipeline.last_ranges is not None:
+                self._publish_scan(rev.t)
+            if (self.opts.max_revolutions is not None
+                    and self.stats.revolutions >= self.opts.max_revolutions):
+                break
+        self.stop.set()
+
+    async def _advance_virtual(self, target: float) -> None:
+        """Virtual time: run the vehicle and ticker steps (20 Hz) up to ``target``."""
+        assert isinstance(self.clock, VirtualClock) and self.sink is not None
+        clock = self.clock
+        while clock.now + TICK_S <= target:
+            clock.now += TICK_S
+            await self.sink.apply(self.pipeline.on_vehicle(self.vehicle._advance()))
+            await self.sink.apply(self.pipeline.on_tick(clock.now))
+        clock.now = max(clock.now, target)
+
+    def _publish_scan(self, t: float) -> None:
+        r = self.pipeline.last_ranges
+        if r is None or isinstance(self.telemetry, _Null):
+            return
+        try:
+            from flightd.telemetry import scan_payload
+        except ImportError:
+            return
+        n = r.shape[0]
+        self.publish("scan", scan_payload(r.astype(np.float32), 0.0, 2 * math.pi / n,
+                                          range_min_m=self.pcfg_range_min,
+                                          range_max_m=self.pcfg_range_max, t=t,
+                                          frame_id="base_link"))
+
+    @property
+    def pcfg_range_min(self) -> float:
+        return self.cfg.perception.range_min_m
+
+    @property
+    def pcfg_range_max(self) -> float:
+        return self.cfg.perception.range_max_m
+
+    async def _revolutions(self) -> AsyncIterator[Revolution]:
+        if self.opts.dry_run:
+            path = self.opts.replay or SAMPLE_RECORDING
+            async for rev in paced(open_replay(path, self.opts.topic), self.opts.speed,
+                                   self.stop):
+                yield rev
+            return
+        async for rev in self._live_lidar():
+            yield rev
+
+    async def _live_lidar(self) -> AsyncIterator[Revolution]:
+        from rplidar_driver import AsyncLidar, RPLidarError
+
+        lc = self.cfg.lidar
+        from flightd.replay import from_scan
+
+        while not self.stop.is_set():
+            lidar = AsyncLidar(lc.port, baud=None if lc.baud == "auto" else int(lc.baud),
+                               mode="typical" if lc.mode == "auto" else lc.mode)
+            try:
+                async for scan in lidar.scans(reconnect=True):
+                    yield from_scan(scan)
+                    if self.stop.is_set():
+                        return
+            except (RPLidarError, OSError) as e:
+                assert self.sink is not None
+                await self.sink.apply(self.pipeline.on_lidar_fault(time.monotonic(),
+                                                                   f"LiDAR driver: {e}"))
+                await asyncio.sleep(1.0)
+            finally:
+                with contextlib.suppress(Exception):
+                    await lidar.close()
+
+    async def _vehicle_task(self) -> None:
+        assert self.sink is not None
+        async for state in self.vehicle.states():
+            d = self.pipeline.on_vehicle(state)
+            await self.sink.apply(d)
+            if self.stop.is_set():
+                return
+
+    async def _ticker(self) -> None:
+        assert self.sink is not None
+        last_watchdog = 0.0
+        while not self.stop.is_set():
+            now = self.clock()
+            await self.sink.apply(self.pipeline.on_tick(now))
+            if getattr(self.telemetry, "abort_requested", False) and not self._aborted:
+                self._aborted = True
+                reason = getattr(self.telemetry, "abort_reason", "") or "abort over telemetry"
+                await self.sink.apply(self.pipeline.on_abort(now, f"abort: {reason}"))
+            if now - last_watchdog >= 1.0:
+                last_watchdog = now
+                self.notifier.watchdog()
+                self.publish("stats", self._stats_dict())
+            if self.opts.status is not None and now - self._last_status >= (
+                self.opts.status_interval_s
+            ):
+                self._last_status = now
+                self._print_status()
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(self.stop.wait(), TICK_S)
+
+    # -------------------------------------------------------------- status
+    def _stats_dict(self) -> dict[str, Any]:
+        s = self.stats
+        d = {"revolutions": s.revolutions, "commands": s.commands,
+             "safety_events": s.safety_events, "latency_ms_p50": s.latency(50),
+             "latency_ms_p99": s.latency(99), "nearest_m": s.nearest_m}
+        d.update(self.policy.timing())
+        d.update(self.pipeline.supervisor.snapshot())
+        return d
+
+    def status_line(self) -> str:
+        s, snap = self.stats, self.pipeline.supervisor.snapshot()
+        v = s.last_velocity
+        cmd = f"{v.forward:+.2f} {v.left:+.2f} {v.up:+.2f}" if v else "—"
+        return (f"flightd{' dry-run' if self.opts.dry_run else ''} | {snap['state']:<12} | "
+                f"mode {snap['flight_mode']:<8} | rev {s.revolutions:4d} | cmd {cmd} m/s | "
+                f"nearest {s.nearest_m:5.2f} m | dist {snap['distance_m']:5.1f} m | "
+                f"lat p50 {s.latency(50):.2f} ms")
+
+    def _print_status(self) -> None:
+        out = self.opts.status
+        if out is None:
+            return
+        line = self.status_line()
+        try:
+            if out.isatty():
+                out.write("\r\x1b[2K" + line)
+            else:
+                out.write(line + "\n")
+            out.flush()
+        except (OSError, ValueError):
+            pass
+        self.notifier.status(line)
+
+    # -------------------------------------------------------------- run
+    async def run(self) -> Summary:
+        t0, cpu0 = time.monotonic(), time.process_time()
+        self._open_side_channels()
+        if self.opts.dry_run:
+            self.vehicle = DryRunVehicle(self.cfg, clock=self.clock)
+        else:
+            try:
+                from flightd.vehicle import Vehicle, VehicleConnectError, VehicleError
+            except ImportError as e:
+                raise AppError(f"the vehicle link is not available: {e}") from None
+            self.vehicle = Vehicle(link_timeout_s=self.cfg.vehicle.link_timeout_s)
+            try:
+                await self.vehicle.connect(self.cfg.vehicle.url)
+            except VehicleConnectError as e:
+                raise AppError(f"cannot reach the vehicle at {self.cfg.vehicle.url}: {e}") from None
+            try:
+                await self.vehicle.wait_healthy(self.cfg.vehicle.health_timeout_s)
+            except VehicleError as e:
+                log.warning("vehicle not healthy yet (%s): engagement is refused until it is", e)
+        self.sink = VehicleSink(self.vehicle, self.stats, self.publish, self.clock)
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(sig, self.stop.set)
+        self.notifier.ready()
+        try:
+            async with task_group() as tg:
+                tasks = [tg.create_task(self._lidar_task())]
+                if not self.virtual:  # virtual time steps vehicle and ticker itself
+                    tasks += [tg.create_task(self._vehicle_task()),
+                              tg.create_task(self._ticker())]
+                await self.stop.wait()
+                for task in tasks:
+                    task.cancel()
+        except BaseException as e:  # unwrap the TaskGroup's ExceptionGroup for the CLI
+            inner = first_error(e)
+            if inner is e:
+                raise
+            raise inner from None
+        finally:
+            self.notifier.stopping()
+            await self._shutdown()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                    loop.remove_signal_handler(sig)
+        if self.opts.status is not None:
+            self._print_status()
+            with contextlib.suppress(OSError, ValueError):
+                if self.opts.status.isatty():
+                    self.opts.status.write("\n")
+        return self._summary(time.monotonic() - t0, time.process_time() - cpu0)
+
+    async def _shutdown(self) -> None:
+        sup = self.pipeline.supervisor
+        if (not self.opts.dry_run and self.vehicle is not None
+                and sup.state in (State.ENGAGED, State.STOPPING, State.HANDING_BACK)):
+            log.warning("shutting down while in control: requesting hold")
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self.vehicle.hold(), 3.0)
+        if self.sink is not None:
+            await self.sink.drain()
+        if self.vehicle is not None:
+            with contextlib.suppress(Exception):
+                await self.vehicle.close()
+        with contextlib.suppress(Exception):
+            self.telemetry.close()
+
+    def _summary(self, wall: float, cpu: float) -> Summary:
+        s = self.stats
+        sup = self.pipeline.supervisor
+        rss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return Summary(
+            revolutions=s.revolutions, commands=s.commands, safety_events=s.safety_events,
+            latency_ms_p50=s.latency(50), latency_ms_p99=s.latency(99),
+            policy_commands=s.policy_commands, requests=s.requests,
+            policy_failures=s.policy_failures, lidar_faults=s.lidar_faults,
+            final_state=sup.state.value,
+            distance_m=sup.distance_along() if math.isfinite(sup.distance_along()) else 0.0,
+            inference_ms_p50=self.policy.timing()["inference_ms_p50"], cpu_s=cpu, wall_s=wall,
+            max_rss_mb=rss_kb / 1024.0, events=[e.as_dict() for e in s.events])
+
+
+def run(cfg: Config, opts: RunOptions) -> Summary:
+    """Run the daemon (or a dry-run) to completion; see :class:`Daemon`."""
+    return asyncio.run(Daemon(cfg, opts).run())
+
+
+def default_status_stream() -> TextIO | None:
+    """The live status line goes to stderr (a terminal or the journal)."""
+    return sys.stderr if not os.environ.get("FLIGHTD_NO_STATUS") else None

@@ -1,0 +1,147 @@
+"""``flightd`` — the onboard daemon's command line.
+
+::
+
+    flightd --config /etc/flightd/flightd.yaml          # fly (systemd runs this)
+    flightd --dry-run                                    # replay the shipped sample, no vehicle
+    flightd --dry-run --replay flight.bag --json         # a ROS bag / MCAP / RPLCAP capture
+    flightd --dry-run --set vehicle.max_speed_m_s=0.5    # any config key, parsed as YAML
+
+User-facing errors never print a traceback: one line on stderr, exit status 2 for config
+and input errors (bad YAML, unknown key, policy contract mismatch, unreadable recording),
+1 for run-time failures (vehicle unreachable), 130 on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+from flightd import __version__
+
+EXIT_OK, EXIT_RUNTIME, EXIT_USAGE, EXIT_INTERRUPT = 0, 1, 2, 130
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="flightd",
+        description="Onboard daemon: RPLIDAR → perception → ONNX policy → safety → PX4 (MAVSDK).")
+    ap.add_argument("--config", "-c", type=Path, help="YAML config (default: built-in defaults; "
+                    "see examples/flightd.example.yaml)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="override a config key, e.g. --set vehicle.max_speed_m_s=0.5 "
+                         "(repeatable; the value is parsed as YAML)")
+    ap.add_argument("--dry-run", action="store_true",
+                    help="never command a vehicle: replay a recording through the policy and the "
+                         "supervisor against a simulated drone whose pilot engages OFFBOARD")
+    ap.add_argument("--replay", type=Path, metavar="FILE",
+                    help="dry-run recording: RPLCAP capture, ROS 1/2 bag or MCAP "
+                         "(default: the sample shipped in the package)")
+    ap.add_argument("--topic", help="LaserScan topic in a bag (default: the only one)")
+    ap.add_argument("--speed", type=float, default=1.0,
+                    help="dry-run replay speed factor; 0 = as fast as possible (default 1)")
+    ap.add_argument("--max-revolutions", type=int, metavar="N", help="stop after N revolutions")
+    ap.add_argument("--json", action="store_true",
+                    help="make the last line of stdout a JSON summary")
+    ap.add_argument("--quiet", "-q", action="store_true", help="no live status line")
+    # shorthands for the most used keys (they win over --set and the file)
+    ap.add_argument("--url", help="vehicle.url, e.g. udpin://0.0.0.0:14540")
+    ap.add_argument("--engagement", choices=["pilot", "auto"], help="vehicle.engagement")
+    ap.add_argument("--policy", help="policy.path (ONNX file)")
+    ap.add_argument("--lidar-port", help="lidar.port")
+    tel = ap.add_mutually_exclusive_group()
+    tel.add_argument("--telemetry", dest="telemetry", action="store_true", default=None,
+                     help="publish Zenoh telemetry (default: config; off in dry-run)")
+    tel.add_argument("--no-telemetry", dest="telemetry", action="store_false")
+    ap.add_argument("--log-level", default=os.environ.get("FLIGHTD_LOG_LEVEL", "WARNING"),
+                    choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    ap.add_argument("--version", action="version", version=f"flightd {__version__}")
+    return ap
+
+
+def _overrides(args: argparse.Namespace) -> dict[str, str]:
+    from flightd.config import ConfigError
+
+    out: dict[str, str] = {}
+    for item in args.overrides:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. vehicle.max_speed_m_s=0.5",
+                              source="command line")
+        out[key.strip()] = value
+    for key, value in (("vehicle.url", args.url), ("vehicle.engagement", args.engagement),
+                       ("policy.path", args.policy), ("lidar.port", args.lidar_port)):
+        if value is not None:
+            out[key] = json.dumps(value)  # a JSON string is a YAML string: no re-typing
+    return out
+
+
+def _fail(msg: str, code: int) -> int:
+    print(f"flightd: {msg}", file=sys.stderr)
+    return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from flightd.config import ConfigError, load_config
+
+    if args.speed < 0:
+        return _fail(f"--speed must be >= 0, got {args.speed}", EXIT_USAGE)
+    if args.max_revolutions is not None and args.max_revolutions < 1:
+        return _fail("--max-revolutions must be >= 1", EXIT_USAGE)
+    if (args.replay or args.topic) and not args.dry_run:
+        return _fail("--replay and --topic need --dry-run (a replay never flies)", EXIT_USAGE)
+    try:
+        cfg = load_config(args.config, overrides=_overrides(args))
+    except ConfigError as e:
+        return _fail(f"config error: {e}", EXIT_USAGE)
+
+    from flightd.app import AppError, Daemon, RunOptions
+    from flightd.policy import PolicyError
+    from flightd.replay import ReplayError
+
+    opts = RunOptions(dry_run=args.dry_run, replay=args.replay, topic=args.topic,
+                      speed=args.speed, telemetry=args.telemetry,
+                      max_revolutions=args.max_revolutions,
+                      status=None if args.quiet else sys.stderr)
+    import asyncio
+
+    try:
+        daemon = Daemon(cfg, opts)
+        summary = asyncio.run(daemon.run())
+    except (PolicyError, ReplayError) as e:
+        return _fail(str(e), EXIT_USAGE)
+    except AppError as e:
+        return _fail(str(e), EXIT_RUNTIME)
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPT
+    except Exception as e:  # last resort: still one line, with the type for bug reports
+        if args.log_level == "DEBUG":
+            raise
+        return _fail(f"internal error: {type(e).__name__}: {e} (run with --log-level DEBUG "
+                     "for the traceback)", EXIT_RUNTIME)
+
+    s = summary
+    print(f"flightd {'dry-run ' if args.dry_run else ''}summary: {s.revolutions} revolutions, "
+          f"{s.commands} setpoints ({s.policy_commands} from the policy), {s.requests} mode "
+          f"requests, {s.safety_events} safety events, final state {s.final_state}")
+    print(f"  latency revolution → setpoint: p50 {s.latency_ms_p50:.2f} ms, "
+          f"p99 {s.latency_ms_p99:.2f} ms; inference p50 {s.inference_ms_p50:.2f} ms; "
+          f"distance flown {s.distance_m:.1f} m")
+    for e in s.events:
+        print(f"  event t+{e['t'] - (s.events[0]['t']):6.2f} s  {e['kind']:<16} "
+              f"{e['from']} → {e['to']}: {e['reason']}")
+    if args.json:
+        print(json.dumps(s.as_json_dict()))
+    sys.stdout.flush()
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
