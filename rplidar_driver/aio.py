@@ -59,8 +59,6 @@ class _SerialProtocol(asyncio.Protocol):
     def data_received(self, data: bytes) -> None:
         o = self.owner
         o._rx += data
-        if o.capture is not None:
-            o.capture.write_rx(data)
         o._rx_event.set()
 
     def connection_lost(self, exc: Exception | None) -> None:
@@ -92,6 +90,7 @@ class AsyncLidar:
         self._lost: Exception | None = None
         self._pending: list[Scan] = []
         self._last_ok = time.monotonic()
+        self._rx_t = 0.0
 
     @property
     def stats(self):
@@ -144,6 +143,8 @@ class AsyncLidar:
         if mode is not None:
             self.mode = self.device.find_mode(mode)
         assert self.mode is not None, "connect() first"
+        if self.capture is not None:
+            self.capture.write_meta({"mode": self.mode.to_dict()})
         await self._run(start_scan_script(self.proto, self.device, self.mode, self.motor_pwm))
         self._last_ok = time.monotonic()
 
@@ -240,6 +241,10 @@ class AsyncLidar:
         data = bytes(self._rx)
         self._rx.clear()
         self._rx_event.clear()
+        # one timestamp for the capture record and the decoder, so replay is identical
+        self._rx_t = time.time()
+        if data and self.capture is not None:
+            self.capture.write_rx(data, self._rx_t)
         return data
 
     async def _wait_rx(self, timeout: float) -> bytes:
@@ -280,7 +285,7 @@ class AsyncLidar:
                 data = await self._wait_rx(op.quiet_s)
                 if not data:
                     break
-                self.proto.receive_data(data)
+                self.proto.receive_data(data, self._rx_t)
                 self.proto.events()
         elif isinstance(op, Expect):
             end = time.monotonic() + op.timeout
@@ -293,7 +298,7 @@ class AsyncLidar:
                     return None
                 data = await self._wait_rx(left)
                 if data:
-                    self.proto.receive_data(data)
+                    self.proto.receive_data(data, self._rx_t)
         elif isinstance(op, SetBaud):
             self._check_lost()
             try:
@@ -328,7 +333,7 @@ class AsyncLidar:
             data = await self._wait_rx(0.1)
             now = time.monotonic()
             if data:
-                self.proto.receive_data(data)
+                self.proto.receive_data(data, self._rx_t)
                 await asyncio.sleep(self.coalesce_s)
             last = self.proto.last_valid_sample_time
             if last is not None and time.time() - last < self.watchdog_s:

@@ -13,8 +13,12 @@ offset     content
            free-form ``note``). Readers must ignore unknown keys.
 12 + H     records until end of file, each:
            ``f64 t`` — host time (``time.time()`` seconds) when the bytes were read or
-           written; ``u8 direction`` — 0 = device → host (rx), 1 = host → device (tx);
-           ``u32 n``; then ``n`` raw bytes exactly as they crossed the wire.
+           written; ``u8 direction`` — 0 = device → host (rx), 1 = host → device (tx),
+           2 = metadata; ``u32 n``; then ``n`` bytes: for rx/tx the raw bytes exactly as
+           they crossed the wire (rx chunks as the driver fed them to its decoder), for
+           metadata a UTF-8 JSON object — the driver writes ``{"mode": {...}}`` (a
+           ScanMode dict) just before each scan request, so replay labels revolutions and
+           back-dates sample times with the mode's real sample period.
 =========  ==========================================================================
 
 Because the records hold the raw bytes in both directions, replay re-runs the exact
@@ -46,7 +50,7 @@ from .scan import Scan
 
 MAGIC = b"RPLCAP\x00\x01"
 VERSION = 1
-RX, TX = 0, 1
+RX, TX, META = 0, 1, 2
 _REC = struct.Struct("<dBI")
 
 
@@ -95,6 +99,9 @@ class CaptureWriter:
     def write_tx(self, data: bytes, t: float | None = None) -> None:
         self.write(TX, data, t)
 
+    def write_meta(self, obj: dict, t: float | None = None) -> None:
+        self.write(META, json.dumps(obj, default=str).encode(), t)
+
     def close(self) -> None:
         with self._lock:
             if not self._f.closed:
@@ -134,9 +141,9 @@ def read_capture(path: str | os.PathLike) -> Capture:
         if off + _REC.size > len(raw):
             break  # truncated final record header: ignored
         t, direction, n = _REC.unpack_from(raw, off)
-        if direction not in (RX, TX):
+        if direction not in (RX, TX, META):
             raise CaptureFormatError(f"{p}: record at offset {off} has direction {direction}"
-                                     " (expected 0 or 1)")
+                                     " (expected 0, 1 or 2)")
         if off + _REC.size + n > len(raw):
             break  # truncated final record payload: ignored
         records.append(Record(t, direction, raw[off + _REC.size:off + _REC.size + n]))
@@ -164,18 +171,18 @@ def replay_records(cap: Capture, realtime: bool = False, *, answer_type: int | N
 
     proto = LidarProtocol(accept_unsolicited_stream=not any(r.direction == TX
                                                              for r in cap.records))
-    mode = None
-    hm = cap.header.get("mode")
-    if isinstance(hm, dict) and "answer_type" in hm:
+    mode: ScanMode | None
+    def to_mode(hm: object) -> ScanMode | None:
+        if not isinstance(hm, dict) or "answer_type" not in hm:
+            return None
         try:
-            mode = ScanMode(int(hm.get("id", 0)), str(hm.get("name", "")),
+            return ScanMode(int(hm.get("id", 0)), str(mode_name or hm.get("name", "")),
                             float(hm.get("us_per_sample", 0)), float(hm.get("max_distance_m", 0)),
                             int(str(hm["answer_type"]), 0))
         except (TypeError, ValueError):
-            mode = None
-    if mode_name and mode is not None:
-        mode = ScanMode(mode.id, mode_name, mode.us_per_sample, mode.max_distance_m,
-                        mode.answer_type)
+            return None
+
+    mode = to_mode(cap.header.get("mode"))
     if answer_type is not None:
         if answer_type not in PACKET_LEN:
             raise CaptureFormatError(f"unknown answer type 0x{answer_type:02X}")
@@ -188,6 +195,14 @@ def replay_records(cap: Capture, realtime: bool = False, *, answer_type: int | N
                 delay = (rec.t - t0_rec) - (time.monotonic() - t0_wall)
                 if delay > 0:
                     time.sleep(delay)
+            if rec.direction == META:
+                try:
+                    meta = json.loads(rec.data.decode())
+                except (UnicodeDecodeError, json.JSONDecodeError):
+                    continue
+                if isinstance(meta, dict):
+                    mode = to_mode(meta.get("mode")) or mode
+                continue
             if rec.direction == TX:
                 for r in _requests(rec.data):
                     is_scan = r.cmd in (0x20, 0x21, 0x82)

@@ -70,6 +70,7 @@ class Lidar:
         self.mode: P.ScanMode | None = None
         self._ser: serial.Serial | None = None
         self._pending: list[Scan] = []
+        self._rx_t = 0.0
 
     # -- public API -----------------------------------------------------------------------------
     @property
@@ -129,6 +130,8 @@ class Lidar:
         if mode is not None:
             self.mode = self.device.find_mode(mode)
         assert self.mode is not None, "connect() first"
+        if self.capture is not None:
+            self.capture.write_meta({"mode": self.mode.to_dict()})
         self._run(start_scan_script(self.proto, self.device, self.mode, self.motor_pwm))
         self._last_ok = time.monotonic()
 
@@ -223,8 +226,9 @@ class Lidar:
             data = ser.read(ser.in_waiting or 1)
         except (serial.SerialException, OSError) as e:
             raise self._io_error(e) from None
+        self._rx_t = time.time()
         if data and self.capture is not None:
-            self.capture.write_rx(data)
+            self.capture.write_rx(data, self._rx_t)
         return data
 
     def _write(self, data: bytes) -> None:
@@ -262,7 +266,7 @@ class Lidar:
                 data = self._read()
                 now = time.monotonic()
                 if data:
-                    self.proto.receive_data(data)
+                    self.proto.receive_data(data, self._rx_t)
                     self.proto.events()
                     quiet_since = now
                 elif now - quiet_since >= op.quiet_s:
@@ -279,7 +283,7 @@ class Lidar:
                     return None
                 data = self._read()
                 if data:
-                    self.proto.receive_data(data)
+                    self.proto.receive_data(data, self._rx_t)
         elif isinstance(op, SetBaud):
             try:
                 self._ser.baudrate = op.baud  # type: ignore[union-attr]
@@ -314,7 +318,7 @@ class Lidar:
             data = self._read()
             now = time.monotonic()
             if data:
-                self.proto.receive_data(data)
+                self.proto.receive_data(data, self._rx_t)
                 if len(data) < 512:
                     time.sleep(READ_COALESCE_S)
             last = self.proto.last_valid_sample_time
