@@ -507,6 +507,14 @@ class Daemon:
                 break
         self.stop.set()
 
+    async def _check_abort(self, now: float) -> None:
+        """Telemetry's abort flag (set only when abort is enabled there) → supervisor stop."""
+        if getattr(self.telemetry, "abort_requested", False) and not self._aborted:
+            assert self.sink is not None
+            self._aborted = True
+            reason = getattr(self.telemetry, "abort_reason", "") or "abort over telemetry"
+            await self.sink.apply(self.pipeline.on_abort(now, f"abort: {reason}"))
+
     async def _advance_virtual(self, target: float) -> None:
         """Virtual time: run the vehicle and ticker steps (20 Hz) up to ``target``."""
         assert isinstance(self.clock, VirtualClock) and self.sink is not None
@@ -515,6 +523,7 @@ class Daemon:
             clock.now += TICK_S
             await self.sink.apply(self.pipeline.on_vehicle(self.vehicle._advance()))
             await self.sink.apply(self.pipeline.on_tick(clock.now))
+            await self._check_abort(clock.now)
         clock.now = max(clock.now, target)
 
     def _publish_scan(self, t: float) -> None:
@@ -586,10 +595,7 @@ class Daemon:
         while not self.stop.is_set():
             now = self.clock()
             await self.sink.apply(self.pipeline.on_tick(now))
-            if getattr(self.telemetry, "abort_requested", False) and not self._aborted:
-                self._aborted = True
-                reason = getattr(self.telemetry, "abort_reason", "") or "abort over telemetry"
-                await self.sink.apply(self.pipeline.on_abort(now, f"abort: {reason}"))
+            await self._check_abort(now)
             if now - last_watchdog >= 1.0:
                 last_watchdog = now
                 self.notifier.watchdog()

@@ -1,0 +1,134 @@
+"""The daemon's parts in-process: pipeline, sink, simulated vehicle, abort, TaskGroup shim."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_flightd_policy import write_model
+
+from flightd.app import (
+    Daemon,
+    DryRunVehicle,
+    Pipeline,
+    RunOptions,
+    Stats,
+    VehicleSink,
+    _GatherGroup,
+)
+from flightd.config import SHIPPED_POLICY, defaults
+from flightd.contract import PolicyContract
+from flightd.control import Velocity
+from flightd.policy import Policy
+from flightd.replay import Revolution
+from flightd.safety import Command, Decision, Request, State
+
+
+def rev(t: float = 0.0, d: float = 5.0) -> Revolution:
+    a = np.arange(0, 360, 0.5)
+    return Revolution(t, a, np.full(a.shape, d))
+
+
+def test_pipeline_feeds_the_supervisor_and_flags_nan(tmp_path: Path) -> None:
+    cfg = defaults()
+    nan = Policy(write_model(tmp_path / "n.onnx", PolicyContract(), add_nan=True),
+                 cfg.perception_config())
+    p = Pipeline(cfg, nan)
+    ds = p.on_revolution(rev(), 0.0)
+    assert p.stats.policy_failures == 1 and len(ds) == 2
+    assert p.stats.nearest_m == pytest.approx(5.0)
+    empty = Revolution(0.1, np.zeros(0), np.zeros(0))
+    p.on_revolution(empty, 0.1)
+    assert p.stats.lidar_faults == 1
+
+
+def test_sink_sends_setpoints_and_requests_but_nothing_for_none() -> None:
+    async def go() -> DryRunVehicle:
+        veh = DryRunVehicle(defaults())
+        published: list[tuple[str, dict]] = []
+        sink = VehicleSink(veh, Stats(), lambda k, p: published.append((k, p)))
+        await sink.apply(Decision(State.IDLE, Command.NONE, None))
+        assert veh.setpoints == 0
+        await sink.apply(Decision(State.ENGAGED, Command.POLICY, Velocity(0.5, 0.1, 0.0, 0.0)),
+                         t_rev=0.0)
+        await sink.apply(Decision(State.STOPPING, Command.HOVER, Velocity(), Request.HOLD))
+        await sink.drain()
+        assert veh.cmd == (0.0, 0.0, 0.0, 0.0) and veh.setpoints == 2
+        assert veh.requests == ["hold"] and veh.s.flight_mode == "HOLD"
+        assert [k for k, _ in published] == ["command", "command"]
+        assert sink.stats.policy_commands == 1 and len(sink.stats.latency_ms) == 1
+        return veh
+
+    asyncio.run(go())
+
+
+def test_dry_run_vehicle_pilot_engages_after_stream_and_integrates() -> None:
+    clock = [0.0]
+    veh = DryRunVehicle(defaults(), clock=lambda: clock[0])
+    assert veh._advance().flight_mode == "POSCTL"
+    asyncio.run(veh.set_velocity_body_flu(1.0, 0.0, 0.0, 0.0))
+    clock[0] = 0.5
+    assert veh._advance().flight_mode == "POSCTL"
+    clock[0] = 1.0
+    assert veh._advance().flight_mode == "OFFBOARD"
+    for i in range(1, 31):
+        clock[0] = 1.0 + 0.1 * i
+        s = veh._advance()
+    assert s.north_m > 2.0 and abs(s.east_m) < 1e-9  # yaw 0: forward is north
+    with pytest.raises(ValueError):
+        asyncio.run(veh.set_velocity_body_flu(math.nan, 0.0, 0.0, 0.0))
+
+
+class AbortingTelemetry:
+    """Stands in for flightd.telemetry.Telemetry: its abort flag goes up after 40 published
+    commands (real Telemetry sets it from a zenoh sample on flightd/<id>/abort)."""
+
+    def __init__(self) -> None:
+        self.abort_requested = False
+        self.abort_reason = ""
+        self.kinds: list[str] = []
+
+    def publish(self, kind: str, payload: dict) -> None:
+        self.kinds.append(kind)
+        if kind == "command" and self.kinds.count("command") == 40:
+            self.abort_requested, self.abort_reason = True, "operator"
+
+    def close(self) -> None:
+        pass
+
+
+def test_abort_flag_stops_and_locks_out() -> None:
+    d = Daemon(defaults(), RunOptions(dry_run=True, speed=0.0, telemetry=False))
+    tel = AbortingTelemetry()
+    d._open_side_channels = lambda: setattr(d, "telemetry", tel)  # type: ignore[method-assign]
+    s = asyncio.run(d.run())
+    kinds = [e["kind"] for e in s.events]
+    assert "engaged" in kinds and "abort" in kinds
+    assert s.final_state == "locked_out"
+    assert "event" in tel.kinds and "command" in tel.kinds
+
+
+def test_gather_group_shim_cancels_siblings_on_error() -> None:
+    async def go() -> None:
+        async def boom() -> None:
+            await asyncio.sleep(0.01)
+            raise RuntimeError("boom")
+
+        async def forever() -> None:
+            await asyncio.sleep(100)
+
+        g = _GatherGroup()
+        with pytest.raises(RuntimeError, match="boom"):
+            async with g:
+                g.create_task(boom())
+                slow = g.create_task(forever())
+        assert slow.cancelled()
+
+    asyncio.run(go())
+
+
+def test_shipped_policy_path_is_the_default() -> None:
+    assert defaults().policy.resolved_path == SHIPPED_POLICY and SHIPPED_POLICY.is_file()
