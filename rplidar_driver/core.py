@@ -315,7 +315,9 @@ class LidarProtocol:
         self._period = us * 1e-6
         self._lag = self._decoder.lag_samples
         self._last_t = None
-        self._assembler = RevolutionAssembler(name, self.stats, self.max_revolution_samples)
+        wrap = 340.0 if d.data_type == P.ANS_MEASUREMENT else 180.0
+        self._assembler = RevolutionAssembler(name, self.stats, self.max_revolution_samples,
+                                              wrap_deg=wrap)
         self._events.append(ScanStarted(d, name))
 
     def _leave_stream(self) -> None:

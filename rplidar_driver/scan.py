@@ -64,7 +64,6 @@ class Scan:
 
 
 _Q14_90 = 16384
-_Q14_350 = 350 * 16384 // 90
 
 
 class RevolutionAssembler:
@@ -76,11 +75,15 @@ class RevolutionAssembler:
     ``stats.dropped_revolutions``. A
     "revolution" that grows beyond ``max_samples`` without a start flag (a start sample
     lost to corruption in a format without checksums) is emitted early so memory stays
-    bounded and the consumer keeps receiving data.
+    bounded and the consumer keeps receiving data. ``wrap_deg``: a backwards angle jump
+    that counts as a wrap without a start flag — 180° for checksummed formats, where angles
+    can be trusted, 340° for standard nodes, where a garbage node may carry any angle.
     """
 
-    def __init__(self, mode: str, stats: DecoderStats, max_samples: int = 20000) -> None:
+    def __init__(self, mode: str, stats: DecoderStats, max_samples: int = 20000,
+                 wrap_deg: float = 180.0) -> None:
         self.mode = mode
+        self._wrap_q14 = int(wrap_deg * 16384 / 90)
         self.stats = stats
         self.max_samples = max_samples
         self._parts: list[tuple[NodeBatch, np.ndarray]] = []
@@ -109,9 +112,10 @@ class RevolutionAssembler:
         prev[0] = self._last_angle if self._last_angle is not None else -1
         drop = prev - a
         # a revolution starts where the device says so *and* the angle really wrapped, or
-        # where it wrapped by almost 360° even though the flagged sample was lost; a stray
-        # start flag from a misaligned standard node (no checksum) then cannot split a scan
-        cut = (batch.start & ((drop > _Q14_90) | (prev < 0))) | (drop > _Q14_350)
+        # where the angle jumped back by more than ``wrap_deg`` though the flagged sample
+        # was lost (a dropped capsule); a stray start flag from a misaligned standard node
+        # (no checksum) then cannot split a scan
+        cut = (batch.start & ((drop > _Q14_90) | (prev < 0))) | (drop > self._wrap_q14)
         self._last_angle = int(a[-1])
         cuts = np.flatnonzero(cut).tolist()
         if cuts and cuts[0] == 0 and self._seen == 0:
