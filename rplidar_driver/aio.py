@@ -8,7 +8,7 @@
 
 Runs the same sans-IO session scripts as the blocking :class:`~rplidar_driver.Lidar`. The
 serial protocol callback only appends bytes to a buffer; the consumer decodes whatever has
-accumulated every ``coalesce_s`` (10 ms), so a 16 k samples/s stream costs ~100 decode
+accumulated every ``coalesce_s`` (25 ms), so a 16 k samples/s stream costs ~40 decode
 calls per second regardless of how the OS splits the reads.
 """
 
@@ -71,7 +71,7 @@ class AsyncLidar:
 
     def __init__(self, port: str, baud: int | None = None, mode: str | int = "typical",
                  motor_pwm: int | None = None, *, timeout: float = 0.5,
-                 watchdog_s: float = 2.0, coalesce_s: float = 0.01,
+                 watchdog_s: float = 2.0, coalesce_s: float = 0.025,
                  capture: CaptureWriter | None = None) -> None:
         self.port = port
         self.baud = baud
@@ -330,11 +330,14 @@ class AsyncLidar:
                     out.append(ev.scan)
             if out:
                 return out
-            data = await self._wait_rx(0.1)
+            # streaming: sleep one coalescing period, then decode all that arrived (no
+            # per-read wake-ups); only wait on the event when the line is quiet
+            await asyncio.sleep(self.coalesce_s)
+            self._check_lost()
+            data = self._take_rx() if self._rx else await self._wait_rx(0.1)
             now = time.monotonic()
             if data:
                 self.proto.receive_data(data, self._rx_t)
-                await asyncio.sleep(self.coalesce_s)
             last = self.proto.last_valid_sample_time
             if last is not None and time.time() - last < self.watchdog_s:
                 self._last_ok = now

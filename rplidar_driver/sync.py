@@ -47,8 +47,9 @@ from .session import (
 log = logging.getLogger("rplidar_driver")
 
 #: After a short read, wait this long before reading again so a live stream is decoded in
-#: chunks of ~100 bytes or more (CPU: one decode call per ~5 ms, not per byte).
-READ_COALESCE_S = 0.005
+#: chunks of ~500 bytes (CPU: one decode call per ~25 ms, not per byte; a revolution
+#: takes 100 ms, so the added latency is small).
+READ_COALESCE_S = 0.025
 
 
 class Lidar:
