@@ -1,0 +1,114 @@
+"""Speed of the forestsim core: env-steps/s and reset time, against the original simulator.
+
+Unit: **env-steps/s = physics steps of 20 ms (50 Hz) summed over all worlds of the
+batch**, the unit the original was measured in (one ``MyEnv.step`` = one 20 ms step).
+With ``action_repeat=5`` one decision is 5 physics steps; both rates are printed.
+Actions are uniform random in [-1, 1]² (like the original's measurement, which keeps
+the drone near the start) and, separately, "forward" (vx = 1 with random vy, so the
+drone flies into the forest, sees more trunks and ends episodes); episodes auto-reset
+through :class:`forestsim.env.ForestVecEnv`, so resets are included in the rate.
+
+Peer figures (the original code is not installed here): ≈ 1.8 k env-steps/s on one
+core with random actions and a median ``reset()`` of 0.13 s, measured on this machine
+type — ``shared/reference/original_sim.md`` ("Raw speed" and "reset()").
+
+Run: ``python benchmarks/bench_forestsim.py [--seconds 2]``. Single-threaded numpy is
+not forced; set ``OMP_NUM_THREADS=1`` for a strictly one-core figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+import time
+import warnings
+
+import numpy as np
+
+from forestsim.config import WorldConfig, realistic_sensor
+from forestsim.env import ForestVecEnv
+from forestsim.world import BatchWorld
+
+ORIGINAL_STEPS_PER_S = 1796.0  # original_sim.md, random actions, quiet, median of 3 × 20 s
+ORIGINAL_RESET_S = 0.13  # original_sim.md, median over seeds 0–29, quiet
+
+
+def steps_per_s(cfg: WorldConfig, n: int, seconds: float, mode: str) -> tuple[float, float]:
+    """(physics env-steps/s, decisions/s) over ``seconds`` of wall time."""
+    venv = ForestVecEnv(n, config=cfg, seed=0)
+    venv.reset()
+    rng = np.random.default_rng(0)
+    pool = rng.uniform(-1.0, 1.0, (64, n, 2)).astype(np.float32)
+    if mode == "forward":
+        pool[..., 0] = 1.0
+    for k in range(5):  # warm-up
+        venv.step(pool[k])
+    calls = 0
+    t0 = time.perf_counter()
+    while True:
+        venv.step(pool[calls % 64])
+        calls += 1
+        if calls % 10 == 0 and time.perf_counter() - t0 >= seconds:
+            break
+    dt = time.perf_counter() - t0
+    decisions = calls * n / dt
+    return decisions * cfg.action_repeat, decisions
+
+
+def reset_times_ms(cfg: WorldConfig, seeds: int = 30) -> list[float]:
+    w = BatchWorld(cfg, 1)
+    w.reset_env(0, 0)
+    out = []
+    for s in range(seeds):
+        t0 = time.perf_counter()
+        w.reset_env(0, s)
+        out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=2.0, help="wall time per measurement")
+    ap.add_argument("--sizes", default="1,16,64")
+    args = ap.parse_args()
+    # ForestVecEnv sets render_mode after VecEnv.__init__, which warns once per env
+    warnings.filterwarnings("ignore", message="The `render_mode` attribute")
+    sizes = [int(s) for s in args.sizes.split(",")]
+
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    print(f"forestsim benchmark — {platform.processor() or platform.machine()}, "
+          f"{os.cpu_count()} CPUs, Python {platform.python_version()}, numpy {np.__version__}")
+    print(f"load average at start: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
+          "(other jobs, e.g. a PPO training run, lower these figures)")
+    print(f"peer: original simulator ≈ {ORIGINAL_STEPS_PER_S:.0f} env-steps/s, reset "
+          f"{ORIGINAL_RESET_S * 1e3:.0f} ms (shared/reference/original_sim.md, one core)\n")
+
+    base = WorldConfig()
+    configs = [
+        ("default sensor, action_repeat=1", base),
+        ("realistic sensor, action_repeat=1", base.with_(sensor=vars(realistic_sensor()))),
+        ("default sensor, action_repeat=5", base.with_(action_repeat=5)),
+        ("realistic sensor, action_repeat=5",
+         base.with_(sensor=vars(realistic_sensor()), action_repeat=5)),
+    ]
+    print(f"{'configuration':36s} {'actions':8s} {'N':>3s} {'env-steps/s':>12s} "
+          f"{'decisions/s':>12s} {'× original':>10s}")
+    for name, cfg in configs:
+        for mode in ("random", "forward"):
+            for n in sizes:
+                sps, dps = steps_per_s(cfg, n, args.seconds, mode)
+                print(f"{name:36s} {mode:8s} {n:3d} {sps:12,.0f} {dps:12,.0f} "
+                      f"{sps / ORIGINAL_STEPS_PER_S:10.1f}")
+    print()
+    for name, cfg in configs[:2]:
+        t = reset_times_ms(cfg)
+        med = statistics.median(t)
+        print(f"reset ({name.split(',')[0]}): median {med:.2f} ms, min {min(t):.2f}, "
+              f"max {max(t):.2f} over 30 seeds — {ORIGINAL_RESET_S * 1e3 / med:.0f}× faster "
+              "than the original's 130 ms")
+
+
+if __name__ == "__main__":
+    main()
