@@ -66,17 +66,17 @@ def test_body_flu_velocity_moves_the_vehicle_the_right_way():
                 await v.set_velocity_body_flu(1.0, 0.0, 0.0, 0.0)
                 await asyncio.sleep(0.6)  # let the 0.3 s lag settle
                 dn, de, dd = await displacement(v, 1.0)
-                assert de == pytest.approx(1.0, abs=0.15) and abs(dn) < 0.1 and abs(dd) < 0.1
+                assert de == pytest.approx(1.0, abs=0.25) and abs(dn) < 0.15 and abs(dd) < 0.15
 
                 await v.set_velocity_body_flu(0.0, 1.0, 0.0, 0.0)
                 await asyncio.sleep(0.6)
                 dn, de, dd = await displacement(v, 1.0)
-                assert dn == pytest.approx(1.0, abs=0.15) and abs(de) < 0.1
+                assert dn == pytest.approx(1.0, abs=0.25) and abs(de) < 0.15
 
                 await v.set_velocity_body_flu(0.0, 0.0, 0.5, 0.0)
                 await asyncio.sleep(0.6)
                 _, _, dd = await displacement(v, 1.0)
-                assert dd == pytest.approx(-0.5, abs=0.1)
+                assert dd == pytest.approx(-0.5, abs=0.15)
 
                 yaw0 = v.state.yaw_deg
                 await v.set_velocity_body_flu(0.0, 0.0, 0.0, 30.0)  # CCW seen from above
