@@ -355,3 +355,18 @@ def test_process_rejects_bad_arguments_with_status_2():
         timeout=30,
     )
     assert r.returncode == 2 and "NAME=NUMBER" in r.stderr
+
+
+def test_run_script_restarts_the_pilot_clock(gcs_socket):
+    with VirtualPX4(gcs_socket.getsockname()[1]) as px4:
+        time.sleep(0.3)
+        assert not px4.armed
+        px4.run_script("arm@0.2")
+        time.sleep(0.1)
+        assert not px4.armed  # 0.2 s after run_script, not after start
+        deadline = time.monotonic() + 3
+        while not px4.armed and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert px4.armed
+        with pytest.raises(ValueError, match="unknown action"):
+            px4.run_script("fly@1")

@@ -1110,6 +1110,16 @@ class VirtualPX4:
         with self._lock:
             return self.model.pilot(action, arg)
 
+    def run_script(self, script: str | Iterable[PilotStep]) -> None:
+        """Replace the pilot script and start it now (its ``start`` anchor is now; events
+        already seen — armed, airborne, offboard — keep their times)."""
+        steps = parse_script(script) if isinstance(script, str) else list(script)
+        with self._lock:
+            m = self.model
+            m.script = steps
+            m._done_steps = set()
+            m.events["start"] = self.clock()
+
     def set_link(self, up: bool) -> None:
         """Drop (False) or restore (True) the MAVLink link in both directions."""
         with self._lock:
