@@ -361,12 +361,13 @@ def test_run_script_restarts_the_pilot_clock(gcs_socket):
     with VirtualPX4(gcs_socket.getsockname()[1]) as px4:
         time.sleep(0.3)
         assert not px4.armed
+        t_run = time.monotonic()
         px4.run_script("arm@0.2")
-        time.sleep(0.1)
-        assert not px4.armed  # 0.2 s after run_script, not after start
         deadline = time.monotonic() + 3
         while not px4.armed and time.monotonic() < deadline:
             time.sleep(0.02)
         assert px4.armed
+        armed_at = next(m.t for m in px4.mode_log() if m.armed)
+        assert armed_at >= t_run + 0.19  # 0.2 s after run_script, not after start
         with pytest.raises(ValueError, match="unknown action"):
             px4.run_script("fly@1")
