@@ -360,6 +360,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.record:
         try:
             recorder = McapRecorder(args.record)
+        except ImportError as exc:
+            session.close()
+            print(f"flightd-monitor: --record needs mcap and rosbags ({exc})", file=sys.stderr)
+            return 1
         except OSError as exc:
             session.close()
             print(f"flightd-monitor: cannot write {args.record}: {exc}", file=sys.stderr)
@@ -373,6 +377,12 @@ def main(argv: list[str] | None = None) -> int:
 
     st = MonitorState()
     dashboard = not args.no_dashboard and sys.stdout.isatty()
+    if dashboard:
+        try:
+            import rich  # noqa: F401
+        except ImportError:
+            print("flightd-monitor: no dashboard (pip install rich)", file=sys.stderr)
+            dashboard = False
     live = None
     rates: dict[str, float] = {}
     window: list[tuple[float, str]] = []
