@@ -130,7 +130,7 @@ def cmd_render(a: argparse.Namespace) -> int:
     gif = a.out.endswith(".gif")
     k = 0
     while w.outcome[0] == RUNNING:
-        w.step(act(w.obs[:1]))
+        w.step(act(w.observation()[:1]))
         path.append(w.pos[0].copy())
         if gif and k % a.every == 0:
             frames.append(render_frame(w, 0, np.array(path), dpi=60))

@@ -95,6 +95,10 @@ class WorldConfig:
     # Physics steps per agent decision. 1 = the paper's 50 Hz control with the scan
     # held between revolutions; 5 = one decision per revolution (what the daemon does).
     action_repeat: int = 1
+    # Append the drone's measured body velocity (vx, vy) / max_speed to the observation:
+    # on the drone it comes from PX4's estimator (LOCAL_POSITION_NED), in the paper it did
+    # not exist — without it a policy cannot tell a fast approach from a slow one.
+    observe_velocity: bool = False
 
     @property
     def steps_per_scan(self) -> int:
@@ -121,13 +125,14 @@ class WorldConfig:
             drone=sub(DroneConfig, "drone"),
             task=sub(TaskConfig, "task"),
             action_repeat=int(d.get("action_repeat", 1)),
+            observe_velocity=bool(d.get("observe_velocity", False)),
         )
 
     def with_(self, **sections: Any) -> WorldConfig:
         """Replace fields inside sections: ``cfg.with_(task={"goal_x_m": 48})``."""
         kw: dict[str, Any] = {}
         for name, changes in sections.items():
-            if name == "action_repeat":
+            if name in ("action_repeat", "observe_velocity"):
                 kw[name] = changes
             else:
                 kw[name] = replace(getattr(self, name), **changes)

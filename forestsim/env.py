@@ -36,7 +36,7 @@ def _as_config(config: WorldConfig | dict | None) -> WorldConfig:
 
 
 def observation_space(world: BatchWorld) -> spaces.Box:
-    return spaces.Box(-1.0, 1.0, (world.perception.n_beams,), dtype=np.float32)
+    return spaces.Box(-1.0, 1.0, (world.obs_size,), dtype=np.float32)
 
 
 ACTION_SPACE = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
@@ -74,7 +74,7 @@ class ForestEnv(gym.Env):
             forest_seed = int(self.np_random.integers(2**63))
         self.world.reset_env(0, np.random.SeedSequence([TRAIN_DOMAIN, int(forest_seed)]))
         self._path = [(0.0, 0.0)]
-        return self.world.obs[0].copy(), episode_info(self.world, 0)
+        return self.world.observation()[0], episode_info(self.world, 0)
 
     def step(self, action):
         obs, rew, term, trunc = self.world.step(np.asarray(action, dtype=np.float64)[None])
@@ -95,6 +95,7 @@ class ForestVecEnv(VecEnv):
     def __init__(self, n_envs: int, config: WorldConfig | dict | None = None, seed: int = 0):
         self.cfg = _as_config(config)
         self.world = BatchWorld(self.cfg, n_envs)
+        self.render_mode = None
         super().__init__(n_envs, observation_space(self.world), ACTION_SPACE)
         self._seed = int(seed)
         self._episode = np.zeros(n_envs, dtype=np.int64)
@@ -119,7 +120,7 @@ class ForestVecEnv(VecEnv):
     def reset(self):
         for i in range(self.num_envs):
             self._new_forest(i)
-        return self.world.obs.copy()
+        return self.world.observation()
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions)
@@ -139,7 +140,7 @@ class ForestVecEnv(VecEnv):
             info["is_success"] = info["outcome"] == "success"
             infos[i] = info
             self._new_forest(i)
-            obs[i] = self.world.obs[i]
+            obs[i] = self.world.observation()[i]
         assert (self.world.outcome == RUNNING).all()
         return obs, rew.astype(np.float32), done, infos
 

@@ -92,7 +92,7 @@ def evaluate(
     while (slot_ep >= 0).any():
         actions = np.zeros((n_batch, 2))
         live = slot_ep >= 0
-        actions[live] = act(world.obs[live])
+        actions[live] = act(world.observation()[live])
         world.step(actions)
         for i in np.nonzero(live & (world.outcome != RUNNING))[0]:
             o = int(world.outcome[i])

@@ -1,14 +1,13 @@
 """Forest generation (paper §3.1): a grid of 16 m cells, 30–60 trees per cell.
 
-Trees are placed by rejection sampling: each cell draws up to ``max_tries``
-candidates (uniform position, uniform radius); a candidate is kept when its bark is at
-least ``tree_min_gap_m`` from every tree kept before it — in its own cell *and* the
-neighbouring cells — and outside the clear zone around the start, until the cell has
-its count. Keeping "the first candidate that fits, in draw order" is the
+Trees are placed by rejection sampling, cell by cell: each cell draws up to
+``max_tries`` candidates (uniform position, uniform radius); a candidate is kept when its
+bark is at least ``tree_min_gap_m`` from every tree kept before it — in its own cell
+*and* the neighbouring cells — and outside the clear zone around the start, until the
+cell has its count. Keeping "the first candidate that fits, in draw order" is the
 lexicographically-first maximal independent set of the candidates' conflict graph; we
-compute it with vectorised rounds (a candidate wins when no undecided conflicting
-candidate precedes it) instead of a Python loop, which makes a whole world take a few
-milliseconds instead of the original's 130 ms.
+compute it with vectorised rounds (:func:`_first_fit`) instead of a Python loop, which
+makes a whole world take a few milliseconds instead of the original's 130 ms.
 
 Layout: cell ``(ix, iy)`` spans ``x0 + ix·s ≤ x < x0 + (ix+1)·s`` and likewise in y.
 The grid covers the corridor plus one cell of sensing margin on every side, so the
@@ -70,7 +69,31 @@ class Forest:
         return self.xy[m], self.r[m]
 
 
+def _first_fit(n: int, lo_ix: np.ndarray, hi_ix: np.ndarray, alive: np.ndarray) -> np.ndarray:
+    """Lexicographically-first maximal independent set of a conflict graph (pairs
+    ``lo_ix < hi_ix``) among ``alive`` candidates, in vectorised rounds: a candidate is
+    kept when no undecided conflicting candidate precedes it; its successors in conflict
+    are then rejected. Equal to the sequential "keep it if it fits" loop."""
+    state = np.where(alive, 0, -1)  # 0 undecided, 1 kept, -1 rejected
+    while True:
+        und = state == 0
+        if not und.any():
+            return state == 1
+        blocked = np.zeros(n, dtype=bool)
+        blocked[hi_ix[(state[lo_ix] == 0) & und[hi_ix]]] = True
+        winners = und & ~blocked
+        state[winners] = 1
+        state[hi_ix[winners[lo_ix] & (state[hi_ix] == 0)]] = -1
+        state[lo_ix[winners[hi_ix] & (state[lo_ix] == 0)]] = -1
+
+
 def generate_forest(cfg: WorldConfig, rng: np.random.Generator) -> Forest:
+    """Cells are filled in four passes of non-adjacent cells (``(ix % 2, iy % 2)``), so
+    within a pass no two cells interact, and each candidate is tested against the trees
+    already placed in neighbouring cells by earlier passes — exactly what a cell-by-cell
+    rejection-sampling loop does, without the loop. Within a cell, the first-fit set
+    truncated to the cell's count *is* the sequential process (a candidate's fate depends
+    only on earlier candidates)."""
     fc = cfg.forest
     grid = GridSpec.for_config(cfg)
     lo, hi = fc.trees_per_cell
@@ -83,54 +106,50 @@ def generate_forest(cfg: WorldConfig, rng: np.random.Generator) -> Forest:
     cx = grid.x0 + (ix[:, None] + u[..., 0]) * grid.cell
     cy = grid.y0 + (iy[:, None] + u[..., 1]) * grid.cell
     cr = fc.tree_radius_m[0] + u[..., 2] * (fc.tree_radius_m[1] - fc.tree_radius_m[0])
-    pts = np.stack([cx.ravel(), cy.ravel()], axis=1)  # priority = cell-major draw order
-    rad = cr.ravel()
-    cell_id = np.repeat(np.arange(C), n_cand)
-
-    alive = np.hypot(pts[:, 0], pts[:, 1]) - rad >= fc.clear_zone_m
-    # conflict graph among candidates (bark gap < min gap)
-    tree = cKDTree(pts)
-    pairs = tree.query_pairs(2 * fc.tree_radius_m[1] + fc.tree_min_gap_m, output_type="ndarray")
-    if len(pairs):
-        i, j = pairs[:, 0], pairs[:, 1]
-        d = np.hypot(*(pts[i] - pts[j]).T)
-        bad = d < rad[i] + rad[j] + fc.tree_min_gap_m
-        i, j = i[bad], j[bad]
-        keep = alive[i] & alive[j]
-        i, j = i[keep], j[keep]
-        lo_ix, hi_ix = np.minimum(i, j), np.maximum(i, j)
-    else:
-        lo_ix = hi_ix = np.zeros(0, dtype=np.int64)
-
-    state = np.where(alive, 0, -1)  # 0 undecided, 1 kept, -1 rejected
-    while True:
-        und = state == 0
-        if not und.any():
-            break
-        # a candidate is blocked if an undecided/kept lower-priority-index conflict exists
-        live = (state[lo_ix] >= 0) & und[hi_ix]
-        blocked = np.zeros(len(state), dtype=bool)
-        blocked[hi_ix[live & (state[lo_ix] == 0)]] = True
-        winners = und & ~blocked
-        state[winners] = 1
-        # neighbours of winners are rejected
-        w_lo = winners[lo_ix] & (state[hi_ix] == 0)
-        state[hi_ix[w_lo]] = -1
-        w_hi = winners[hi_ix] & (state[lo_ix] == 0)
-        state[lo_ix[w_hi]] = -1
-
-    kept = state == 1
-    # first `target` kept candidates per cell (draw order)
-    rank = np.cumsum(kept.reshape(C, n_cand), axis=1) * kept.reshape(C, n_cand)
-    sel = (rank >= 1) & (rank <= target)
-    count = sel.sum(axis=1)
+    reach = 2 * fc.tree_radius_m[1] + fc.tree_min_gap_m
     T = hi
     xy = np.full((C, T, 2), PAD_XY)
     r = np.zeros((C, T))
-    cells, slots = np.nonzero(sel)
-    col = rank[cells, slots] - 1
-    xy[cells, col, 0] = cx[cells, slots]
-    xy[cells, col, 1] = cy[cells, slots]
-    r[cells, col] = cr[cells, slots]
-    del cell_id
+    count = np.zeros(C, dtype=np.int64)
+    placed_xy = np.zeros((0, 2))
+    placed_r = np.zeros(0)
+    colour = (ix % 2) * 2 + (iy % 2)
+    for c in range(4):
+        cells = np.nonzero(colour == c)[0]
+        if len(cells) == 0:
+            continue
+        pts = np.stack([cx[cells].ravel(), cy[cells].ravel()], axis=1)
+        rad = cr[cells].ravel()
+        n = len(rad)
+        alive = np.hypot(pts[:, 0], pts[:, 1]) - rad >= fc.clear_zone_m
+        m = len(placed_r)
+        both = np.concatenate([placed_xy, pts])
+        pairs = cKDTree(both).query_pairs(reach, output_type="ndarray")
+        if len(pairs):
+            i, j = pairs[:, 0], pairs[:, 1]
+            both_r = np.concatenate([placed_r, rad])
+            d = np.hypot(*(both[i] - both[j]).T)
+            bad = d < both_r[i] + both_r[j] + fc.tree_min_gap_m
+            i, j = np.minimum(i[bad], j[bad]), np.maximum(i[bad], j[bad])
+            # blocked by an already placed tree (i < m <= j)
+            alive[j[(i < m) & (j >= m)] - m] = False
+            cand = (i >= m)
+            lo_ix, hi_ix = i[cand] - m, j[cand] - m
+            keep = alive[lo_ix] & alive[hi_ix]
+            lo_ix, hi_ix = lo_ix[keep], hi_ix[keep]
+        else:
+            lo_ix = hi_ix = np.zeros(0, dtype=np.int64)
+        kept = _first_fit(n, lo_ix, hi_ix, alive).reshape(len(cells), n_cand)
+        rank = np.cumsum(kept, axis=1) * kept
+        sel = (rank >= 1) & (rank <= target)
+        rows, slots = np.nonzero(sel)
+        cell_ids = cells[rows]
+        col = rank[rows, slots] - 1
+        xy[cell_ids, col, 0] = cx[cell_ids, slots]
+        xy[cell_ids, col, 1] = cy[cell_ids, slots]
+        r[cell_ids, col] = cr[cell_ids, slots]
+        count[cells] = sel.sum(axis=1)
+        placed_xy = np.concatenate([placed_xy, np.stack([cx[cell_ids, slots],
+                                                         cy[cell_ids, slots]], axis=1)])
+        placed_r = np.concatenate([placed_r, cr[cell_ids, slots]])
     return Forest(grid=grid, xy=xy, r=r, count=count, trees_per_cell=target)

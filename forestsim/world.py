@@ -127,8 +127,8 @@ class BatchWorld:
         self.near_xy[idx] = xy[rows, k]
         self.near_r[idx] = r[rows, k]
 
-        draws = np.stack([self.rngs[i].random(4 * M + 1) for i in idx])
-        u = draws[:, : 4 * M].reshape(S, M, 4)  # uniform noise for this revolution
+        draws = np.stack([self.rngs[i].random(5 * M + 1) for i in idx])
+        u = draws[:, : 5 * M].reshape(S, M, 5)  # uniform noise for this revolution
         phase = draws[:, -1] * res if sc.random_phase else np.zeros(S)
         j = np.arange(M)
         true_cw = phase[:, None] + j[None, :] * res
@@ -172,11 +172,23 @@ class BatchWorld:
             dist = np.where(dist > 0, np.maximum(dist + sc.noise_std_m * g, 0.01), 0.0)
             dist[dist > sc.range_max_m] = 0.0
         if sc.dropout_prob > 0:
-            dist = np.where(u[..., 3] < sc.dropout_prob, 0.0, dist)
+            dist = np.where(u[..., 4] < sc.dropout_prob, 0.0, dist)
         reported = np.mod(reported_cw, 360.0)
         self.last_rev = Revolution(reported, dist)
         self.last_rev_idx = idx
         self.obs[idx] = scan_to_observation(reported, dist, self.perception)
+
+    @property
+    def obs_size(self) -> int:
+        return self.perception.n_beams + (2 if self.cfg.observe_velocity else 0)
+
+    def observation(self) -> np.ndarray:
+        """The agent's observation: the latest revolution's (held between revolutions),
+        plus the current body velocity / max_speed when ``observe_velocity``."""
+        if not self.cfg.observe_velocity:
+            return self.obs.copy()
+        v = np.clip(self.vel / self.cfg.drone.max_speed_m_s, -1.0, 1.0).astype(np.float32)
+        return np.concatenate([self.obs, v], axis=1)
 
     # ------------------------------------------------------------------ dynamics
     def step(self, actions: np.ndarray):
@@ -257,4 +269,4 @@ class BatchWorld:
                 self._scan(due)
         terminated = (self.outcome != RUNNING) & (self.outcome != TIMEOUT)
         truncated = self.outcome == TIMEOUT
-        return self.obs.copy(), reward, terminated, truncated
+        return self.observation(), reward, terminated, truncated
