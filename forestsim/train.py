@@ -45,6 +45,8 @@ class TrainConfig:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     log_std_init: float = -0.5
+    use_sde: bool = False  # generalised state-dependent exploration (smooth, consistent noise)
+    sde_sample_freq: int = -1  # resample the exploration matrix every n steps (-1: per rollout)
     pi_layers: list[int] = field(default_factory=lambda: [128, 128])
     vf_layers: list[int] = field(default_factory=lambda: [256, 256])
     activation: str = "relu"
@@ -140,6 +142,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
             n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate, gamma=cfg.gamma,
             gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
             vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm, seed=cfg.seed,
+            use_sde=cfg.use_sde, sde_sample_freq=cfg.sde_sample_freq,
             device="cpu", verbose=0,
             tensorboard_log=str(run / "tb") if cfg.tensorboard else None,
             policy_kwargs={
