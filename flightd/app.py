@@ -44,6 +44,7 @@ import numpy as np
 
 from flightd.config import DATA_DIR, Config
 from flightd.control import Velocity
+from flightd.frames import ned_velocity_to_body_flu
 from flightd.perception import PerceptionError, normalise, scan_to_ranges
 from flightd.policy import Policy, PolicyFailure
 from flightd.replay import Revolution, detect_format, open_replay
@@ -103,6 +104,7 @@ class Pipeline:
         self.supervisor = supervisor or Supervisor(cfg)
         self.stats = Stats()
         self.last_ranges: np.ndarray | None = None
+        self.last_state: Any = None
 
     def on_revolution(self, rev: Revolution, t: float) -> list[Decision]:
         sup = self.supervisor
@@ -120,7 +122,7 @@ class Pipeline:
         self.stats.nearest_m = float(np.min(ranges))
         obs = normalise(ranges, self.pcfg.range_max_m)
         try:
-            forward, left = self.policy.act(obs)
+            forward, left = self.policy.act(obs, self._body_velocity())
         except PolicyFailure as e:
             self.stats.policy_failures += 1
             out.append(sup.handle(PolicyFailureEvent(t, str(e))))
@@ -128,7 +130,14 @@ class Pipeline:
             out.append(sup.handle(PolicyOutput(t, forward, left)))
         return self._count(out)
 
+    def _body_velocity(self) -> tuple[float, float] | None:
+        s = self.last_state
+        if s is None:
+            return None
+        return ned_velocity_to_body_flu(s.vn, s.ve, s.yaw_deg)
+
     def on_vehicle(self, state: Any) -> Decision:
+        self.last_state = state
         return self._count([self.supervisor.handle(from_vehicle_state(state))])[0]
 
     def on_tick(self, t: float) -> Decision:
@@ -303,6 +312,15 @@ class VehicleSink:
                                              "left": v.left, "up": v.up,
                                              "yaw_rate_ccw_deg_s": v.yaw_rate_ccw_deg_s})
         else:
+            if self.last is not None and self.last != (0.0, 0.0, 0.0, 0.0):
+                # We stop commanding. MAVSDK keeps repeating the last setpoint at 20 Hz, so
+                # leave a zero velocity behind: should the vehicle still be in OFFBOARD
+                # (a one-way link loss), it hovers instead of flying the policy's last
+                # command blind. Outside OFFBOARD PX4 ignores it.
+                try:
+                    await self.vehicle.set_velocity_body_flu(0.0, 0.0, 0.0, 0.0)
+                except Exception as e:
+                    log.warning("vehicle refused the stop setpoint: %s", e)
             self.last = None
         if d.request is not None:
             self.stats.requests += 1

@@ -18,6 +18,9 @@ from typing import Any
 
 PREFIX = "flightd."
 SCHEMA = "flightd.policy/1"
+# keys added after schema 1 was first written; older files without them get the default
+OPTIONAL = {"obs_extra": "none"}
+OBS_EXTRA_SIZE = {"none": 0, "body_velocity_xy": 2}
 
 
 class ContractError(ValueError):
@@ -38,6 +41,9 @@ class PolicyContract:
     obs_offset_m: float = 8.0  # obs = (r - offset) / scale
     obs_scale_m: float = 8.0
     invalid_fill: str = "neighbour_then_max"
+    # inputs after the beams: "none", or "body_velocity_xy" = the measured body FLU
+    # velocity (forward, left) / action_scale_m_s, clipped to [-1, 1]
+    obs_extra: str = "none"
     # action
     action_output: str = "action"
     action_meaning: str = "body_velocity_xy"
@@ -74,7 +80,10 @@ class PolicyContract:
         for f in fields(cls):
             key = PREFIX + f.name
             if key not in meta:
-                problems.append(f"missing key {key!r}")
+                if f.name in OPTIONAL:
+                    kwargs[f.name] = OPTIONAL[f.name]
+                else:
+                    problems.append(f"missing key {key!r}")
                 continue
             try:
                 value = json.loads(meta[key])
@@ -92,6 +101,11 @@ class PolicyContract:
         if contract.schema != SCHEMA:
             raise ContractError(f"policy contract schema {contract.schema!r} is not {SCHEMA!r}")
         return contract
+
+    @property
+    def obs_size(self) -> int:
+        """Length of the policy's input vector."""
+        return self.n_beams + OBS_EXTRA_SIZE.get(self.obs_extra, 0)
 
     # ------------------------------------------------------------------ checks
     def check_against(
@@ -111,6 +125,8 @@ class PolicyContract:
                 f"action {self.action_meaning!r} in frame {self.action_frame!r} is not "
                 "'body_velocity_xy' in 'body_flu'"
             )
+        if self.obs_extra not in OBS_EXTRA_SIZE:
+            problems.append(f"unknown extra observation {self.obs_extra!r}")
         if self.binning != "min_per_bin":
             problems.append(f"unknown binning {self.binning!r}")
         if n_beams is not None and n_beams != self.n_beams:

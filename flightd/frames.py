@@ -63,6 +63,15 @@ def frd_to_flu(
     return (float(forward), float(-right), float(-down), float(-yaw_rate_cw))
 
 
+def ned_velocity_to_body_flu(vn: float, ve: float, yaw_deg: float) -> tuple[float, float]:
+    """PX4 local NED velocity and heading (yaw, degrees clockwise from north) → body FLU
+    (forward, left) horizontal velocity."""
+    c, s = np.cos(np.deg2rad(yaw_deg)), np.sin(np.deg2rad(yaw_deg))
+    forward = vn * c + ve * s
+    right = -vn * s + ve * c
+    return (float(forward), float(-right))
+
+
 def ned_to_enu_xy(north: float, east: float) -> tuple[float, float]:
     """PX4 local NED (north, east) → ENU (east, north) for maps and logs."""
     return (float(east), float(north))

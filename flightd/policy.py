@@ -75,9 +75,10 @@ class Policy:
             raise PolicyError(f"{self.path}: contract names output {c.action_output!r}, the "
                               f"model has {sorted(outputs)}")
         shape = inputs[c.obs_input].shape
-        if not shape or not isinstance(shape[-1], int) or shape[-1] != c.n_beams:
+        if not shape or not isinstance(shape[-1], int) or shape[-1] != c.obs_size:
             raise PolicyError(f"{self.path}: input {c.obs_input!r} has shape {shape}, the "
-                              f"contract says {c.n_beams} beams")
+                              f"contract says {c.n_beams} beams + {c.obs_size - c.n_beams} "
+                              f"extra inputs ({c.obs_extra})")
         self._in, self._out = c.obs_input, c.action_output
         self._batched = len(shape) == 2
         self.inference_ms: deque[float] = deque(maxlen=timing_window)
@@ -87,15 +88,31 @@ class Policy:
     def action_scale_m_s(self) -> float:
         return self.contract.action_scale_m_s
 
-    def act(self, obs: np.ndarray) -> tuple[float, float]:
+    @property
+    def needs_velocity(self) -> bool:
+        return self.contract.obs_extra == "body_velocity_xy"
+
+    def act(self, obs: np.ndarray,
+            body_velocity: tuple[float, float] | None = None) -> tuple[float, float]:
         """One decision: observation ``(n_beams,)`` → ``(forward, left)`` m/s in body FLU.
 
-        The raw action is clipped to the contract's [low, high] and multiplied by its
-        ``action_scale_m_s``. Raises :class:`PolicyFailure` on any inference error or a
-        non-finite output (counted in :attr:`failures`).
+        A policy whose contract asks for ``body_velocity_xy`` also gets the measured body
+        velocity (forward, left) in m/s; without a finite one it fails (the supervisor
+        hovers) rather than guess. The raw action is clipped to the contract's
+        [low, high] and multiplied by its ``action_scale_m_s``. Raises
+        :class:`PolicyFailure` on any inference error or a non-finite output (counted in
+        :attr:`failures`).
         """
-        x = np.asarray(obs, dtype=np.float32).reshape(1, -1) if self._batched else np.asarray(
-            obs, dtype=np.float32).reshape(-1)
+        obs = np.asarray(obs, dtype=np.float32).reshape(-1)
+        if self.needs_velocity:
+            if body_velocity is None or not np.all(np.isfinite(body_velocity)):
+                self.failures += 1
+                raise PolicyFailure("policy needs the measured body velocity; the vehicle "
+                                    f"reports {body_velocity!r}")
+            v = np.clip(np.asarray(body_velocity, dtype=np.float32)
+                        / np.float32(self.contract.action_scale_m_s), -1.0, 1.0)
+            obs = np.concatenate([obs, v.astype(np.float32)])
+        x = obs.reshape(1, -1) if self._batched else obs
         t0 = time.perf_counter()
         try:
             out = self.session.run([self._out], {self._in: x})[0]

@@ -24,6 +24,7 @@ def contract_for(world: WorldConfig, *, commit: str, seed: int, steps: int,
     s, d = world.sensor, world.drone
     return PolicyContract(
         n_beams=n_beams,
+        obs_extra="body_velocity_xy" if world.observe_velocity else "none",
         range_min_m=s.range_min_m,
         range_max_m=s.range_max_m,
         obs_offset_m=s.range_max_m / 2,
@@ -67,8 +68,9 @@ def export_onnx(model_path: str | Path, out_path: str | Path, world: WorldConfig
 
     model = PPO.load(str(model_path), device="cpu")
     actor = actor_module(model)
-    n_beams = int(model.observation_space.shape[0])
-    dummy = torch.zeros(1, n_beams, dtype=torch.float32)
+    n_obs = int(model.observation_space.shape[0])
+    n_beams = n_obs - (2 if world.observe_velocity else 0)
+    dummy = torch.zeros(1, n_obs, dtype=torch.float32)
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     torch.onnx.export(

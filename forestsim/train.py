@@ -50,6 +50,7 @@ class TrainConfig:
     pi_layers: list[int] = field(default_factory=lambda: [128, 128])
     vf_layers: list[int] = field(default_factory=lambda: [256, 256])
     activation: str = "relu"
+    features: str = "mlp"  # "mlp" (the paper's) or "cnn" (circular conv over the beams)
     normalize_reward: bool = True
     seed: int = 1
     torch_threads: int = 1
@@ -110,6 +111,21 @@ def git_commit() -> str:
         return "unknown"
 
 
+def policy_kwargs(cfg: TrainConfig, act) -> dict[str, Any]:
+    kw: dict[str, Any] = {
+        "net_arch": {"pi": list(cfg.pi_layers), "vf": list(cfg.vf_layers)},
+        "activation_fn": act, "log_std_init": cfg.log_std_init,
+    }
+    if cfg.features == "cnn":
+        from forestsim.networks import ScanCNN
+
+        kw["features_extractor_class"] = ScanCNN
+        kw["features_extractor_kwargs"] = {"n_beams": 360}
+    elif cfg.features != "mlp":
+        raise ValueError(f"features must be 'mlp' or 'cnn', got {cfg.features!r}")
+    return kw
+
+
 def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
     import torch
     from stable_baselines3 import PPO
@@ -145,10 +161,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
             use_sde=cfg.use_sde, sde_sample_freq=cfg.sde_sample_freq,
             device="cpu", verbose=0,
             tensorboard_log=str(run / "tb") if cfg.tensorboard else None,
-            policy_kwargs={
-                "net_arch": {"pi": list(cfg.pi_layers), "vf": list(cfg.vf_layers)},
-                "activation_fn": act, "log_std_init": cfg.log_std_init,
-            },
+            policy_kwargs=policy_kwargs(cfg, act),
         )
 
     class Periodic(BaseCallback):
