@@ -1,0 +1,85 @@
+"""Smoke run of the whole training tool chain: train → export → evaluate (CLI)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from flightd.contract import PolicyContract
+from flightd.policy import Policy
+from forestsim.export import max_abs_difference
+
+TINY = [
+    "total_timesteps=2048", "n_envs=4", "n_steps=128", "batch_size=256", "n_epochs=2",
+    "eval_every=2048", "eval_episodes=4", "checkpoint_every=1024", "progress_bar=false",
+    "world.task.goal_x_m=6", "world.task.max_time_s=20",
+]
+
+
+def run(*args, check=True):
+    out = subprocess.run([sys.executable, "-m", "forestsim.cli", *args], capture_output=True,
+                         text=True, timeout=600)
+    if check:
+        assert out.returncode == 0, out.stderr[-3000:]
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    d = tmp_path_factory.mktemp("run")
+    sets = [a for s in [*TINY, "world.observe_velocity=true"] for a in ("--set", s)]
+    run("train", "--run-dir", str(d), *sets)
+    return d
+
+
+def test_train_writes_checkpoints_evals_and_resumes(trained):
+    assert (trained / "latest.zip").exists() and (trained / "best.zip").exists()
+    assert list((trained / "checkpoints").glob("step_*.zip"))
+    evals = [json.loads(line) for line in (trained / "evals.jsonl").read_text().splitlines()]
+    assert evals and evals[-1]["episodes"] == 4
+    # resume continues from latest.zip up to a larger budget
+    run("train", "--resume", str(trained), "--set", "total_timesteps=3072")
+    evals2 = (trained / "evals.jsonl").read_text().splitlines()
+    assert json.loads(evals2[-1])["timesteps"] >= 3072
+
+
+def test_export_matches_torch_and_carries_the_contract(trained, tmp_path):
+    onnx_path = tmp_path / "p.onnx"
+    run("export", str(trained / "best.zip"), "--out", str(onnx_path))
+    assert max_abs_difference(trained / "best.zip", onnx_path) <= 1e-5
+    meta = dict(ort.InferenceSession(str(onnx_path)).get_modelmeta().custom_metadata_map)
+    c = PolicyContract.from_metadata(meta)
+    assert c.n_beams == 360 and c.obs_extra == "body_velocity_xy"
+    assert c.decision_rate_hz == 10.0 and c.training_steps >= 2048
+    assert "forestsim.world" in meta
+    # the daemon's runner accepts it and produces bounded actions
+    p = Policy(onnx_path)
+    a = p.act(np.zeros(360, np.float32), (0.5, 0.0))
+    assert all(abs(x) <= c.action_scale_m_s for x in a)
+
+
+def test_evaluate_json_is_deterministic_for_a_seed(trained, tmp_path):
+    onnx_path = tmp_path / "p.onnx"
+    run("export", str(trained / "best.zip"), "--out", str(onnx_path))
+    args = ["evaluate", str(onnx_path), "--episodes", "6", "--seed", "3", "--json",
+            "--goal", "6", "--world", "task.max_time_s=20"]
+    a = json.loads(run(*args).stdout.strip().splitlines()[-1])
+    b = json.loads(run(*args).stdout.strip().splitlines()[-1])
+    assert a == b
+    for key in ("episodes", "success", "collision", "out_of_bounds", "timeout", "success_rate",
+                "ci95", "success_rate_48m", "mean_time_s", "mean_path_m"):
+        assert key in a
+    assert a["episodes"] == 6
+    assert a["success"] + a["collision"] + a["out_of_bounds"] + a["timeout"] == 6
+    lo, hi = a["ci95"]
+    assert lo <= a["success_rate"] <= hi
+
+
+def test_cli_errors_are_one_line_with_status_2(tmp_path):
+    out = run("evaluate", str(tmp_path / "missing.onnx"), check=False)
+    assert out.returncode == 2 and "not found" in out.stderr and "Traceback" not in out.stderr
+    out = run("train", "--set", "no_such_key=1", check=False)
+    assert out.returncode == 2 and "no_such_key" in out.stderr
