@@ -70,6 +70,12 @@ class DroneConfig:
     dt_s: float = 0.02
     drone_radius_m: float = 0.2
     velocity_tau_s: float = 0.0  # first-order tracking lag of the requested velocity (PX4-like)
+    # Domain randomisation for the real stack (all off by default): per episode, the lag is
+    # drawn uniformly from velocity_tau_range_s (overrides velocity_tau_s), and a decision
+    # takes effect after a uniform 0..max_action_delay_steps physics steps (scan-to-setpoint
+    # latency of driver, daemon and link; the previous command holds meanwhile).
+    velocity_tau_range_s: tuple[float, float] | None = None
+    max_action_delay_steps: int = 0
 
 
 @dataclass(frozen=True)

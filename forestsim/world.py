@@ -60,6 +60,9 @@ class BatchWorld:
         self.near_xy = np.zeros((n, K_NEAR, 2))
         self.near_r = np.zeros((n, K_NEAR))
         self.mount_err_deg = np.zeros(n)
+        self.tau_s = np.full(n, cfg.drone.velocity_tau_s)
+        self.delay_steps = np.zeros(n, dtype=np.int64)
+        self.prev_v_req = np.zeros((n, 2))
         self.obs = np.zeros((n, self.perception.n_beams), dtype=np.float32)
         self.outcome = np.zeros(n, dtype=np.int8)
         self.min_clearance = np.full(n, np.inf)
@@ -93,6 +96,12 @@ class BatchWorld:
         self.path30_m[i] = np.nan
         std = self.cfg.sensor.mount_yaw_error_deg
         self.mount_err_deg[i] = self.rngs[i].normal(0.0, std) if std > 0 else 0.0
+        dc = self.cfg.drone
+        if dc.velocity_tau_range_s is not None:
+            self.tau_s[i] = self.rngs[i].uniform(*dc.velocity_tau_range_s)
+        if dc.max_action_delay_steps > 0:
+            self.delay_steps[i] = self.rngs[i].integers(0, dc.max_action_delay_steps + 1)
+        self.prev_v_req[i] = 0.0
         self._scan(np.array([i]))
 
     def forest_of(self, i: int) -> tuple[np.ndarray, np.ndarray]:
@@ -205,13 +214,19 @@ class BatchWorld:
         v_req[over] *= (dc.max_speed_m_s / nrm[over])[:, None]
         reward = np.zeros(self.n)
         dt = dc.dt_s
-        alpha = 1.0 - np.exp(-dt / dc.velocity_tau_s) if dc.velocity_tau_s > 0 else 1.0
+        with np.errstate(divide="ignore", over="ignore"):
+            alpha = np.where(self.tau_s > 0, 1.0 - np.exp(-dt / np.maximum(self.tau_s, 1e-9)),
+                             1.0)[:, None]
         max_steps = round(tc.max_time_s / dt)
-        for _ in range(cfg.action_repeat):
+        delayed = dc.max_action_delay_steps > 0
+        for k in range(cfg.action_repeat):
             act = self.outcome == RUNNING
             if not act.any():
                 break
-            self.vcmd[act] += alpha * (v_req[act] - self.vcmd[act])
+            target = np.where((self.delay_steps > k)[:, None], self.prev_v_req, v_req) \
+                if delayed else v_req
+            self.vcmd = np.where(act[:, None], self.vcmd + alpha * (target - self.vcmd),
+                                 self.vcmd)
             acc = (self.vcmd - self.vel) / dt
             an = np.hypot(acc[:, 0], acc[:, 1])
             big = an > dc.max_acc_m_s2
@@ -267,6 +282,7 @@ class BatchWorld:
             due = np.nonzero(act & (self.steps % self.sps == 0))[0]
             if len(due):
                 self._scan(due)
+        self.prev_v_req = v_req
         terminated = (self.outcome != RUNNING) & (self.outcome != TIMEOUT)
         truncated = self.outcome == TIMEOUT
         return self.observation(), reward, terminated, truncated

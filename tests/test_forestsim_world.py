@@ -499,3 +499,37 @@ def test_batch_worlds_are_independent():
 def test_rejects_too_fast_for_the_near_tree_list():
     with pytest.raises(ValueError, match="max_speed"):
         BatchWorld(CFG.with_(drone={"max_speed_m_s": 20.0}), 1)
+
+
+def test_domain_randomised_lag_and_delay_are_per_episode_and_seeded():
+    from forestsim.config import DroneConfig, WorldConfig
+    from forestsim.world import BatchWorld
+
+    cfg = WorldConfig(drone=DroneConfig(velocity_tau_range_s=(0.1, 0.4), max_action_delay_steps=3),
+                      action_repeat=5)
+    w = BatchWorld(cfg, 8)
+    for i in range(8):
+        w.reset_env(i, 100 + i)
+    assert np.all((w.tau_s >= 0.1) & (w.tau_s <= 0.4)) and len(set(w.tau_s)) > 1
+    assert np.all((w.delay_steps >= 0) & (w.delay_steps <= 3))
+    w2 = BatchWorld(cfg, 8)
+    for i in range(8):
+        w2.reset_env(i, 100 + i)
+    np.testing.assert_array_equal(w.tau_s, w2.tau_s)
+    np.testing.assert_array_equal(w.delay_steps, w2.delay_steps)
+
+
+def test_action_delay_holds_the_previous_command_for_the_delay():
+    from forestsim.config import DroneConfig, WorldConfig
+    from forestsim.world import BatchWorld
+
+    cfg = WorldConfig(drone=DroneConfig(max_action_delay_steps=5), action_repeat=5)
+    w = BatchWorld(cfg, 1)
+    w.reset_env(0, 1)
+    w.delay_steps[:] = 5  # the whole decision is delayed: nothing moves on the first one
+    w.tree_r[:] = 0.0
+    w.near_r[:] = 0.0
+    w.step(np.array([[1.0, 0.0]]))
+    assert np.allclose(w.vel, 0.0)
+    w.step(np.array([[1.0, 0.0]]))  # now the first command takes effect
+    assert w.vel[0, 0] > 0
