@@ -105,6 +105,11 @@ class WorldConfig:
     # on the drone it comes from PX4's estimator (LOCAL_POSITION_NED), in the paper it did
     # not exist — without it a policy cannot tell a fast approach from a slow one.
     observe_velocity: bool = False
+    # Training only: give the *critic* the state the scan cannot show — progress along the
+    # course, lateral offset (the −0.1·|y| term) and elapsed time — appended after the
+    # actor's inputs. The actor never sees them (forestsim.networks masks them out) and the
+    # exported policy does not take them: an asymmetric actor-critic.
+    critic_state: bool = False
 
     @property
     def steps_per_scan(self) -> int:
@@ -132,13 +137,14 @@ class WorldConfig:
             task=sub(TaskConfig, "task"),
             action_repeat=int(d.get("action_repeat", 1)),
             observe_velocity=bool(d.get("observe_velocity", False)),
+            critic_state=bool(d.get("critic_state", False)),
         )
 
     def with_(self, **sections: Any) -> WorldConfig:
         """Replace fields inside sections: ``cfg.with_(task={"goal_x_m": 48})``."""
         kw: dict[str, Any] = {}
         for name, changes in sections.items():
-            if name in ("action_repeat", "observe_velocity"):
+            if name in ("action_repeat", "observe_velocity", "critic_state"):
                 kw[name] = changes
             else:
                 kw[name] = replace(getattr(self, name), **changes)

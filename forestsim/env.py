@@ -36,7 +36,17 @@ def _as_config(config: WorldConfig | dict | None) -> WorldConfig:
 
 
 def observation_space(world: BatchWorld) -> spaces.Box:
-    return spaces.Box(-1.0, 1.0, (world.obs_size,), dtype=np.float32)
+    n = world.obs_size + (world.N_CRITIC if world.cfg.critic_state else 0)
+    return spaces.Box(-2.0 if world.cfg.critic_state else -1.0,
+                      2.0 if world.cfg.critic_state else 1.0, (n,), dtype=np.float32)
+
+
+def env_observation(world: BatchWorld) -> np.ndarray:
+    """What the learner sees: the actor's observation, plus the critic's state if enabled."""
+    obs = world.observation()
+    if world.cfg.critic_state:
+        obs = np.concatenate([obs, world.critic_state()], axis=1)
+    return obs
 
 
 ACTION_SPACE = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
@@ -74,10 +84,11 @@ class ForestEnv(gym.Env):
             forest_seed = int(self.np_random.integers(2**63))
         self.world.reset_env(0, np.random.SeedSequence([TRAIN_DOMAIN, int(forest_seed)]))
         self._path = [(0.0, 0.0)]
-        return self.world.observation()[0], episode_info(self.world, 0)
+        return env_observation(self.world)[0], episode_info(self.world, 0)
 
     def step(self, action):
-        obs, rew, term, trunc = self.world.step(np.asarray(action, dtype=np.float64)[None])
+        _, rew, term, trunc = self.world.step(np.asarray(action, dtype=np.float64)[None])
+        obs = env_observation(self.world)
         self._path.append((float(self.world.pos[0, 0]), float(self.world.pos[0, 1])))
         return obs[0], float(rew[0]), bool(term[0]), bool(trunc[0]), episode_info(self.world, 0)
 
@@ -120,14 +131,15 @@ class ForestVecEnv(VecEnv):
     def reset(self):
         for i in range(self.num_envs):
             self._new_forest(i)
-        return self.world.observation()
+        return env_observation(self.world)
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions)
 
     def step_wait(self):
         assert self._actions is not None, "step_async first"
-        obs, rew, term, trunc = self.world.step(self._actions)
+        _, rew, term, trunc = self.world.step(self._actions)
+        obs = env_observation(self.world)
         self._ret += rew
         self._len += 1
         done = term | trunc
@@ -140,7 +152,7 @@ class ForestVecEnv(VecEnv):
             info["is_success"] = info["outcome"] == "success"
             infos[i] = info
             self._new_forest(i)
-            obs[i] = self.world.observation()[i]
+            obs[i] = env_observation(self.world)[i]
         assert (self.world.outcome == RUNNING).all()
         return obs, rew.astype(np.float32), done, infos
 

@@ -61,8 +61,10 @@ def load_policy(path: str | Path) -> ActFn:
 
         model = PPO.load(str(p), device="cpu")
 
+        from forestsim.train import pad_for_model
+
         def act_sb3(obs: np.ndarray) -> np.ndarray:
-            a, _ = model.predict(obs, deterministic=True)
+            a, _ = model.predict(pad_for_model(model, obs), deterministic=True)
             return np.clip(a, -1.0, 1.0)
 
         return act_sb3

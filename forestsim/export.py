@@ -45,8 +45,11 @@ def actor_module(model: Any):
     import torch
 
     policy = model.policy
+    n_priv = int(getattr(policy, "n_privileged", 0))
 
     class Actor(torch.nn.Module):
+        """Takes the actor's inputs only; critic-only inputs are padded as zeros."""
+
         def __init__(self) -> None:
             super().__init__()
             self.features = policy.pi_features_extractor
@@ -54,6 +57,8 @@ def actor_module(model: Any):
             self.head = policy.action_net
 
         def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            if n_priv:
+                obs = torch.cat([obs, torch.zeros(obs.shape[0], n_priv, dtype=obs.dtype)], 1)
             return torch.clamp(self.head(self.body(self.features(obs))), -1.0, 1.0)
 
     return Actor().eval()
@@ -68,7 +73,7 @@ def export_onnx(model_path: str | Path, out_path: str | Path, world: WorldConfig
 
     model = PPO.load(str(model_path), device="cpu")
     actor = actor_module(model)
-    n_obs = int(model.observation_space.shape[0])
+    n_obs = int(model.observation_space.shape[0]) - int(getattr(model.policy, "n_privileged", 0))
     n_beams = n_obs - (2 if world.observe_velocity else 0)
     dummy = torch.zeros(1, n_obs, dtype=torch.float32)
     out = Path(out_path)
@@ -104,8 +109,8 @@ def max_abs_difference(model_path: str | Path, onnx_path: str | Path, n: int = 2
 
     model = PPO.load(str(model_path), device="cpu")
     actor = actor_module(model)
-    obs = np.random.default_rng(seed).uniform(
-        -1, 1, (n, model.observation_space.shape[0])).astype(np.float32)
+    n_in = int(model.observation_space.shape[0]) - int(getattr(model.policy, "n_privileged", 0))
+    obs = np.random.default_rng(seed).uniform(-1, 1, (n, n_in)).astype(np.float32)
     with torch.no_grad():
         ref = actor(torch.from_numpy(obs)).numpy()
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])

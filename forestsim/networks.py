@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import gymnasium as gym
 import torch
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, FlattenExtractor
 from torch import nn
 
 
@@ -57,3 +58,37 @@ class ScanCNN(BaseFeaturesExtractor):
         if self.n_extra:
             z = torch.cat([z, obs[:, self.n_beams:]], dim=1)
         return self.head(z)
+
+
+class ActorMask(BaseFeaturesExtractor):
+    """The actor's view: the observation with the critic-only inputs (the last
+    ``n_privileged``) set to zero, so the actor cannot depend on them."""
+
+    def __init__(self, observation_space: gym.spaces.Box, n_privileged: int) -> None:
+        n = int(observation_space.shape[0])
+        super().__init__(observation_space, n)
+        mask = torch.ones(n)
+        mask[n - n_privileged:] = 0.0
+        self.register_buffer("mask", mask)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return obs.flatten(1) * self.mask
+
+
+class AsymmetricActorCriticPolicy(ActorCriticPolicy):
+    def __init__(self, *args, n_privileged: int = 3, **kwargs) -> None:
+        self.n_privileged = n_privileged
+        kwargs["share_features_extractor"] = False
+        super().__init__(*args, **kwargs)
+
+    def _build(self, lr_schedule) -> None:
+        # swap in the masked actor view before the networks and the optimiser are built
+        self.features_extractor = ActorMask(self.observation_space, self.n_privileged)
+        self.pi_features_extractor = self.features_extractor
+        self.vf_features_extractor = FlattenExtractor(self.observation_space)
+        super()._build(lr_schedule)
+
+    def _get_constructor_parameters(self) -> dict:
+        data = super()._get_constructor_parameters()
+        data["n_privileged"] = self.n_privileged
+        return data

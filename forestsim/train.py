@@ -45,6 +45,13 @@ class TrainConfig:
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
     log_std_init: float = -0.5
+    # Exploration noise on a fixed schedule instead of a learned std: the speed reward
+    # saturates at vx = max_speed, so any noise only costs reward and a learned std
+    # collapses within a few hundred thousand steps (σ ≈ 0.06 measured), after which
+    # PPO's updates blow through its trust region (approx_kl ≈ 0.9). [start, end] log σ,
+    # linear over the run; null = learned (SB3's default).
+    log_std_schedule: list[float] | None = None
+    target_kl: float | None = None
     use_sde: bool = False  # generalised state-dependent exploration (smooth, consistent noise)
     sde_sample_freq: int = -1  # resample the exploration matrix every n steps (-1: per rollout)
     pi_layers: list[int] = field(default_factory=lambda: [128, 128])
@@ -102,6 +109,15 @@ class TrainConfig:
         return replace(self, **{key: value})
 
 
+def pad_for_model(model: Any, obs: np.ndarray) -> np.ndarray:
+    """Actor observations → the model's input: zeros for critic-only inputs (the actor
+    masks them out, so their value never matters for the action)."""
+    n = int(model.observation_space.shape[0])
+    if obs.shape[1] == n:
+        return obs
+    return np.concatenate([obs, np.zeros((len(obs), n - obs.shape[1]), obs.dtype)], axis=1)
+
+
 def git_commit() -> str:
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
@@ -116,6 +132,12 @@ def policy_kwargs(cfg: TrainConfig, act) -> dict[str, Any]:
         "net_arch": {"pi": list(cfg.pi_layers), "vf": list(cfg.vf_layers)},
         "activation_fn": act, "log_std_init": cfg.log_std_init,
     }
+    if cfg.world_config().critic_state:
+        from forestsim.world import BatchWorld
+
+        if cfg.features != "mlp":
+            raise ValueError("critic_state needs features='mlp'")
+        kw["n_privileged"] = BatchWorld.N_CRITIC
     if cfg.features == "cnn":
         from forestsim.networks import ScanCNN
 
@@ -153,12 +175,17 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
     if resume:
         model = PPO.load(str(run / "latest.zip"), env=venv, device="cpu")
     else:
+        policy_cls: Any = "MlpPolicy"
+        if world_cfg.critic_state:
+            from forestsim.networks import AsymmetricActorCriticPolicy
+
+            policy_cls = AsymmetricActorCriticPolicy
         model = PPO(
-            "MlpPolicy", venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
+            policy_cls, venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
             n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate, gamma=cfg.gamma,
             gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
             vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm, seed=cfg.seed,
-            use_sde=cfg.use_sde, sde_sample_freq=cfg.sde_sample_freq,
+            use_sde=cfg.use_sde, sde_sample_freq=cfg.sde_sample_freq, target_kl=cfg.target_kl,
             device="cpu", verbose=0,
             tensorboard_log=str(run / "tb") if cfg.tensorboard else None,
             policy_kwargs=policy_kwargs(cfg, act),
@@ -178,6 +205,14 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
             best_file = run / "best.json"
             if best_file.exists():
                 self.best = json.loads(best_file.read_text())["success_rate"]
+
+        def _on_rollout_start(self) -> None:
+            if cfg.log_std_schedule is not None:
+                lo, hi = cfg.log_std_schedule
+                frac = min(1.0, model.num_timesteps / max(1, cfg.total_timesteps))
+                log_std = model.policy.log_std
+                log_std.requires_grad_(False)
+                log_std.data.fill_(lo + (hi - lo) * frac)
 
         def _on_step(self) -> bool:
             for info in self.locals["infos"]:
@@ -200,7 +235,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
 
         def _evaluate(self, n: int) -> None:
             def act_fn(obs: np.ndarray) -> np.ndarray:
-                a, _ = model.predict(obs, deterministic=True)
+                a, _ = model.predict(pad_for_model(model, obs), deterministic=True)
                 return np.clip(a, -1, 1)
 
             res = evaluate(act_fn, world_cfg, episodes=cfg.eval_episodes, seed=cfg.eval_seed)

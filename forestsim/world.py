@@ -199,6 +199,17 @@ class BatchWorld:
         v = np.clip(self.vel / self.cfg.drone.max_speed_m_s, -1.0, 1.0).astype(np.float32)
         return np.concatenate([self.obs, v], axis=1)
 
+    N_CRITIC = 3
+
+    def critic_state(self) -> np.ndarray:
+        """Privileged state for an asymmetric critic: x / goal, y / half width, t / max t."""
+        t = self.cfg.task
+        return np.stack([
+            np.clip(self.pos[:, 0] / t.goal_x_m, -1.0, 2.0),
+            np.clip(self.pos[:, 1] / t.corridor_half_width_m, -1.5, 1.5),
+            self.steps * self.cfg.drone.dt_s / t.max_time_s,
+        ], axis=1).astype(np.float32)
+
     # ------------------------------------------------------------------ dynamics
     def step(self, actions: np.ndarray):
         """Advance all running worlds by ``action_repeat`` physics steps.
