@@ -83,3 +83,36 @@ def test_cli_errors_are_one_line_with_status_2(tmp_path):
     assert out.returncode == 2 and "not found" in out.stderr and "Traceback" not in out.stderr
     out = run("train", "--set", "no_such_key=1", check=False)
     assert out.returncode == 2 and "no_such_key" in out.stderr
+
+
+def test_asymmetric_critic_actor_ignores_privileged_inputs(tmp_path):
+    import torch
+    from stable_baselines3 import PPO
+
+    from forestsim.config import WorldConfig
+    from forestsim.env import ForestVecEnv
+    from forestsim.export import actor_module, export_onnx
+    from forestsim.networks import AsymmetricActorCriticPolicy
+
+    world = WorldConfig(observe_velocity=True, critic_state=True, action_repeat=5)
+    venv = ForestVecEnv(2, world, seed=0)
+    assert venv.observation_space.shape == (365,)
+    model = PPO(AsymmetricActorCriticPolicy, venv, n_steps=64, batch_size=64, n_epochs=1,
+                device="cpu", policy_kwargs={"n_privileged": 3})
+    model.learn(128)
+    obs = torch.rand(5, 365) * 2 - 1
+    other = obs.clone()
+    other[:, -3:] = torch.rand(5, 3)
+    pol = model.policy
+    with torch.no_grad():
+        a1 = pol.action_net(pol.mlp_extractor.forward_actor(pol.pi_features_extractor(obs)))
+        a2 = pol.action_net(pol.mlp_extractor.forward_actor(pol.pi_features_extractor(other)))
+        v1 = pol.predict_values(obs)
+        v2 = pol.predict_values(other)
+    torch.testing.assert_close(a1, a2)
+    assert not torch.allclose(v1, v2)  # the critic does use them
+    model.save(tmp_path / "m.zip")
+    contract = export_onnx(tmp_path / "m.zip", tmp_path / "m.onnx", world)
+    assert contract.obs_size == 362
+    actor = actor_module(PPO.load(tmp_path / "m.zip", device="cpu"))
+    assert actor(obs[:, :362]).shape == (5, 2)
