@@ -70,6 +70,27 @@ def cmd_train(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_imitate(a: argparse.Namespace) -> int:
+    from dataclasses import fields, replace
+
+    import yaml
+
+    from forestsim.imitation import ImitationConfig, imitate
+    from forestsim.train import DEFAULT_CONFIG, TrainConfig
+
+    cfg = TrainConfig.load(a.config or DEFAULT_CONFIG, a.set)
+    icfg = ImitationConfig()
+    names = {f.name for f in fields(ImitationConfig)}
+    for item in a.imitation or []:
+        key, _, raw = item.partition("=")
+        if key not in names or not raw:
+            raise UserError(f"unknown imitation parameter {item!r} (known: {sorted(names)})")
+        icfg = replace(icfg, **{key: yaml.safe_load(raw)})
+    run = imitate(cfg, icfg, a.run_dir)
+    print(f"student: {run}/best.zip  (fine-tune: forestsim train --set init_from={run}/best.zip)")
+    return 0
+
+
 def cmd_evaluate(a: argparse.Namespace) -> int:
     from forestsim.evaluate import evaluate, format_table, load_policy
 
@@ -161,6 +182,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--run-dir", default="runs/ppo", help="where checkpoints and logs go")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its latest.zip")
     t.set_defaults(func=cmd_train)
+
+    m = sub.add_parser("imitate", help="DAgger from the privileged expert into the PPO actor")
+    m.add_argument("--config", help="TrainConfig YAML (networks and world)")
+    m.add_argument("--set", action="append", metavar="KEY=VALUE", help="TrainConfig override")
+    m.add_argument("--imitation", action="append", metavar="KEY=VALUE",
+                   help="ImitationConfig override, e.g. rounds=8")
+    m.add_argument("--run-dir", default="runs/dagger")
+    m.set_defaults(func=cmd_imitate)
 
     e = sub.add_parser("evaluate", help="success rate over held-out forests")
     e.add_argument("policy", help="ONNX file or SB3 .zip checkpoint")

@@ -52,6 +52,11 @@ class TrainConfig:
     # linear over the run; null = learned (SB3's default).
     log_std_schedule: list[float] | None = None
     target_kl: float | None = None
+    # Start from another model's weights (e.g. the DAgger student of `forestsim imitate`)
+    # and train only the critic for the first actor_freeze_steps, so a random critic does
+    # not wreck a good actor with noisy advantages.
+    init_from: str | None = None
+    actor_freeze_steps: int = 0
     use_sde: bool = False  # generalised state-dependent exploration (smooth, consistent noise)
     sde_sample_freq: int = -1  # resample the exploration matrix every n steps (-1: per rollout)
     pi_layers: list[int] = field(default_factory=lambda: [128, 128])
@@ -191,6 +196,13 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
             policy_kwargs=policy_kwargs(cfg, act),
         )
 
+    if cfg.init_from and not resume:
+        src = PPO.load(cfg.init_from, device="cpu")
+        model.policy.load_state_dict(src.policy.state_dict())
+        print(f"initialised from {cfg.init_from}", flush=True)
+    actor_params = (list(model.policy.mlp_extractor.policy_net.parameters())
+                    + list(model.policy.action_net.parameters()))
+
     class Periodic(BaseCallback):
         """Checkpoints and held-out evaluation; keeps ``best.zip``."""
 
@@ -207,6 +219,9 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
                 self.best = json.loads(best_file.read_text())["success_rate"]
 
         def _on_rollout_start(self) -> None:
+            frozen = model.num_timesteps < cfg.actor_freeze_steps
+            for p in actor_params:
+                p.requires_grad_(not frozen)
             if cfg.log_std_schedule is not None:
                 lo, hi = cfg.log_std_schedule
                 frac = min(1.0, model.num_timesteps / max(1, cfg.total_timesteps))

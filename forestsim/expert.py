@@ -1,0 +1,67 @@
+"""A privileged model-predictive expert: it knows where the trees are.
+
+Why: PPO from scratch learns this task slowly (a memoryless MLP on a 360-beam scan with
+sluggish dynamics needs millions of decisions). A teacher that flies well, used for
+DAgger (``forestsim.imitation``), gives the student a dense, supervised signal, after
+which PPO fine-tunes on the paper's reward. The expert is never exported or flown; it
+only labels states.
+
+At each decision the expert tries a fan of constant velocity commands, rolls each one
+forward ``horizon_s`` with the simulator's own acceleration limit, and keeps the one that
+makes the most progress along +x with a safe clearance from the trunks it knows about
+(the world's near-tree list: the 16 nearest trunks, refreshed every revolution).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from forestsim.world import BatchWorld
+
+
+def candidate_commands(n_dirs: int = 19, speeds: tuple[float, ...] = (0.35, 0.7, 1.0),
+                       max_angle_deg: float = 90.0) -> np.ndarray:
+    ang = np.deg2rad(np.linspace(-max_angle_deg, max_angle_deg, n_dirs))
+    cmds = [np.zeros(2)]
+    for s in speeds:
+        cmds += [s * np.array([np.cos(a), np.sin(a)]) for a in ang]
+    return np.array(cmds)  # (C, 2), unit: fraction of max speed
+
+
+CANDIDATES = candidate_commands()
+
+
+def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.1,
+                   margin_m: float = 0.25) -> np.ndarray:
+    """Best command (in [−1, 1]², body = world frame) for every world in the batch."""
+    dc = world.cfg.drone
+    n, C = world.n, len(CANDIDATES)
+    H = round(horizon_s / step_s)
+    v_req = CANDIDATES[None] * dc.max_speed_m_s  # (1, C, 2)
+    v = np.repeat(world.vel[:, None, :], C, axis=1)  # (n, C, 2)
+    p = np.repeat(world.pos[:, None, :], C, axis=1)
+    dv_max = dc.max_acc_m_s2 * step_s
+    tx, ty, tr = world.near_xy[..., 0], world.near_xy[..., 1], world.near_r  # (n, K)
+    valid = tr > 0
+    min_clear = np.full((n, C), np.inf)
+    first_hit = np.full((n, C), H, dtype=np.int64)
+    for h in range(H):
+        dv = v_req - v
+        norm = np.hypot(dv[..., 0], dv[..., 1])
+        scale = np.minimum(1.0, dv_max / np.maximum(norm, 1e-9))
+        v = v + dv * scale[..., None]
+        p = p + v * step_s
+        dx = p[..., 0:1] - tx[:, None, :]
+        dy = p[..., 1:2] - ty[:, None, :]
+        clear = np.hypot(dx, dy) - tr[:, None, :] - dc.drone_radius_m
+        clear = np.where(valid[:, None, :], clear, np.inf).min(-1)  # (n, C)
+        newly = (clear <= 0.0) & (first_hit == H)
+        first_hit[newly] = h
+        min_clear = np.minimum(min_clear, clear)
+    progress = p[..., 0] - world.pos[:, 0:1]
+    # only what the student can also see: no use of the lateral offset y
+    score = progress - 4.0 * np.clip(margin_m - min_clear, 0.0, None)
+    # a collision within the horizon: the later, the less bad — but always worse than safe
+    score = np.where(first_hit < H, -100.0 + first_hit, score)
+    best = np.argmax(score, axis=1)
+    return CANDIDATES[best]

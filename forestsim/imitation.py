@@ -1,0 +1,146 @@
+"""``forestsim imitate``: DAgger from the privileged expert into the PPO actor.
+
+Read top to bottom:
+
+1. Build the same SB3 PPO model ``forestsim train`` builds (the paper's networks), so
+   the student *is* a PPO policy: it can be fine-tuned by ``forestsim train --init`` and
+   exported by ``forestsim export`` unchanged.
+2. Each round, fly ``n_envs`` training forests; at every decision the expert
+   (:mod:`forestsim.expert`, which knows the trees) labels the state, and the drone flies
+   the expert's command with probability ``beta`` (1 in round 0, halving each round) and
+   the student's otherwise — DAgger, so the student learns to recover from its own
+   mistakes, not just to imitate perfect flights.
+3. Fit the actor's mean to all labels so far (mean squared error), a few epochs.
+4. Evaluate on held-out forests after every round; keep the best as ``best.zip``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from forestsim.train import TrainConfig, git_commit, pad_for_model
+
+
+@dataclass
+class ImitationConfig:
+    rounds: int = 6
+    decisions_per_round: int = 60_000
+    n_envs: int = 64
+    epochs: int = 6
+    batch_size: int = 512
+    learning_rate: float = 1e-3
+    beta_decay: float = 0.5
+    expert_horizon_s: float = 1.5
+    expert_margin_m: float = 0.15
+    eval_episodes: int = 100
+    seed: int = 7
+
+
+def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) -> Path:
+    import torch
+    from stable_baselines3 import PPO
+
+    from forestsim.env import TRAIN_DOMAIN, ForestVecEnv, env_observation
+    from forestsim.evaluate import evaluate
+    from forestsim.expert import expert_actions
+    from forestsim.train import policy_kwargs
+    from forestsim.world import RUNNING
+
+    torch.set_num_threads(train_cfg.torch_threads)
+    run = Path(run_dir)
+    run.mkdir(parents=True, exist_ok=True)
+    world_cfg = train_cfg.world_config()
+    (run / "config.yaml").write_text(yaml.safe_dump(
+        {"train": asdict(train_cfg), "imitation": asdict(icfg), "commit": git_commit(),
+         "started": time.time()}, sort_keys=False))
+
+    venv = ForestVecEnv(icfg.n_envs, world_cfg, seed=icfg.seed)
+    act_fn = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}[train_cfg.activation]
+    policy_cls: object = "MlpPolicy"
+    if world_cfg.critic_state:
+        from forestsim.networks import AsymmetricActorCriticPolicy
+
+        policy_cls = AsymmetricActorCriticPolicy
+    model = PPO(policy_cls, venv, device="cpu", seed=icfg.seed,
+                policy_kwargs=policy_kwargs(train_cfg, act_fn))
+    pol = model.policy
+    actor_params = (list(pol.mlp_extractor.policy_net.parameters())
+                    + list(pol.action_net.parameters()))
+    opt = torch.optim.Adam(actor_params, lr=icfg.learning_rate)
+
+    def student(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            x = torch.as_tensor(obs, dtype=torch.float32)
+            mean = pol.action_net(pol.mlp_extractor.forward_actor(pol.pi_features_extractor(x)))
+        return np.clip(mean.numpy(), -1.0, 1.0)
+
+    world = venv.world
+    rng = np.random.default_rng(icfg.seed)
+    episode = np.zeros(icfg.n_envs, dtype=np.int64)
+
+    def reset(i: int) -> None:
+        world.reset_env(i, np.random.SeedSequence([TRAIN_DOMAIN, icfg.seed, 1, i,
+                                                   int(episode[i])]))
+        episode[i] += 1
+
+    for i in range(icfg.n_envs):
+        reset(i)
+    data_obs: list[np.ndarray] = []
+    data_act: list[np.ndarray] = []
+    best = -1.0
+    t0 = time.time()
+    for rnd in range(icfg.rounds):
+        beta = icfg.beta_decay ** rnd
+        steps = 0
+        outcomes: list[int] = []
+        while steps < icfg.decisions_per_round:
+            obs = env_observation(world)
+            label = expert_actions(world, horizon_s=icfg.expert_horizon_s,
+                                   margin_m=icfg.expert_margin_m)
+            data_obs.append(obs.copy())
+            data_act.append(label.astype(np.float32))
+            use_expert = rng.random(icfg.n_envs) < beta
+            a = np.where(use_expert[:, None], label, student(obs)) if beta < 1 else label
+            world.step(a)
+            steps += icfg.n_envs
+            for i in np.nonzero(world.outcome != RUNNING)[0]:
+                outcomes.append(int(world.outcome[i]))
+                reset(i)
+        X = torch.as_tensor(np.concatenate(data_obs))
+        Y = torch.as_tensor(np.concatenate(data_act))
+        n = len(X)
+        for _ in range(icfg.epochs):
+            perm = torch.randperm(n)
+            for k in range(0, n, icfg.batch_size):
+                j = perm[k:k + icfg.batch_size]
+                mean = pol.action_net(pol.mlp_extractor.forward_actor(
+                    pol.pi_features_extractor(X[j])))
+                loss = torch.nn.functional.mse_loss(mean, Y[j])
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+        model.save(str(run / "latest.zip"))
+
+        def det(o: np.ndarray) -> np.ndarray:
+            return student(pad_for_model(model, o))
+
+        res = evaluate(det, world_cfg, episodes=icfg.eval_episodes, seed=train_cfg.eval_seed)
+        res.update(round=rnd, beta=beta, samples=n, loss=float(loss.item()),
+                   wall_s=time.time() - t0,
+                   flown_collisions=outcomes.count(2), flown_episodes=len(outcomes))
+        with open(run / "evals.jsonl", "a") as f:
+            f.write(json.dumps(res) + "\n")
+        print(f"[dagger] round {rnd}: beta {beta:.3f}, {n} labels, loss {loss.item():.4f}, "
+              f"held-out success {res['success_rate']:.3f} (48 m {res['success_rate_48m']:.3f})",
+              flush=True)
+        if res["success_rate"] >= best:
+            best = res["success_rate"]
+            model.save(str(run / "best.zip"))
+            (run / "best.json").write_text(json.dumps(res))
+    return run

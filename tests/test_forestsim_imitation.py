@@ -1,0 +1,55 @@
+"""The privileged expert and the DAgger tool chain."""
+
+import json
+
+import numpy as np
+
+from forestsim.config import WorldConfig
+from forestsim.env import EVAL_DOMAIN
+from forestsim.expert import CANDIDATES, expert_actions
+from forestsim.world import COLLISION, RUNNING, BatchWorld
+
+
+def test_expert_flies_forward_without_collisions():
+    cfg = WorldConfig(action_repeat=5, observe_velocity=True)
+    w = BatchWorld(cfg, 6)
+    for i in range(6):
+        w.reset_env(i, np.random.SeedSequence([EVAL_DOMAIN, 11, i]))
+    for _ in range(150):  # 15 s
+        a = expert_actions(w)
+        assert a.shape == (6, 2) and np.all(np.abs(a) <= 1.0)
+        w.step(a)
+    assert not np.any(w.outcome == COLLISION)
+    assert np.all(w.pos[:, 0] > 5.0)  # and it makes progress
+
+
+def test_expert_stops_or_turns_for_a_trunk_dead_ahead():
+    cfg = WorldConfig(action_repeat=5)
+    w = BatchWorld(cfg, 1)
+    w.reset_env(0, 3)
+    w.vel[0] = (1.0, 0.0)
+    w.near_r[0] = 0.0
+    w.near_xy[0] = 1e6
+    w.near_xy[0, 0] = (1.2, 0.0)  # a trunk 1.2 m ahead of a drone flying at 1 m/s
+    w.near_r[0, 0] = 0.4
+    a = expert_actions(w)[0]
+    assert not (a[0] > 0.9 and abs(a[1]) < 0.1)  # not "full speed straight on"
+    assert any(np.allclose(a, c) for c in CANDIDATES)
+
+
+def test_dagger_round_trip_writes_a_student_that_exports(tmp_path):
+    from forestsim.export import export_onnx, max_abs_difference
+    from forestsim.imitation import ImitationConfig, imitate
+    from forestsim.train import DEFAULT_CONFIG, TrainConfig
+
+    tc = TrainConfig.load(DEFAULT_CONFIG, ["world.observe_velocity=true",
+                                           "world.critic_state=true"])
+    run = imitate(tc, ImitationConfig(rounds=2, decisions_per_round=512, n_envs=8, epochs=2,
+                                      eval_episodes=4), tmp_path / "im")
+    rows = [json.loads(x) for x in (run / "evals.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in rows] == [0, 1]
+    assert rows[1]["loss"] < 1.0 and rows[1]["samples"] == 2 * 512
+    c = export_onnx(run / "best.zip", tmp_path / "s.onnx", tc.world_config())
+    assert c.obs_extra == "body_velocity_xy"
+    assert max_abs_difference(run / "best.zip", tmp_path / "s.onnx") <= 1e-5
+    assert RUNNING == 0
