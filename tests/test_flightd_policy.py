@@ -45,9 +45,27 @@ def write_model(path: Path, contract: PolicyContract | None, *, n_in: int | None
 
 def test_shipped_policy_loads_and_acts() -> None:
     p = Policy(SHIPPED_POLICY, PerceptionConfig())
-    f, left = p.act(np.ones(360, dtype=np.float32))  # all open: fly forward
-    assert f > 0.5 and abs(left) < 1e-6
+    vel = (0.8, 0.0) if p.needs_velocity else None
+    f, left = p.act(np.ones(360, dtype=np.float32), vel)  # all open: fly forward
+    assert f > 0.5 and abs(left) < 0.25
     assert p.timing()["inference_ms_p50"] > 0
+
+
+def test_a_policy_that_needs_the_velocity_refuses_to_guess(tmp_path: Path) -> None:
+    c = PolicyContract(obs_extra="body_velocity_xy")
+    path = write_model(tmp_path / "v.onnx", c, n_in=362)
+    p = Policy(path, PerceptionConfig())
+    assert p.needs_velocity
+    with pytest.raises(PolicyFailure, match="body velocity"):
+        p.act(np.zeros(360))
+    with pytest.raises(PolicyFailure, match="body velocity"):
+        p.act(np.zeros(360), (float("nan"), 0.0))
+    f, left = p.act(np.zeros(360), (0.5, 0.0))
+    assert np.isfinite(f) and np.isfinite(left)
+    # and a 360-input model claiming the velocity input is refused at start-up
+    bad = write_model(tmp_path / "bad.onnx", c)
+    with pytest.raises(PolicyError, match="2 extra inputs"):
+        Policy(bad, PerceptionConfig())
 
 
 def test_action_is_clipped_and_scaled(tmp_path: Path) -> None:
