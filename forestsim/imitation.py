@@ -40,6 +40,10 @@ class ImitationConfig:
     expert_margin_m: float = 0.15
     eval_episodes: int = 100
     seed: int = 7
+    # continue from an earlier student (its weights); its rounds then start at beta_start
+    init_from: str | None = None
+    action_noise: float = 0.0  # Gaussian noise on the flown command: visit more states
+    beta_start: float = 1.0
 
 
 def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) -> Path:
@@ -70,6 +74,8 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
     model = PPO(policy_cls, venv, device="cpu", seed=icfg.seed,
                 policy_kwargs=policy_kwargs(train_cfg, act_fn))
     pol = model.policy
+    if icfg.init_from:
+        pol.load_state_dict(PPO.load(icfg.init_from, device="cpu").policy.state_dict())
     actor_params = (list(pol.mlp_extractor.policy_net.parameters())
                     + list(pol.action_net.parameters()))
     opt = torch.optim.Adam(actor_params, lr=icfg.learning_rate)
@@ -96,7 +102,7 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
     best = -1.0
     t0 = time.time()
     for rnd in range(icfg.rounds):
-        beta = icfg.beta_decay ** rnd
+        beta = icfg.beta_start * icfg.beta_decay ** rnd
         steps = 0
         outcomes: list[int] = []
         while steps < icfg.decisions_per_round:
@@ -107,6 +113,7 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
             data_act.append(label.astype(np.float32))
             use_expert = rng.random(icfg.n_envs) < beta
             a = np.where(use_expert[:, None], label, student(obs)) if beta < 1 else label
+            a = a + rng.normal(0.0, icfg.action_noise, a.shape) if icfg.action_noise else a
             world.step(a)
             steps += icfg.n_envs
             for i in np.nonzero(world.outcome != RUNNING)[0]:
