@@ -116,9 +116,11 @@ def cmd_export(a: argparse.Namespace) -> int:
     from forestsim.export import export_onnx, max_abs_difference
     from forestsim.train import TrainConfig
 
-    ckpt = Path(a.checkpoint)
-    if not ckpt.exists():
-        raise UserError(f"checkpoint not found: {ckpt}")
+    ckpts = [Path(c) for c in a.checkpoint]
+    for c in ckpts:
+        if not c.exists():
+            raise UserError(f"checkpoint not found: {c}")
+    ckpt = ckpts[0]
     cfg_file = next((p for p in (ckpt.parent / "config.yaml", ckpt.parent.parent / "config.yaml")
                      if p.exists()), None)
     train_cfg: dict = {}
@@ -128,9 +130,10 @@ def cmd_export(a: argparse.Namespace) -> int:
         train_cfg = meta.get("train", {})
         commit = meta.get("commit", "unknown")
     tc = TrainConfig(**train_cfg) if train_cfg else TrainConfig()
-    contract = export_onnx(ckpt, a.out, tc.world_config(), commit=commit, seed=tc.seed,
+    member = ckpts if len(ckpts) > 1 else ckpt
+    contract = export_onnx(member, a.out, tc.world_config(), commit=commit, seed=tc.seed,
                            train_config=train_cfg or None)
-    diff = max_abs_difference(ckpt, a.out)
+    diff = max_abs_difference(member, a.out)
     print(f"exported {a.out}: {contract.n_beams} beams, {contract.decision_rate_hz:g} Hz, "
           f"max |torch - onnx| = {diff:.2e}")
     return 0 if diff <= 1e-5 else 1
@@ -203,8 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=cmd_evaluate)
 
-    x = sub.add_parser("export", help="SB3 checkpoint -> ONNX with the policy contract")
-    x.add_argument("checkpoint")
+    x = sub.add_parser("export", help="SB3 checkpoint(s) -> ONNX with the policy contract")
+    x.add_argument("checkpoint", nargs="+",
+                   help="SB3 .zip; several = an ensemble (mean of their actions)")
     x.add_argument("--out", required=True)
     x.set_defaults(func=cmd_export)
 

@@ -64,15 +64,60 @@ def actor_module(model: Any):
     return Actor().eval()
 
 
-def export_onnx(model_path: str | Path, out_path: str | Path, world: WorldConfig,
+def ensemble_module(models: list[Any]):
+    """Several actors, one policy: the mean of their (clipped) actions. Why: students
+    trained independently make different mistakes, and averaging them cancels many."""
+    import torch
+
+    actors = torch.nn.ModuleList([actor_module(m) for m in models])
+
+    class Ensemble(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.actors = actors
+
+        def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            return torch.stack([a(obs) for a in self.actors]).mean(0)
+
+    return Ensemble().eval()
+
+
+def _as_list(p: str | Path | list) -> list[Path]:
+    return [Path(x) for x in p] if isinstance(p, list | tuple) else [Path(p)]
+
+
+def training_steps(path: Path, model: Any) -> int:
+    """PPO's own step count, or — for a DAgger student, which PPO never stepped — the
+    number of labelled decisions it learned from (from its run's evals.jsonl)."""
+    if model.num_timesteps:
+        return int(model.num_timesteps)
+    evals = path.parent / "evals.jsonl"
+    if evals.exists():
+        lines = evals.read_text().strip().splitlines()
+        if lines:
+            return int(json.loads(lines[-1]).get("samples", 0))
+    return 0
+
+
+def load_actor(model_path: str | Path | list) -> tuple[Any, list[Any], int]:
+    """(torch module, the SB3 models, total training steps) for one checkpoint or several."""
+    from stable_baselines3 import PPO
+
+    paths = _as_list(model_path)
+    models = [PPO.load(str(p), device="cpu") for p in paths]
+    steps = sum(training_steps(p, m) for p, m in zip(paths, models))
+    module = actor_module(models[0]) if len(models) == 1 else ensemble_module(models)
+    return module, models, steps
+
+
+def export_onnx(model_path: str | Path | list, out_path: str | Path, world: WorldConfig,
                 *, commit: str = "unknown", seed: int = 0,
                 train_config: dict | None = None) -> PolicyContract:
     import onnx
     import torch
-    from stable_baselines3 import PPO
 
-    model = PPO.load(str(model_path), device="cpu")
-    actor = actor_module(model)
+    actor, models, steps = load_actor(model_path)
+    model = models[0]
     n_obs = int(model.observation_space.shape[0]) - int(getattr(model.policy, "n_privileged", 0))
     n_beams = n_obs - (2 if world.observe_velocity else 0)
     dummy = torch.zeros(1, n_obs, dtype=torch.float32)
@@ -83,13 +128,14 @@ def export_onnx(model_path: str | Path, out_path: str | Path, world: WorldConfig
         dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}}, opset_version=17,
         dynamo=False,
     )
-    contract = contract_for(world, commit=commit, seed=seed, steps=int(model.num_timesteps),
-                            n_beams=n_beams)
+    contract = contract_for(world, commit=commit, seed=seed, steps=steps, n_beams=n_beams)
     proto = onnx.load(str(out))
     meta = contract.to_metadata()
     meta["forestsim.world"] = json.dumps(world.to_dict())
     if train_config is not None:
         meta["forestsim.train"] = json.dumps(train_config)
+    if len(models) > 1:
+        meta["forestsim.ensemble"] = json.dumps([str(p) for p in _as_list(model_path)])
     del proto.metadata_props[:]
     for k, v in meta.items():
         entry = proto.metadata_props.add()
@@ -100,15 +146,14 @@ def export_onnx(model_path: str | Path, out_path: str | Path, world: WorldConfig
     return contract
 
 
-def max_abs_difference(model_path: str | Path, onnx_path: str | Path, n: int = 256,
+def max_abs_difference(model_path: str | Path | list, onnx_path: str | Path, n: int = 256,
                        seed: int = 0) -> float:
     """Largest |torch − onnxruntime| over random observations in [−1, 1]."""
     import onnxruntime as ort
     import torch
-    from stable_baselines3 import PPO
 
-    model = PPO.load(str(model_path), device="cpu")
-    actor = actor_module(model)
+    actor, models, _ = load_actor(model_path)
+    model = models[0]
     n_in = int(model.observation_space.shape[0]) - int(getattr(model.policy, "n_privileged", 0))
     obs = np.random.default_rng(seed).uniform(-1, 1, (n, n_in)).astype(np.float32)
     with torch.no_grad():

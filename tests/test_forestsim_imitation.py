@@ -52,4 +52,18 @@ def test_dagger_round_trip_writes_a_student_that_exports(tmp_path):
     c = export_onnx(run / "best.zip", tmp_path / "s.onnx", tc.world_config())
     assert c.obs_extra == "body_velocity_xy"
     assert max_abs_difference(run / "best.zip", tmp_path / "s.onnx") <= 1e-5
+    assert c.training_steps == 2 * 512  # a DAgger student counts its labelled decisions
+    # an ensemble of two students is one ONNX file whose action is their mean
+    import onnxruntime as ort
+
+    members = [run / "best.zip", run / "latest.zip"]
+    c2 = export_onnx(members, tmp_path / "e.onnx", tc.world_config())
+    assert c2.training_steps == 2 * 2 * 512
+    assert max_abs_difference(members, tmp_path / "e.onnx") <= 1e-5
+    obs = np.random.default_rng(0).uniform(-1, 1, (8, 362)).astype(np.float32)
+    one = ort.InferenceSession(str(tmp_path / "s.onnx")).run(None, {"obs": obs})[0]
+    both = ort.InferenceSession(str(tmp_path / "e.onnx")).run(None, {"obs": obs})[0]
+    export_onnx(run / "latest.zip", tmp_path / "l.onnx", tc.world_config())
+    other = ort.InferenceSession(str(tmp_path / "l.onnx")).run(None, {"obs": obs})[0]
+    np.testing.assert_allclose(both, (one + other) / 2, atol=1e-5)
     assert RUNNING == 0
