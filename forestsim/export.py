@@ -91,6 +91,9 @@ def training_steps(path: Path, model: Any) -> int:
     number of labelled decisions it learned from (from its run's evals.jsonl)."""
     if model.num_timesteps:
         return int(model.num_timesteps)
+    best = path.parent / "best.json"
+    if path.name == "best.zip" and best.exists():
+        return int(json.loads(best.read_text()).get("samples", 0))
     evals = path.parent / "evals.jsonl"
     if evals.exists():
         lines = evals.read_text().strip().splitlines()

@@ -136,8 +136,8 @@ def test_not_a_model_and_missing_file(tmp_path: Path) -> None:
         Policy(tmp_path / "nope.onnx")
 
 
-def test_placeholder_tool_reproduces_the_shipped_file(tmp_path: Path) -> None:
-    """The committed placeholder is what the tool writes (unless the lead replaced it)."""
+def test_placeholder_tool_writes_a_loadable_reflex_policy(tmp_path: Path) -> None:
+    """The placeholder tool (a hand-written reflex, for tests and bring-up) still works."""
     import subprocess
     import sys
 
@@ -145,7 +145,9 @@ def test_placeholder_tool_reproduces_the_shipped_file(tmp_path: Path) -> None:
     repo = Path(__file__).resolve().parents[1]
     subprocess.run([sys.executable, str(repo / "tools" / "make_placeholder_policy.py"), str(out)],
                    check=True, capture_output=True, timeout=60)
+    p = Policy(out, PerceptionConfig())
+    assert p.contract.created_by == "placeholder"
+    f, _ = p.act(np.ones(360, dtype=np.float32))
+    assert f > 0.5
     shipped = Policy(SHIPPED_POLICY, PerceptionConfig())
-    if shipped.contract.created_by != "placeholder":
-        pytest.skip("the trained policy has replaced the placeholder")
-    assert out.read_bytes() == SHIPPED_POLICY.read_bytes()
+    assert shipped.contract.created_by == "forestsim"  # the drone flies the trained one
