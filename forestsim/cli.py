@@ -16,6 +16,18 @@ class UserError(Exception):
     """A problem with the user's input: printed as one line, exit status 2."""
 
 
+def _run_meta(checkpoint: str | Path) -> dict:
+    """The ``config.yaml`` of the run a checkpoint belongs to (beside it, or one level up
+    for ``checkpoints/step_N.zip``); empty when there is none."""
+    ckpt = Path(checkpoint)
+    for cfg_file in (ckpt.parent / "config.yaml", ckpt.parent.parent / "config.yaml"):
+        if cfg_file.exists():
+            import yaml
+
+            return yaml.safe_load(cfg_file.read_text()) or {}
+    return {}
+
+
 def _world_for(policy: str | None, overrides: list[str], clean_sensor: bool) -> WorldConfig:
     """The world a policy was trained in (from its ONNX metadata), with overrides."""
     from dataclasses import replace
@@ -32,13 +44,7 @@ def _world_for(policy: str | None, overrides: list[str], clean_sensor: bool) -> 
         if "forestsim.world" in meta:
             world = json.loads(meta["forestsim.world"])
     elif policy and policy.endswith(".zip"):
-        cfg_file = Path(policy).parent / "config.yaml"
-        if not cfg_file.exists():
-            cfg_file = Path(policy).parent.parent / "config.yaml"
-        if cfg_file.exists():
-            import yaml
-
-            world = (yaml.safe_load(cfg_file.read_text()) or {}).get("train", {}).get("world", {})
+        world = _run_meta(policy).get("train", {}).get("world", {})
     tc = TrainConfig(world=world)
     for item in overrides:
         tc = tc.override(item if item.startswith("world.") else "world." + item)
@@ -111,8 +117,6 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
 
 
 def cmd_export(a: argparse.Namespace) -> int:
-    import yaml
-
     from forestsim.export import export_onnx, max_abs_difference
     from forestsim.train import TrainConfig
 
@@ -121,14 +125,9 @@ def cmd_export(a: argparse.Namespace) -> int:
         if not c.exists():
             raise UserError(f"checkpoint not found: {c}")
     ckpt = ckpts[0]
-    cfg_file = next((p for p in (ckpt.parent / "config.yaml", ckpt.parent.parent / "config.yaml")
-                     if p.exists()), None)
-    train_cfg: dict = {}
-    commit = "unknown"
-    if cfg_file is not None:
-        meta = yaml.safe_load(cfg_file.read_text()) or {}
-        train_cfg = meta.get("train", {})
-        commit = meta.get("commit", "unknown")
+    meta = _run_meta(ckpt)
+    train_cfg: dict = meta.get("train", {})
+    commit = meta.get("commit", "unknown")
     tc = TrainConfig(**train_cfg) if train_cfg else TrainConfig()
     member = ckpts if len(ckpts) > 1 else ckpt
     contract = export_onnx(member, a.out, tc.world_config(), commit=commit, seed=tc.seed,

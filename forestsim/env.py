@@ -144,7 +144,8 @@ class ForestVecEnv(VecEnv):
         self._len += 1
         done = term | trunc
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-        for i in np.nonzero(done)[0]:
+        finished = np.nonzero(done)[0]
+        for i in finished:
             info = episode_info(self.world, i)
             info["terminal_observation"] = obs[i].copy()
             info["TimeLimit.truncated"] = bool(trunc[i] and not term[i])
@@ -152,7 +153,8 @@ class ForestVecEnv(VecEnv):
             info["is_success"] = info["outcome"] == "success"
             infos[i] = info
             self._new_forest(i)
-            obs[i] = env_observation(self.world)[i]
+        if len(finished):  # the first observation of each new episode, in one pass
+            obs[finished] = env_observation(self.world)[finished]
         assert (self.world.outcome == RUNNING).all()
         return obs, rew.astype(np.float32), done, infos
 

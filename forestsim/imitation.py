@@ -53,7 +53,7 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
     from forestsim.env import TRAIN_DOMAIN, ForestVecEnv, env_observation
     from forestsim.evaluate import evaluate
     from forestsim.expert import expert_actions
-    from forestsim.train import policy_kwargs
+    from forestsim.train import actor_parameters, policy_class, policy_kwargs
     from forestsim.world import RUNNING
 
     torch.set_num_threads(train_cfg.torch_threads)
@@ -65,25 +65,19 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
          "started": time.time()}, sort_keys=False))
 
     venv = ForestVecEnv(icfg.n_envs, world_cfg, seed=icfg.seed)
-    act_fn = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}[train_cfg.activation]
-    policy_cls: object = "MlpPolicy"
-    if world_cfg.critic_state:
-        from forestsim.networks import AsymmetricActorCriticPolicy
-
-        policy_cls = AsymmetricActorCriticPolicy
-    model = PPO(policy_cls, venv, device="cpu", seed=icfg.seed,
-                policy_kwargs=policy_kwargs(train_cfg, act_fn))
+    model = PPO(policy_class(train_cfg), venv, device="cpu", seed=icfg.seed,
+                policy_kwargs=policy_kwargs(train_cfg))
     pol = model.policy
     if icfg.init_from:
         pol.load_state_dict(PPO.load(icfg.init_from, device="cpu").policy.state_dict())
-    actor_params = (list(pol.mlp_extractor.policy_net.parameters())
-                    + list(pol.action_net.parameters()))
-    opt = torch.optim.Adam(actor_params, lr=icfg.learning_rate)
+    opt = torch.optim.Adam(actor_parameters(pol), lr=icfg.learning_rate)
+
+    def action_mean(x):
+        return pol.action_net(pol.mlp_extractor.forward_actor(pol.pi_features_extractor(x)))
 
     def student(obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            x = torch.as_tensor(obs, dtype=torch.float32)
-            mean = pol.action_net(pol.mlp_extractor.forward_actor(pol.pi_features_extractor(x)))
+            mean = action_mean(torch.as_tensor(obs, dtype=torch.float32))
         return np.clip(mean.numpy(), -1.0, 1.0)
 
     world = venv.world
@@ -126,9 +120,7 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
             perm = torch.randperm(n)
             for k in range(0, n, icfg.batch_size):
                 j = perm[k:k + icfg.batch_size]
-                mean = pol.action_net(pol.mlp_extractor.forward_actor(
-                    pol.pi_features_extractor(X[j])))
-                loss = torch.nn.functional.mse_loss(mean, Y[j])
+                loss = torch.nn.functional.mse_loss(action_mean(X[j]), Y[j])
                 opt.zero_grad()
                 loss.backward()
                 opt.step()

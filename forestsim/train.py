@@ -132,7 +132,19 @@ def git_commit() -> str:
         return "unknown"
 
 
-def policy_kwargs(cfg: TrainConfig, act) -> dict[str, Any]:
+def policy_class(cfg: TrainConfig) -> Any:
+    """SB3's MlpPolicy, or the asymmetric actor-critic when the critic gets extra state."""
+    if cfg.world_config().critic_state:
+        from forestsim.networks import AsymmetricActorCriticPolicy
+
+        return AsymmetricActorCriticPolicy
+    return "MlpPolicy"
+
+
+def policy_kwargs(cfg: TrainConfig) -> dict[str, Any]:
+    import torch
+
+    act = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}[cfg.activation]
     kw: dict[str, Any] = {
         "net_arch": {"pi": list(cfg.pi_layers), "vf": list(cfg.vf_layers)},
         "activation_fn": act, "log_std_init": cfg.log_std_init,
@@ -151,6 +163,12 @@ def policy_kwargs(cfg: TrainConfig, act) -> dict[str, Any]:
     elif cfg.features != "mlp":
         raise ValueError(f"features must be 'mlp' or 'cnn', got {cfg.features!r}")
     return kw
+
+
+def actor_parameters(policy: Any) -> list[Any]:
+    """The weights that make the action mean (policy MLP and action head)."""
+    return list(policy.mlp_extractor.policy_net.parameters()) + list(
+        policy.action_net.parameters())
 
 
 def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
@@ -176,32 +194,25 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
     elif cfg.normalize_reward:
         venv = VecNormalize(venv, norm_obs=False, norm_reward=True, gamma=cfg.gamma)
 
-    act = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh}[cfg.activation]
     if resume:
         model = PPO.load(str(run / "latest.zip"), env=venv, device="cpu")
     else:
-        policy_cls: Any = "MlpPolicy"
-        if world_cfg.critic_state:
-            from forestsim.networks import AsymmetricActorCriticPolicy
-
-            policy_cls = AsymmetricActorCriticPolicy
         model = PPO(
-            policy_cls, venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
+            policy_class(cfg), venv, n_steps=cfg.n_steps, batch_size=cfg.batch_size,
             n_epochs=cfg.n_epochs, learning_rate=cfg.learning_rate, gamma=cfg.gamma,
             gae_lambda=cfg.gae_lambda, clip_range=cfg.clip_range, ent_coef=cfg.ent_coef,
             vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm, seed=cfg.seed,
             use_sde=cfg.use_sde, sde_sample_freq=cfg.sde_sample_freq, target_kl=cfg.target_kl,
             device="cpu", verbose=0,
             tensorboard_log=str(run / "tb") if cfg.tensorboard else None,
-            policy_kwargs=policy_kwargs(cfg, act),
+            policy_kwargs=policy_kwargs(cfg),
         )
 
     if cfg.init_from and not resume:
         src = PPO.load(cfg.init_from, device="cpu")
         model.policy.load_state_dict(src.policy.state_dict())
         print(f"initialised from {cfg.init_from}", flush=True)
-    actor_params = (list(model.policy.mlp_extractor.policy_net.parameters())
-                    + list(model.policy.action_net.parameters()))
+    actor_params = actor_parameters(model.policy)
 
     class Periodic(BaseCallback):
         """Checkpoints and held-out evaluation; keeps ``best.zip``."""

@@ -73,7 +73,8 @@ class BatchWorld:
         self.t30_s = np.full(n, np.nan)
         self.path30_m = np.full(n, np.nan)
         self.rngs: list[np.random.Generator] = [np.random.default_rng(i) for i in range(n)]
-        self.last_rev: Revolution | None = None
+        self.last_rev: Revolution | None = None  # the latest revolution, for worlds
+        self.last_rev_idx = np.zeros(0, dtype=np.int64)  # ... last_rev_idx
 
     # ------------------------------------------------------------------ reset
     def reset_env(self, i: int, seed: np.random.SeedSequence | int) -> None:
