@@ -30,6 +30,7 @@ from .errors import LidarDisconnected, LidarTimeout, PortError, RPLidarError
 from .scan import Scan
 from .session import (
     DeviceState,
+    DeviceView,
     Drain,
     Expect,
     Script,
@@ -66,7 +67,7 @@ class _SerialProtocol(asyncio.Protocol):
         self.owner._rx_event.set()
 
 
-class AsyncLidar:
+class AsyncLidar(DeviceView):
     """An asyncio RPLIDAR session; see the module docstring."""
 
     def __init__(self, port: str, baud: int | None = None, mode: str | int = "typical",
@@ -91,22 +92,6 @@ class AsyncLidar:
         self._pending: list[Scan] = []
         self._last_ok = time.monotonic()
         self._rx_t = 0.0
-
-    @property
-    def stats(self):
-        return self.proto.stats
-
-    @property
-    def info(self) -> P.DeviceInfo | None:
-        return self.device.info
-
-    @property
-    def health(self) -> P.Health | None:
-        return self.device.health
-
-    @property
-    def modes(self) -> list[P.ScanMode]:
-        return self.device.modes
 
     async def __aenter__(self) -> AsyncLidar:
         await self.connect()

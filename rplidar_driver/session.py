@@ -260,3 +260,28 @@ def restart_script(proto: LidarProtocol, state: DeviceState, mode: P.ScanMode,
     yield Sleep(0.05)
     yield Drain(0.05, 1.0)
     return (yield from start_scan_script(proto, state, mode, motor_pwm))
+
+
+class DeviceView:
+    """Read-only views that both transports (:class:`~rplidar_driver.Lidar`,
+    :class:`~rplidar_driver.AsyncLidar`) expose over their ``proto`` and ``device``."""
+
+    proto: LidarProtocol
+    device: DeviceState
+
+    @property
+    def stats(self):
+        """Counters: bytes skipped, checksum failures, resyncs, samples, revolutions, ..."""
+        return self.proto.stats
+
+    @property
+    def info(self) -> P.DeviceInfo | None:
+        return self.device.info
+
+    @property
+    def health(self) -> P.Health | None:
+        return self.device.health
+
+    @property
+    def modes(self) -> list[P.ScanMode]:
+        return self.device.modes

@@ -30,6 +30,7 @@ from .errors import LidarDisconnected, PortError, RPLidarError
 from .scan import Scan
 from .session import (
     DeviceState,
+    DeviceView,
     Drain,
     Expect,
     Script,
@@ -52,7 +53,7 @@ log = logging.getLogger("rplidar_driver")
 READ_COALESCE_S = 0.025
 
 
-class Lidar:
+class Lidar(DeviceView):
     """A blocking RPLIDAR session. Opening the port and the connect sequence happen in
     :meth:`connect` (called by ``__enter__``), never in ``__init__``."""
 
@@ -74,23 +75,6 @@ class Lidar:
         self._rx_t = 0.0
 
     # -- public API -----------------------------------------------------------------------------
-    @property
-    def stats(self):
-        """Counters: bytes skipped, checksum failures, resyncs, samples, revolutions, ..."""
-        return self.proto.stats
-
-    @property
-    def info(self) -> P.DeviceInfo | None:
-        return self.device.info
-
-    @property
-    def health(self) -> P.Health | None:
-        return self.device.health
-
-    @property
-    def modes(self) -> list[P.ScanMode]:
-        return self.device.modes
-
     def __enter__(self) -> Lidar:
         self.connect()
         return self

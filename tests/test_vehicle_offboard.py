@@ -6,34 +6,17 @@ from __future__ import annotations
 
 import asyncio
 import math
-import socket
-import time
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
+from vehicle_helpers import free_udp_port, wait_state
 
 from flightd.vehicle import Vehicle
 from forestsim.sitl.px4 import Px4Process
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run(coro, timeout=40.0):
     return asyncio.run(asyncio.wait_for(coro, timeout))
-
-
-async def wait_state(vehicle: Vehicle, pred, timeout: float):
-    deadline = time.monotonic() + timeout
-    async for st in vehicle.states():
-        if pred(st):
-            return st
-        if time.monotonic() > deadline:
-            raise AssertionError(f"state condition not met in {timeout} s; last {st}")
-    raise AssertionError("state stream ended")
 
 
 async def airborne(px4: Px4Process) -> Vehicle:
