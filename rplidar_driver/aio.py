@@ -6,10 +6,15 @@
         async for scan in lidar.scans():
             ...
 
-Runs the same sans-IO session scripts as the blocking :class:`~rplidar_driver.Lidar`. The
-serial protocol callback only appends bytes to a buffer; the consumer decodes whatever has
-accumulated every ``coalesce_s`` (25 ms), so a 16 k samples/s stream costs ~40 decode
-calls per second regardless of how the OS splits the reads.
+Runs the same sans-IO session scripts as the blocking :class:`~rplidar_driver.Lidar`.
+
+Why it is cheap: waking the event loop is what costs CPU, not decoding. So while streaming
+the transport stops watching the port as soon as a read drains it, and the consumer wakes
+*when the next revolution should be complete* (the last revolution's end plus the measured
+revolution period plus about a packet), decodes everything that accumulated in one call and
+re-arms the port. A 10 Hz scan costs about one wake-up per revolution however the OS splits
+the bytes; if the revolution is not complete yet it polls every ``coalesce_s`` (10 ms), so a
+revolution is delivered at most ~10 ms after its last packet arrived.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ from . import protocol as P
 from .capture import CaptureWriter
 from .core import LidarProtocol, Revolution
 from .errors import LidarDisconnected, LidarTimeout, PortError, RPLidarError
+from .pacing import RevolutionPacer
 from .scan import Scan
 from .session import (
     DeviceState,
@@ -48,6 +54,10 @@ from .session import (
 
 log = logging.getLogger("rplidar_driver")
 
+# serial_asyncio_fast reads at most this many bytes per readiness event; a read this long
+# may have left more behind in the OS buffer
+_READ_CHUNK = 1024
+
 
 class _SerialProtocol(asyncio.Protocol):
     def __init__(self, owner: AsyncLidar) -> None:
@@ -61,6 +71,11 @@ class _SerialProtocol(asyncio.Protocol):
         o = self.owner
         o._rx += data
         o._rx_event.set()
+        # streaming: a short read means the OS buffer is drained; stop watching the fd until
+        # the consumer's next coalescing tick (``AsyncLidar._resume_reading``), so the loop
+        # wakes ~40 times a second instead of once per USB/pty chunk
+        if o._throttle and self.transport is not None and len(data) < _READ_CHUNK:
+            self.transport.pause_reading()
 
     def connection_lost(self, exc: Exception | None) -> None:
         self.owner._lost = exc or ConnectionError("port closed")
@@ -72,7 +87,7 @@ class AsyncLidar(DeviceView):
 
     def __init__(self, port: str, baud: int | None = None, mode: str | int = "typical",
                  motor_pwm: int | None = None, *, timeout: float = 0.5,
-                 watchdog_s: float = 2.0, coalesce_s: float = 0.025,
+                 watchdog_s: float = 2.0, coalesce_s: float = 0.01,
                  capture: CaptureWriter | None = None) -> None:
         self.port = port
         self.baud = baud
@@ -88,8 +103,10 @@ class AsyncLidar(DeviceView):
         self._transport: serial_asyncio_fast.SerialTransport | None = None
         self._rx = bytearray()
         self._rx_event = asyncio.Event()
+        self._throttle = False
         self._lost: Exception | None = None
         self._pending: list[Scan] = []
+        self._pacer = RevolutionPacer(coalesce_s)
         self._last_ok = time.monotonic()
         self._rx_t = 0.0
 
@@ -232,8 +249,14 @@ class AsyncLidar(DeviceView):
             self.capture.write_rx(data, self._rx_t)
         return data
 
+    def _resume_reading(self) -> None:
+        if self._transport is not None:
+            with contextlib.suppress(Exception):
+                self._transport.resume_reading()
+
     async def _wait_rx(self, timeout: float) -> bytes:
         self._check_lost()
+        self._resume_reading()
         if not self._rx:
             with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(self._rx_event.wait(), timeout)
@@ -314,10 +337,12 @@ class AsyncLidar(DeviceView):
                 if isinstance(ev, Revolution):
                     out.append(ev.scan)
             if out:
+                self._pacer.delivered(out)
                 return out
-            # streaming: sleep one coalescing period, then decode all that arrived (no
-            # per-read wake-ups); only wait on the event when the line is quiet
-            await asyncio.sleep(self.coalesce_s)
+            # streaming: sleep until the next revolution should be complete, then decode all
+            # that arrived in one call; only wait on the event when the line is quiet
+            self._throttle = True
+            await asyncio.sleep(self._pacer.next_wait(self.mode))
             self._check_lost()
             data = self._take_rx() if self._rx else await self._wait_rx(0.1)
             now = time.monotonic()

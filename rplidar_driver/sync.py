@@ -27,6 +27,7 @@ from . import protocol as P
 from .capture import CaptureWriter
 from .core import LidarProtocol, Revolution
 from .errors import LidarDisconnected, PortError, RPLidarError
+from .pacing import RevolutionPacer
 from .scan import Scan
 from .session import (
     DeviceState,
@@ -47,10 +48,8 @@ from .session import (
 
 log = logging.getLogger("rplidar_driver")
 
-#: After a short read, wait this long before reading again so a live stream is decoded in
-#: chunks of ~500 bytes (CPU: one decode call per ~25 ms, not per byte; a revolution
-#: takes 100 ms, so the added latency is small).
-READ_COALESCE_S = 0.025
+#: While streaming, poll this often when a revolution is late (see :mod:`.pacing`).
+READ_POLL_S = 0.01
 
 
 class Lidar(DeviceView):
@@ -72,6 +71,7 @@ class Lidar(DeviceView):
         self.mode: P.ScanMode | None = None
         self._ser: serial.Serial | None = None
         self._pending: list[Scan] = []
+        self._pacer = RevolutionPacer(READ_POLL_S)
         self._rx_t = 0.0
 
     # -- public API -----------------------------------------------------------------------------
@@ -299,13 +299,15 @@ class Lidar(DeviceView):
                 if isinstance(ev, Revolution):
                     out.append(ev.scan)
             if out:
+                self._pacer.delivered(out)
                 return out
+            # sleep until the next revolution should be complete, then decode all that
+            # arrived in one call (one wake-up per revolution, not per USB packet)
+            time.sleep(self._pacer.next_wait(self.mode))
             data = self._read()
             now = time.monotonic()
             if data:
                 self.proto.receive_data(data, self._rx_t)
-                if len(data) < 512:
-                    time.sleep(READ_COALESCE_S)
             last = self.proto.last_valid_sample_time
             if last is not None and time.time() - last < self.watchdog_s:
                 self._last_ok = now
