@@ -76,6 +76,16 @@ class DroneConfig:
     # latency of driver, daemon and link; the previous command holds meanwhile).
     velocity_tau_range_s: tuple[float, float] | None = None
     max_action_delay_steps: int = 0
+    # "paper": eqs. (1)–(3) — the (lagged) request drives an acceleration clamped to
+    # max_acc. "px4": the real stack's chain — flightd limits the *command's* change to
+    # max_acc per decision (flightd.safety), then PX4 tracks the command with a first-order
+    # lag (velocity_tau_s) and no further limit. With the same lag, "px4" responds later:
+    # the lag comes on top of the ramp instead of hiding under it.
+    vehicle: str = "paper"
+
+    def __post_init__(self) -> None:
+        if self.vehicle not in ("paper", "px4"):
+            raise ValueError(f"drone.vehicle must be 'paper' or 'px4', not {self.vehicle!r}")
 
 
 @dataclass(frozen=True)

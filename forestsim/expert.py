@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from forestsim.planner import CostMap, PlanConfig, plan
 from forestsim.world import BatchWorld
 
 
@@ -31,9 +32,37 @@ def candidate_commands(n_dirs: int = 19, speeds: tuple[float, ...] = (0.35, 0.7,
 CANDIDATES = candidate_commands()
 
 
+class Planner:
+    """Cost-to-go maps (:mod:`forestsim.planner`) of the forests a batch is flying, made
+    once per episode: a world gets a new map when its forest changed."""
+
+    def __init__(self, cfg: PlanConfig | None = None) -> None:
+        self.cfg = cfg or PlanConfig()
+        self.maps: dict[int, CostMap] = {}
+        self._keys: dict[int, tuple[float, float]] = {}
+
+    def maps_for(self, world: BatchWorld) -> list[CostMap]:
+        t, dc = world.cfg.task, world.cfg.drone
+        out = []
+        for i in range(world.n):
+            key = (float(world.tree_xy[i].sum()), float(world.tree_r[i].sum()))
+            if self._keys.get(i) != key:
+                xy, r = world.forest_of(i)
+                self.maps[i] = plan(xy, r, t.goal_x_m, t.corridor_half_width_m,
+                                    dc.drone_radius_m, self.cfg)
+                self._keys[i] = key
+            out.append(self.maps[i])
+        return out
+
+
 def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.1,
-                   margin_m: float = 0.25) -> np.ndarray:
-    """Best command (in [−1, 1]², body = world frame) for every world in the batch."""
+                   margin_m: float = 0.25, planner: Planner | None = None) -> np.ndarray:
+    """Best command (in [−1, 1]², body = world frame) for every world in the batch.
+
+    With a ``planner``, progress is measured on the forest's cost-to-go map (metres of
+    safe path saved) instead of along +x, and the rollouts include each world's velocity
+    lag (``world.tau_s``), so the labels fit the vehicle being flown.
+    """
     dc = world.cfg.drone
     n, C = world.n, len(CANDIDATES)
     H = round(horizon_s / step_s)
@@ -41,15 +70,33 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
     v = np.repeat(world.vel[:, None, :], C, axis=1)  # (n, C, 2)
     p = np.repeat(world.pos[:, None, :], C, axis=1)
     dv_max = dc.max_acc_m_s2 * step_s
+    lagged = planner is not None and bool((world.tau_s > 0).any())
+    if lagged:
+        vc = np.repeat(world.vcmd[:, None, :], C, axis=1)
+        with np.errstate(divide="ignore", over="ignore"):
+            lag = np.where(world.tau_s > 0,
+                           1.0 - np.exp(-step_s / np.maximum(world.tau_s, 1e-9)), 1.0)
+        lag = lag[:, None, None]
     tx, ty, tr = world.near_xy[..., 0], world.near_xy[..., 1], world.near_r  # (n, K)
     valid = tr > 0
     min_clear = np.full((n, C), np.inf)
     first_hit = np.full((n, C), H, dtype=np.int64)
+    px4 = dc.vehicle == "px4"
     for h in range(H):
-        dv = v_req - v
-        norm = np.hypot(dv[..., 0], dv[..., 1])
-        scale = np.minimum(1.0, dv_max / np.maximum(norm, 1e-9))
-        v = v + dv * scale[..., None]
+        if lagged and px4:  # the command ramps at max_acc, the vehicle lags behind it
+            dv = v_req - vc
+            norm = np.hypot(dv[..., 0], dv[..., 1])
+            vc = vc + dv * np.minimum(1.0, dv_max / np.maximum(norm, 1e-9))[..., None]
+            v = v + lag * (vc - v)
+        else:
+            if lagged:
+                vc = vc + lag * (v_req - vc)
+                dv = vc - v
+            else:
+                dv = v_req - v
+            norm = np.hypot(dv[..., 0], dv[..., 1])
+            scale = np.minimum(1.0, dv_max / np.maximum(norm, 1e-9))
+            v = v + dv * scale[..., None]
         p = p + v * step_s
         dx = p[..., 0:1] - tx[:, None, :]
         dy = p[..., 1:2] - ty[:, None, :]
@@ -58,7 +105,13 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
         newly = (clear <= 0.0) & (first_hit == H)
         first_hit[newly] = h
         min_clear = np.minimum(min_clear, clear)
-    progress = p[..., 0] - world.pos[:, 0:1]
+    if planner is not None:
+        maps = planner.maps_for(world)
+        progress = np.stack([
+            m.lookup(np.array([world.pos[i, 0]]), np.array([world.pos[i, 1]]))
+            - m.lookup(p[i, :, 0], p[i, :, 1]) for i, m in enumerate(maps)])
+    else:
+        progress = p[..., 0] - world.pos[:, 0:1]
     # only what the student can also see: no use of the lateral offset y
     score = progress - 4.0 * np.clip(margin_m - min_clear, 0.0, None)
     # a collision within the horizon: the later, the less bad — but always worse than safe

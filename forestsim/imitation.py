@@ -38,6 +38,9 @@ class ImitationConfig:
     beta_decay: float = 0.5
     expert_horizon_s: float = 1.5
     expert_margin_m: float = 0.15
+    # the expert measures progress on each forest's cost-to-go map (forestsim.planner) and
+    # models the vehicle's lag; without it, it stalls in dense patches (81.5 % vs 100 %)
+    expert_plan: bool = True
     eval_episodes: int = 100
     seed: int = 7
     # continue from an earlier student (its weights); its rounds then start at beta_start
@@ -52,7 +55,7 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
 
     from forestsim.env import TRAIN_DOMAIN, ForestVecEnv, env_observation
     from forestsim.evaluate import evaluate
-    from forestsim.expert import expert_actions
+    from forestsim.expert import Planner, expert_actions
     from forestsim.train import actor_parameters, policy_class, policy_kwargs
     from forestsim.world import RUNNING
 
@@ -81,6 +84,7 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
         return np.clip(mean.numpy(), -1.0, 1.0)
 
     world = venv.world
+    planner = Planner() if icfg.expert_plan else None
     rng = np.random.default_rng(icfg.seed)
     episode = np.zeros(icfg.n_envs, dtype=np.int64)
 
@@ -102,7 +106,7 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
         while steps < icfg.decisions_per_round:
             obs = env_observation(world)
             label = expert_actions(world, horizon_s=icfg.expert_horizon_s,
-                                   margin_m=icfg.expert_margin_m)
+                                   margin_m=icfg.expert_margin_m, planner=planner)
             data_obs.append(obs.copy())
             data_act.append(label.astype(np.float32))
             use_expert = rng.random(icfg.n_envs) < beta

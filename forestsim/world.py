@@ -231,18 +231,32 @@ class BatchWorld:
                              1.0)[:, None]
         max_steps = round(tc.max_time_s / dt)
         delayed = dc.max_action_delay_steps > 0
+        px4 = dc.vehicle == "px4"
+        step_dv = dc.max_acc_m_s2 * dt * cfg.action_repeat  # per decision
         for k in range(cfg.action_repeat):
             act = self.outcome == RUNNING
             if not act.any():
                 break
-            target = np.where((self.delay_steps > k)[:, None], self.prev_v_req, v_req) \
-                if delayed else v_req
-            self.vcmd = np.where(act[:, None], self.vcmd + alpha * (target - self.vcmd),
-                                 self.vcmd)
-            acc = (self.vcmd - self.vel) / dt
-            an = np.hypot(acc[:, 0], acc[:, 1])
-            big = an > dc.max_acc_m_s2
-            acc[big] *= (dc.max_acc_m_s2 / an[big])[:, None]
+            if px4:
+                # the daemon rate-limits the command once, when the decision takes effect;
+                # PX4 then tracks it with its lag and no further limit
+                now_on = act & (np.minimum(self.delay_steps, cfg.action_repeat - 1) == k)
+                if now_on.any():
+                    d = v_req - self.vcmd
+                    dn = np.hypot(d[:, 0], d[:, 1])
+                    sc = np.minimum(1.0, step_dv / np.maximum(dn, 1e-12))
+                    self.vcmd = np.where(now_on[:, None], self.vcmd + d * sc[:, None],
+                                         self.vcmd)
+                acc = alpha * (self.vcmd - self.vel) / dt
+            else:
+                target = np.where((self.delay_steps > k)[:, None], self.prev_v_req, v_req) \
+                    if delayed else v_req
+                self.vcmd = np.where(act[:, None], self.vcmd + alpha * (target - self.vcmd),
+                                     self.vcmd)
+                acc = (self.vcmd - self.vel) / dt
+                an = np.hypot(acc[:, 0], acc[:, 1])
+                big = an > dc.max_acc_m_s2
+                acc[big] *= (dc.max_acc_m_s2 / an[big])[:, None]
             acc[~act] = 0.0
             v_new = self.vel + acc * dt
             v_new[~act] = self.vel[~act]
