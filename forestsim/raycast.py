@@ -111,3 +111,115 @@ def cast_intervals(
     np.minimum.at(out, beam, t)
     out[out > range_max] = np.inf
     return out.reshape(S, M)
+
+
+# --------------------------------------------------------------------------------------
+# The same interval-pruned cast, compiled (numba, part of the ``sim`` extra). Why: the
+# numpy version spends most of its time building (tree, beam) pair arrays; a compiled loop
+# walks each tree's beams in place. Same formulas, same answer (tests compare both with
+# brute force); the numpy version stays the reference and the fallback without numba.
+try:
+    import numba as _numba
+except ImportError:  # pragma: no cover - numba is in the sim extra
+    _numba = None
+
+
+def _cast_linear_py(mid, move, origins, use_origins, angles, mount_deg, phase_deg, sign,
+                    res_deg, margin, txy, tr, range_max, out):  # pragma: no cover - compiled
+    S, M = angles.shape
+    K = tr.shape[1]
+    ux = np.empty(M)
+    uy = np.empty(M)
+    to_deg = 180.0 / np.pi
+    for s in range(S):
+        for j in range(M):
+            out[s, j] = np.inf
+            ux[j] = np.cos(angles[s, j])
+            uy[j] = np.sin(angles[s, j])
+        mx, my = mid[s, 0], mid[s, 1]
+        for k in range(K):
+            r = tr[s, k]
+            if r <= 0.0:
+                continue
+            cx, cy = txy[s, k, 0], txy[s, k, 1]
+            dx, dy = cx - mx, cy - my
+            d2 = dx * dx + dy * dy
+            reach = r + move[s]
+            lim = range_max + reach
+            if d2 >= lim * lim:
+                continue
+            d = np.sqrt(d2)
+            if d <= reach:  # the origin may be inside/at the tree: every beam
+                lo, cnt = 0, M
+            else:
+                phi = np.arctan2(dy, dx)
+                alpha = np.arcsin(min(reach / max(d, 1e-12), 1.0))
+                ia = (((phi - alpha) * to_deg - mount_deg[s]) * sign - phase_deg[s]) / res_deg
+                ib = (((phi + alpha) * to_deg - mount_deg[s]) * sign - phase_deg[s]) / res_deg
+                lo = int(np.floor(min(ia, ib) - margin))
+                cnt = min(int(np.ceil(max(ia, ib) + margin)) - lo + 1, M)
+            for q in range(cnt):
+                j = (lo + q) % M
+                if use_origins:
+                    ox, oy = origins[s, j, 0], origins[s, j, 1]
+                else:
+                    ox, oy = mx, my
+                wx, wy = cx - ox, cy - oy
+                b = wx * ux[j] + wy * uy[j]
+                qq = wx * wx + wy * wy - r * r
+                disc = b * b - qq
+                if disc < 0.0:
+                    continue
+                t = b - np.sqrt(disc)
+                if t >= 0.0 or qq < 0.0:
+                    t = max(t, 0.0)
+                    if t < out[s, j]:
+                        out[s, j] = t
+        for j in range(M):
+            if out[s, j] > range_max:
+                out[s, j] = np.inf
+
+
+_cast_linear = (_numba.njit(cache=True, nogil=True)(_cast_linear_py)
+                if _numba is not None else None)
+HAVE_COMPILED_CAST = _cast_linear is not None
+
+
+def cast_linear(
+    origin_mid: np.ndarray,
+    move_radius: np.ndarray,
+    sample_origins: np.ndarray | None,
+    angles_rad: np.ndarray,
+    mount_deg: np.ndarray,
+    phase_deg: np.ndarray,
+    sign: float,
+    res_deg: float,
+    index_margin: float,
+    tree_xy: np.ndarray,
+    tree_r: np.ndarray,
+    range_max: float,
+) -> np.ndarray:
+    """:func:`cast_intervals` for the sensor's linear angle layout — sample ``j`` of world
+    ``s`` nominally at body angle ``mount_deg[s] + sign·(phase_deg[s] + j·res_deg)`` —
+    compiled when numba is installed, else through :func:`cast_intervals`."""
+    S, M = angles_rad.shape
+    if _cast_linear is None:
+        def index_of_angle(a_rad: np.ndarray, world: np.ndarray) -> np.ndarray:
+            cw = (np.rad2deg(a_rad) - mount_deg[world]) * sign
+            return (cw - phase_deg[world]) / res_deg
+
+        return cast_intervals(origin_mid, move_radius, sample_origins, angles_rad,
+                              index_of_angle, index_margin, tree_xy, tree_r, range_max)
+    out = np.empty((S, M))
+    move = np.broadcast_to(np.asarray(move_radius, dtype=np.float64), (S,)).copy()
+    use = sample_origins is not None
+    origins = np.ascontiguousarray(sample_origins, dtype=np.float64) if use \
+        else np.zeros((1, 1, 2))
+    _cast_linear(np.ascontiguousarray(origin_mid, dtype=np.float64), move, origins, use,
+                 np.ascontiguousarray(angles_rad, dtype=np.float64),
+                 np.ascontiguousarray(mount_deg, dtype=np.float64),
+                 np.ascontiguousarray(phase_deg, dtype=np.float64), float(sign),
+                 float(res_deg), float(index_margin),
+                 np.ascontiguousarray(tree_xy, dtype=np.float64),
+                 np.ascontiguousarray(tree_r, dtype=np.float64), float(range_max), out)
+    return out

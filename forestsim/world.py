@@ -21,7 +21,7 @@ from flightd.frames import lidar_cw_to_body_ccw_deg
 from flightd.perception import PerceptionConfig, scan_to_observation
 from forestsim.config import WorldConfig
 from forestsim.forest import GridSpec, generate_forest
-from forestsim.raycast import cast_intervals
+from forestsim.raycast import cast_linear
 
 RUNNING, SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3, 4
 OUTCOMES = {RUNNING: "running", SUCCESS: "success", COLLISION: "collision",
@@ -167,15 +167,11 @@ class BatchWorld:
             origins, mid, move = None, now, 0.0
         sign = 1.0 if self.perception.upside_down else -1.0
 
-        def index_of_angle(a_rad: np.ndarray, world: np.ndarray) -> np.ndarray:
-            # nominal: body = mount + sign·cw, cw = phase + j·res
-            cw = (np.rad2deg(a_rad) - mount_true[world]) * sign
-            return (cw - phase[world]) / res
-
-        # true angles stray at most jitter/2 from nominal
+        # nominal: body = mount + sign·cw, cw = phase + j·res; true angles stray at most
+        # jitter/2 from nominal
         margin = 0.5 * sc.angle_jitter_deg / res + 1e-9
-        rng_m = cast_intervals(mid, move, origins, angles, index_of_angle, margin,
-                               xy, r, sc.range_max_m)
+        rng_m = cast_linear(mid, move, origins, angles, mount_true, phase, sign, res, margin,
+                            xy, r, sc.range_max_m)
         dist = np.where(np.isfinite(rng_m), rng_m, 0.0)
         if sc.noise_std_m > 0:
             g = np.sqrt(-2.0 * np.log(np.maximum(u[..., 2], 1e-12))) * np.cos(2 * np.pi * u[..., 3])

@@ -18,7 +18,7 @@ import forestsim.world
 from flightd.perception import PerceptionConfig
 from forestsim.config import WorldConfig, realistic_sensor
 from forestsim.forest import PAD_XY
-from forestsim.raycast import cast_brute, cast_intervals
+from forestsim.raycast import HAVE_COMPILED_CAST, cast_brute, cast_intervals, cast_linear
 from forestsim.world import BatchWorld
 
 M = 360
@@ -203,27 +203,41 @@ def test_world_revolution_matches_hand_reference_in_sensor_convention():
 
 @pytest.fixture
 def checked_cast(monkeypatch):
-    """Wrap the world's cast: every call must equal brute force on the same samples."""
+    """Wrap the world's cast: every call must equal brute force on the same samples, both
+    compiled (numba) and through the numpy reference (``cast_intervals``)."""
     calls = []
 
-    def wrapper(origin_mid, move_radius, sample_origins, angles_rad, index_of_angle,
-                index_margin, tree_xy, tree_r, range_max):
-        got = cast_intervals(origin_mid, move_radius, sample_origins, angles_rad,
-                             index_of_angle, index_margin, tree_xy, tree_r, range_max)
+    def wrapper(origin_mid, move_radius, sample_origins, angles_rad, mount_deg, phase_deg,
+                sign, res_deg, index_margin, tree_xy, tree_r, range_max):
+        got = cast_linear(origin_mid, move_radius, sample_origins, angles_rad, mount_deg,
+                          phase_deg, sign, res_deg, index_margin, tree_xy, tree_r, range_max)
+
+        def index_of_angle(a_rad, world):
+            return ((np.rad2deg(a_rad) - mount_deg[world]) * sign - phase_deg[world]) / res_deg
+
+        via_numpy = cast_intervals(origin_mid, move_radius, sample_origins, angles_rad,
+                                   index_of_angle, index_margin, tree_xy, tree_r, range_max)
         o = origin_mid if sample_origins is None else sample_origins
         m = tree_r > 0
         ref = cast_brute(o, angles_rad, np.where(m[..., None], tree_xy, PAD_XY),
                          np.where(m, tree_r, 0.0))
         ref = np.where(ref <= range_max, ref, np.inf)
         assert_same(got, ref)
+        assert_same(via_numpy, ref)
         if sample_origins is not None:  # every sample origin is within the move radius
             dist = np.hypot(*(sample_origins - origin_mid[:, None, :]).transpose(2, 0, 1))
             assert (dist <= np.asarray(move_radius).reshape(-1, 1) + 1e-9).all()
         calls.append(len(angles_rad))
         return got
 
-    monkeypatch.setattr(forestsim.world, "cast_intervals", wrapper)
+    monkeypatch.setattr(forestsim.world, "cast_linear", wrapper)
     return calls
+
+
+def test_the_compiled_cast_is_in_use():
+    """numba is part of the sim extra; without it the simulator falls back to numpy
+    (correct, several times slower)."""
+    assert HAVE_COMPILED_CAST
 
 
 @pytest.mark.parametrize("perception", [
