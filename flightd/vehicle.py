@@ -12,7 +12,8 @@ module turns MAVSDK into three things:
 * a handful of mode requests (offboard start/stop, hold, land, return) that raise
   :class:`VehicleCommandError` naming the refusal instead of returning result codes.
 
-Link loss: MAVSDK marks a system disconnected after ~2.4 s without HEARTBEAT; we additionally
+Link loss: MAVSDK marks a system disconnected ~3 s after the last HEARTBEAT (measured,
+``benchmarks/bench_vehicle_link.py``); we additionally
 mark the link down when no telemetry arrived for ``link_timeout_s`` (default 1.5 s), so the
 supervisor hears about it sooner. States then carry ``connected=False``. UDP links recover by
 themselves (MAVSDK keeps listening); serial links are re-opened after ``reopen_after_s``.
