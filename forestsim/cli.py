@@ -117,7 +117,12 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
 
 
 def cmd_export(a: argparse.Namespace) -> int:
+    from dataclasses import fields, replace
+
+    import yaml
+
     from forestsim.export import export_onnx, max_abs_difference
+    from forestsim.shield import ShieldConfig
     from forestsim.train import TrainConfig
 
     ckpts = [Path(c) for c in a.checkpoint]
@@ -130,9 +135,19 @@ def cmd_export(a: argparse.Namespace) -> int:
     commit = meta.get("commit", "unknown")
     tc = TrainConfig(**train_cfg) if train_cfg else TrainConfig()
     member = ckpts if len(ckpts) > 1 else ckpt
-    contract = export_onnx(member, a.out, tc.world_config(), commit=commit, seed=tc.seed,
-                           train_config=train_cfg or None)
-    diff = max_abs_difference(member, a.out)
+    shield = None
+    if a.shield or a.shield_set:
+        shield = ShieldConfig()
+        names = {f.name for f in fields(ShieldConfig)}
+        for item in a.shield_set or []:
+            key, _, raw = item.partition("=")
+            if key not in names or not raw:
+                raise UserError(f"unknown shield parameter {item!r} (known: {sorted(names)})")
+            shield = replace(shield, **{key: yaml.safe_load(raw)})
+    world = tc.world_config()
+    contract = export_onnx(member, a.out, world, commit=commit, seed=tc.seed,
+                           train_config=train_cfg or None, shield=shield)
+    diff = max_abs_difference(member, a.out, shield=shield, world=world)
     print(f"exported {a.out}: {contract.n_beams} beams, {contract.decision_rate_hz:g} Hz, "
           f"max |torch - onnx| = {diff:.2e}")
     return 0 if diff <= 1e-5 else 1
@@ -209,6 +224,10 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("checkpoint", nargs="+",
                    help="SB3 .zip; several = an ensemble (mean of their actions)")
     x.add_argument("--out", required=True)
+    x.add_argument("--shield", action="store_true",
+                   help="append the velocity shield (forestsim.shield) to the exported graph")
+    x.add_argument("--shield-set", action="append", metavar="KEY=VALUE",
+                   help="shield parameter (implies --shield), e.g. reaction_s=0.6")
     x.set_defaults(func=cmd_export)
 
     r = sub.add_parser("render", help="PNG or GIF of one evaluation flight")

@@ -56,12 +56,19 @@ class Planner:
 
 
 def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.1,
-                   margin_m: float = 0.25, planner: Planner | None = None) -> np.ndarray:
+                   margin_m: float = 0.25, planner: Planner | None = None,
+                   model_vehicle: bool = False) -> np.ndarray:
     """Best command (in [−1, 1]², body = world frame) for every world in the batch.
 
+    ``model_vehicle``: the rollouts include each world's velocity lag (``world.tau_s``)
+    and vehicle model (``drone.vehicle``), so the labels fit the vehicle being flown;
+    without it they assume the paper's bare acceleration limit.
     With a ``planner``, progress is measured on the forest's cost-to-go map (metres of
-    safe path saved) instead of along +x, and the rollouts include each world's velocity
-    lag (``world.tau_s``), so the labels fit the vehicle being flown.
+    safe path saved) instead of along +x. Measured: the planned expert is the better
+    *pilot* (100 % vs 81.5 % over 200 held-out forests; the myopic one stalls), but the
+    worse *teacher* — its choices depend on trunks the student cannot see, so the labels
+    are harder to imitate (DAgger loss 0.03 vs 0.01) and its students fly worse (85 % vs
+    93.5 %, same margin, 200 forests). DAgger therefore uses the myopic expert.
     """
     dc = world.cfg.drone
     n, C = world.n, len(CANDIDATES)
@@ -70,7 +77,7 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
     v = np.repeat(world.vel[:, None, :], C, axis=1)  # (n, C, 2)
     p = np.repeat(world.pos[:, None, :], C, axis=1)
     dv_max = dc.max_acc_m_s2 * step_s
-    lagged = planner is not None and bool((world.tau_s > 0).any())
+    lagged = model_vehicle and bool((world.tau_s > 0).any())
     if lagged:
         vc = np.repeat(world.vcmd[:, None, :], C, axis=1)
         with np.errstate(divide="ignore", over="ignore"):

@@ -1,10 +1,12 @@
 """``forestsim export``: SB3 checkpoint → ONNX of the deterministic actor, with the contract.
 
 The exported graph is ``obs (B, n_beams) float32 → action (B, 2) float32``: the policy
-MLP and action head (the Gaussian's mean), clipped to the action box [−1, 1] — the
-action the drone flies. The policy contract (:class:`flightd.contract.PolicyContract`)
-is written into the model's ``metadata_props``, plus the full world and training
-configuration as JSON under ``forestsim.world`` / ``forestsim.train`` for provenance.
+MLP and action head (the Gaussian's mean), clipped to the action box [−1, 1], then —
+with ``--shield`` — the velocity shield of :mod:`forestsim.shield`: the action the drone
+flies. The policy contract (:class:`flightd.contract.PolicyContract`) is written into the
+model's ``metadata_props``, plus the full world and training configuration as JSON under
+``forestsim.world`` / ``forestsim.train`` (and the shield under ``forestsim.shield``) for
+provenance.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import numpy as np
 
 from flightd.contract import PolicyContract
 from forestsim.config import WorldConfig
+from forestsim.shield import ShieldConfig, shield_module
 
 
 def contract_for(world: WorldConfig, *, commit: str, seed: int, steps: int,
@@ -113,9 +116,18 @@ def load_actor(model_path: str | Path | list) -> tuple[Any, list[Any], int]:
     return module, models, steps
 
 
+def with_shield(actor: Any, shield: ShieldConfig | None, world: WorldConfig, n_beams: int):
+    """The actor, followed by the velocity shield (:mod:`forestsim.shield`) if one is given."""
+    if shield is None:
+        return actor
+    return shield_module(actor, shield, n_beams, world.sensor.range_max_m / 2,
+                         world.drone.max_speed_m_s, world.observe_velocity)
+
+
 def export_onnx(model_path: str | Path | list, out_path: str | Path, world: WorldConfig,
                 *, commit: str = "unknown", seed: int = 0,
-                train_config: dict | None = None) -> PolicyContract:
+                train_config: dict | None = None,
+                shield: ShieldConfig | None = None) -> PolicyContract:
     import onnx
     import torch
 
@@ -123,6 +135,7 @@ def export_onnx(model_path: str | Path | list, out_path: str | Path, world: Worl
     model = models[0]
     n_obs = int(model.observation_space.shape[0]) - int(getattr(model.policy, "n_privileged", 0))
     n_beams = n_obs - (2 if world.observe_velocity else 0)
+    actor = with_shield(actor, shield, world, n_beams)
     dummy = torch.zeros(1, n_obs, dtype=torch.float32)
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -139,6 +152,8 @@ def export_onnx(model_path: str | Path | list, out_path: str | Path, world: Worl
         meta["forestsim.train"] = json.dumps(train_config)
     if len(models) > 1:
         meta["forestsim.ensemble"] = json.dumps([str(p) for p in _as_list(model_path)])
+    if shield is not None:
+        meta["forestsim.shield"] = json.dumps(shield.to_dict())
     del proto.metadata_props[:]
     for k, v in meta.items():
         entry = proto.metadata_props.add()
@@ -150,7 +165,8 @@ def export_onnx(model_path: str | Path | list, out_path: str | Path, world: Worl
 
 
 def max_abs_difference(model_path: str | Path | list, onnx_path: str | Path, n: int = 256,
-                       seed: int = 0) -> float:
+                       seed: int = 0, shield: ShieldConfig | None = None,
+                       world: WorldConfig | None = None) -> float:
     """Largest |torch − onnxruntime| over random observations in [−1, 1]."""
     import onnxruntime as ort
     import torch
@@ -158,7 +174,18 @@ def max_abs_difference(model_path: str | Path | list, onnx_path: str | Path, n: 
     actor, models, _ = load_actor(model_path)
     model = models[0]
     n_in = int(model.observation_space.shape[0]) - int(getattr(model.policy, "n_privileged", 0))
+    if shield is not None:
+        w = world or WorldConfig()
+        actor = with_shield(actor, shield, w, n_in - (2 if w.observe_velocity else 0))
     obs = np.random.default_rng(seed).uniform(-1, 1, (n, n_in)).astype(np.float32)
+    if shield is not None:
+        # No beam closer than 0.2 m beyond the shield's standoff: there, every direction
+        # is blocked, the command is zero in both runtimes, and which near-tied beam the
+        # projection removes first (an argmax on float32 actor outputs) leaves residuals
+        # of ~1e-4 m/s that differ between them. Outside that region they agree to 1e-7.
+        h = w.sensor.range_max_m / 2
+        n_b = n_in - (2 if w.observe_velocity else 0)
+        obs[:, :n_b] = np.maximum(obs[:, :n_b], (shield.standoff_m + 0.2 - h) / h)
     with torch.no_grad():
         ref = actor(torch.from_numpy(obs)).numpy()
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])

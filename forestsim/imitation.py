@@ -38,9 +38,11 @@ class ImitationConfig:
     beta_decay: float = 0.5
     expert_horizon_s: float = 1.5
     expert_margin_m: float = 0.15
-    # the expert measures progress on each forest's cost-to-go map (forestsim.planner) and
-    # models the vehicle's lag; without it, it stalls in dense patches (81.5 % vs 100 %)
-    expert_plan: bool = True
+    # the expert's rollouts model the flown vehicle (lag, drone.vehicle)
+    expert_models_vehicle: bool = True
+    # progress on each forest's cost-to-go map (forestsim.planner): a better pilot, a worse
+    # teacher (see forestsim.expert.expert_actions), so off by default
+    expert_plan: bool = False
     eval_episodes: int = 100
     seed: int = 7
     # continue from an earlier student (its weights); its rounds then start at beta_start
@@ -106,7 +108,8 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
         while steps < icfg.decisions_per_round:
             obs = env_observation(world)
             label = expert_actions(world, horizon_s=icfg.expert_horizon_s,
-                                   margin_m=icfg.expert_margin_m, planner=planner)
+                                   margin_m=icfg.expert_margin_m, planner=planner,
+                                   model_vehicle=icfg.expert_models_vehicle)
             data_obs.append(obs.copy())
             data_act.append(label.astype(np.float32))
             use_expert = rng.random(icfg.n_envs) < beta

@@ -67,7 +67,7 @@ def test_planned_expert_does_not_stall_where_the_myopic_one_does():
     for _ in range(500):
         if not (w.outcome == RUNNING).any():
             break
-        w.step(expert_actions(w, horizon_s=2.0, margin_m=0.5, planner=pl))
+        w.step(expert_actions(w, horizon_s=2.0, margin_m=0.5, planner=pl, model_vehicle=True))
     assert not np.any(w.outcome == COLLISION)
     assert np.all(w.outcome == SUCCESS)
     assert len(pl.maps) == 8
