@@ -1,7 +1,8 @@
 """``python -m forestsim.modelcard POLICY.onnx``: the evaluation table of a shipped policy.
 
 Evaluates the ONNX file (through onnxruntime, as the drone runs it) on held-out forests
-— with the sensor realism it was trained with, and with a clean sensor — and writes the
+— with the sensor realism it was trained with, with a clean sensor, and on the slower
+vehicle of the software-in-the-loop world — and writes the
 measured table into the model card next to it (``POLICY.md``, between the markers
 ``<!-- eval:begin -->`` and ``<!-- eval:end -->``), so the card never carries a number
 this code did not measure.
@@ -19,13 +20,22 @@ from forestsim.evaluate import evaluate, load_policy
 
 BEGIN, END = "<!-- eval:begin -->", "<!-- eval:end -->"
 
+# The vehicle of ``forestsim sitl`` (flightd's command limiter, then a 0.3 s PX4 lag) plus
+# up to 4 physics steps (80 ms) of scan-to-setpoint latency: the slowest responder the
+# policy is expected to fly.
+SITL_VEHICLE = ["drone.vehicle=px4", "drone.velocity_tau_s=0.3",
+                "drone.velocity_tau_range_s=null", "drone.max_action_delay_steps=4"]
+
 
 def table(policy: str, episodes: int, seed: int) -> tuple[str, list[dict]]:
     act = load_policy(policy)
     rows = []
-    for label, clean in (("trained sensor realism (noise, dropouts, jitter, timing)", False),
-                         ("clean sensor", True)):
-        world = _world_for(policy, [], clean)
+    for label, clean, over in (
+            ("trained sensor realism (noise, dropouts, jitter, timing)", False, []),
+            ("clean sensor", True, []),
+            ("trained sensor realism, SITL vehicle (px4 model, lag 0.3 s, ≤ 80 ms delay)",
+             False, SITL_VEHICLE)):
+        world = _world_for(policy, over, clean)
         t0 = time.time()
         res = evaluate(act, world, episodes=episodes, seed=seed)
         res["wall_s"] = time.time() - t0

@@ -10,7 +10,7 @@ from flightd.contract import PolicyContract
 from forestsim.cli import _world_for
 from forestsim.evaluate import evaluate, load_policy
 
-POLICY = Path(__file__).resolve().parents[1] / "policies" / "forest_v1.onnx"
+POLICY = Path(__file__).resolve().parents[1] / "policies" / "forest_v2.onnx"
 CARD = POLICY.with_suffix(".md")
 
 

@@ -1,6 +1,10 @@
 """Ship a trained policy: export → policies/NAME.onnx → flightd/data/policy.onnx → card.
 
-    python tools/release_policy.py RUN_DIR/best.zip --name forest_v1 [--episodes 1000]
+    python tools/release_policy.py A/best.zip [B/best.zip ...] --name forest_v2 --shield \
+        [--episodes 1000]
+
+Several checkpoints make an ensemble (the mean of their actions); ``--shield`` appends the
+velocity shield (``forestsim.shield``) to the exported graph.
 
 The model card's evaluation table is written by ``forestsim.modelcard`` from a fresh
 evaluation of the exported ONNX file, never by hand.
@@ -19,14 +23,15 @@ REPO = Path(__file__).resolve().parents[1]
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("checkpoint")
-    ap.add_argument("--name", default="forest_v1")
+    ap.add_argument("checkpoint", nargs="+")
+    ap.add_argument("--name", default="forest_v2")
+    ap.add_argument("--shield", action="store_true")
     ap.add_argument("--episodes", type=int, default=1000)
     a = ap.parse_args()
     out = REPO / "policies" / f"{a.name}.onnx"
     py = sys.executable
-    subprocess.run([py, "-m", "forestsim.cli", "export", a.checkpoint, "--out", str(out)],
-                   check=True)
+    subprocess.run([py, "-m", "forestsim.cli", "export", *a.checkpoint, "--out", str(out),
+                    *(["--shield"] if a.shield else [])], check=True)
     shutil.copyfile(out, REPO / "flightd" / "data" / "policy.onnx")
     subprocess.run([py, "-m", "forestsim.modelcard", str(out), "--episodes", str(a.episodes)],
                    check=True)
