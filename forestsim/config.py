@@ -36,6 +36,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
+from forestsim.shield import ShieldConfig
+
 
 @dataclass(frozen=True)
 class ForestConfig:
@@ -120,6 +122,12 @@ class WorldConfig:
     # actor's inputs. The actor never sees them (forestsim.networks masks them out) and the
     # exported policy does not take them: an asymmetric actor-critic.
     critic_state: bool = False
+    # Shielded training (Alshiekh et al., "Safe RL via shielding"): every action passes the
+    # velocity shield (forestsim.shield) before the vehicle sees it, so the agent learns
+    # with the layer it will fly with. Exporting such a run puts the shield in the ONNX
+    # graph (and takes it out of the world written into the metadata, so an evaluation of
+    # the file does not apply it twice).
+    shield: ShieldConfig | None = None
 
     @property
     def steps_per_scan(self) -> int:
@@ -148,13 +156,14 @@ class WorldConfig:
             action_repeat=int(d.get("action_repeat", 1)),
             observe_velocity=bool(d.get("observe_velocity", False)),
             critic_state=bool(d.get("critic_state", False)),
+            shield=None if d.get("shield") is None else ShieldConfig(**d["shield"]),
         )
 
     def with_(self, **sections: Any) -> WorldConfig:
         """Replace fields inside sections: ``cfg.with_(task={"goal_x_m": 48})``."""
         kw: dict[str, Any] = {}
         for name, changes in sections.items():
-            if name in ("action_repeat", "observe_velocity", "critic_state"):
+            if name in ("action_repeat", "observe_velocity", "critic_state", "shield"):
                 kw[name] = changes
             else:
                 kw[name] = replace(getattr(self, name), **changes)

@@ -12,6 +12,7 @@ provenance.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -135,6 +136,9 @@ def export_onnx(model_path: str | Path | list, out_path: str | Path, world: Worl
     model = models[0]
     n_obs = int(model.observation_space.shape[0]) - int(getattr(model.policy, "n_privileged", 0))
     n_beams = n_obs - (2 if world.observe_velocity else 0)
+    if world.shield is not None:  # trained shielded: the shield moves into the graph
+        shield = shield or world.shield
+        world = replace(world, shield=None)
     actor = with_shield(actor, shield, world, n_beams)
     dummy = torch.zeros(1, n_obs, dtype=torch.float32)
     out = Path(out_path)
@@ -174,8 +178,10 @@ def max_abs_difference(model_path: str | Path | list, onnx_path: str | Path, n: 
     actor, models, _ = load_actor(model_path)
     model = models[0]
     n_in = int(model.observation_space.shape[0]) - int(getattr(model.policy, "n_privileged", 0))
+    w = world or WorldConfig()
+    if w.shield is not None:
+        shield = shield or w.shield
     if shield is not None:
-        w = world or WorldConfig()
         actor = with_shield(actor, shield, w, n_in - (2 if w.observe_velocity else 0))
     obs = np.random.default_rng(seed).uniform(-1, 1, (n, n_in)).astype(np.float32)
     if shield is not None:

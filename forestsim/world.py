@@ -22,6 +22,7 @@ from flightd.perception import PerceptionConfig, scan_to_observation
 from forestsim.config import WorldConfig
 from forestsim.forest import GridSpec, generate_forest
 from forestsim.raycast import cast_linear
+from forestsim.shield import shield_numpy
 
 RUNNING, SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3, 4
 OUTCOMES = {RUNNING: "running", SUCCESS: "success", COLLISION: "collision",
@@ -216,6 +217,10 @@ class BatchWorld:
         """
         cfg, dc, tc = self.cfg, self.cfg.drone, self.cfg.task
         a = np.clip(np.asarray(actions, dtype=np.float64).reshape(self.n, 2), -1.0, 1.0)
+        if cfg.shield is not None:
+            a = shield_numpy(self.observation(), a, cfg.shield, self.perception.n_beams,
+                             self.perception.half_range_m, dc.max_speed_m_s,
+                             cfg.observe_velocity)
         v_req = a * dc.max_speed_m_s
         nrm = np.hypot(v_req[:, 0], v_req[:, 1])
         over = nrm > dc.max_speed_m_s

@@ -142,3 +142,49 @@ def test_exported_shielded_policy_matches_torch_and_records_its_parameters(tmp_p
 def test_beam_units_follow_the_body_ccw_convention():
     U = beam_units(360)
     assert np.allclose(U[0], [1, 0]) and np.allclose(U[90], [0, 1], atol=1e-12)
+
+
+@pytest.mark.parametrize("vehicle", ["paper", "px4"])
+def test_a_shielded_world_stops_short_of_a_trunk_the_agent_flies_straight_at(vehicle):
+    from forestsim.config import DroneConfig, WorldConfig
+    from forestsim.forest import PAD_XY
+    from forestsim.world import COLLISION, BatchWorld
+
+    def fly(shield):
+        cfg = WorldConfig(action_repeat=5, observe_velocity=True, shield=shield,
+                          drone=DroneConfig(vehicle=vehicle, velocity_tau_s=0.3))
+        w = BatchWorld(cfg, 1)
+        w.reset_env(0, 0)
+        w.tree_xy[0], w.tree_r[0] = PAD_XY, 0.0  # one trunk 4 m dead ahead
+        ix, iy = w.grid.cell_of(np.array([4.0]), np.array([0.0]))
+        c = int(ix[0] * w.grid.ny + iy[0])
+        w.tree_xy[0, c, 0], w.tree_r[0, c, 0] = (4.0, 0.0), 0.3
+        w._scan(np.array([0]))
+        for _ in range(120):  # 12 s of "full speed ahead"
+            w.step(np.array([[1.0, 0.0]]))
+        return w
+
+    assert fly(None).outcome[0] == COLLISION
+    w = fly(CFG)
+    assert w.outcome[0] != COLLISION
+    assert w.min_clearance[0] > 0.0 and w.pos[0, 0] > 2.5  # it got close, then held off
+
+
+def test_exporting_a_shielded_training_run_moves_the_shield_into_the_graph(tmp_path):
+    import json
+
+    import onnxruntime as ort
+    from stable_baselines3 import PPO
+
+    from forestsim.config import WorldConfig
+    from forestsim.env import ForestVecEnv
+    from forestsim.export import export_onnx
+
+    world = WorldConfig(action_repeat=5, observe_velocity=True, shield=ShieldConfig())
+    assert WorldConfig.from_dict(world.to_dict()) == world
+    model = PPO("MlpPolicy", ForestVecEnv(2, world, seed=0), device="cpu", seed=0)
+    model.save(str(tmp_path / "m.zip"))
+    export_onnx(tmp_path / "m.zip", tmp_path / "s.onnx", world)
+    meta = ort.InferenceSession(str(tmp_path / "s.onnx")).get_modelmeta().custom_metadata_map
+    assert json.loads(meta["forestsim.shield"]) == ShieldConfig().to_dict()
+    assert json.loads(meta["forestsim.world"])["shield"] is None  # not applied twice
