@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -54,6 +55,21 @@ def _world_for(policy: str | None, overrides: list[str], clean_sensor: bool) -> 
     return wc
 
 
+def _overridden(cfg: Any, items: list[str] | None, what: str) -> Any:
+    """A frozen config dataclass with ``KEY=VALUE`` (YAML value) overrides applied."""
+    from dataclasses import fields, replace
+
+    import yaml
+
+    names = {f.name for f in fields(cfg)}
+    for item in items or []:
+        key, _, raw = item.partition("=")
+        if key not in names or not raw:
+            raise UserError(f"unknown {what} parameter {item!r} (known: {sorted(names)})")
+        cfg = replace(cfg, **{key: yaml.safe_load(raw)})
+    return cfg
+
+
 def cmd_train(a: argparse.Namespace) -> int:
     from forestsim.train import DEFAULT_CONFIG, TrainConfig, train
 
@@ -77,21 +93,11 @@ def cmd_train(a: argparse.Namespace) -> int:
 
 
 def cmd_imitate(a: argparse.Namespace) -> int:
-    from dataclasses import fields, replace
-
-    import yaml
-
     from forestsim.imitation import ImitationConfig, imitate
     from forestsim.train import DEFAULT_CONFIG, TrainConfig
 
     cfg = TrainConfig.load(a.config or DEFAULT_CONFIG, a.set)
-    icfg = ImitationConfig()
-    names = {f.name for f in fields(ImitationConfig)}
-    for item in a.imitation or []:
-        key, _, raw = item.partition("=")
-        if key not in names or not raw:
-            raise UserError(f"unknown imitation parameter {item!r} (known: {sorted(names)})")
-        icfg = replace(icfg, **{key: yaml.safe_load(raw)})
+    icfg = _overridden(ImitationConfig(), a.imitation, "imitation")
     run = imitate(cfg, icfg, a.run_dir)
     print(f"student: {run}/best.zip  (fine-tune: forestsim train --set init_from={run}/best.zip)")
     return 0
@@ -117,10 +123,6 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
 
 
 def cmd_export(a: argparse.Namespace) -> int:
-    from dataclasses import fields, replace
-
-    import yaml
-
     from forestsim.export import export_onnx, max_abs_difference
     from forestsim.shield import ShieldConfig
     from forestsim.train import TrainConfig
@@ -135,15 +137,8 @@ def cmd_export(a: argparse.Namespace) -> int:
     commit = meta.get("commit", "unknown")
     tc = TrainConfig(**train_cfg) if train_cfg else TrainConfig()
     member = ckpts if len(ckpts) > 1 else ckpt
-    shield = None
-    if a.shield or a.shield_set:
-        shield = ShieldConfig()
-        names = {f.name for f in fields(ShieldConfig)}
-        for item in a.shield_set or []:
-            key, _, raw = item.partition("=")
-            if key not in names or not raw:
-                raise UserError(f"unknown shield parameter {item!r} (known: {sorted(names)})")
-            shield = replace(shield, **{key: yaml.safe_load(raw)})
+    shield = _overridden(ShieldConfig(), a.shield_set, "shield") \
+        if a.shield or a.shield_set else None
     world = tc.world_config()
     contract = export_onnx(member, a.out, world, commit=commit, seed=tc.seed,
                            train_config=train_cfg or None, shield=shield)
