@@ -171,16 +171,21 @@ def export_onnx(model_path: str | Path | list, out_path: str | Path, world: Worl
 def max_abs_difference(model_path: str | Path | list, onnx_path: str | Path, n: int = 256,
                        seed: int = 0, shield: ShieldConfig | None = None,
                        world: WorldConfig | None = None) -> float:
-    """Largest |torch − onnxruntime| over random observations in [−1, 1]."""
+    """Largest |torch − onnxruntime| over random observations in [−1, 1]. The torch side
+    gets the shield and world the ONNX file's metadata records (unless given)."""
     import onnxruntime as ort
     import torch
 
     actor, models, _ = load_actor(model_path)
     model = models[0]
     n_in = int(model.observation_space.shape[0]) - int(getattr(model.policy, "n_privileged", 0))
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    meta = sess.get_modelmeta().custom_metadata_map
+    if shield is None and "forestsim.shield" in meta:
+        shield = ShieldConfig(**json.loads(meta["forestsim.shield"]))
+    if world is None and "forestsim.world" in meta:
+        world = WorldConfig.from_dict(json.loads(meta["forestsim.world"]))
     w = world or WorldConfig()
-    if w.shield is not None:
-        shield = shield or w.shield
     if shield is not None:
         actor = with_shield(actor, shield, w, n_in - (2 if w.observe_velocity else 0))
     obs = np.random.default_rng(seed).uniform(-1, 1, (n, n_in)).astype(np.float32)
@@ -194,6 +199,5 @@ def max_abs_difference(model_path: str | Path | list, onnx_path: str | Path, n: 
         obs[:, :n_b] = np.maximum(obs[:, :n_b], (shield.standoff_m + 0.2 - h) / h)
     with torch.no_grad():
         ref = actor(torch.from_numpy(obs)).numpy()
-    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     got = sess.run(None, {"obs": obs})[0]
     return float(np.abs(ref - got).max())

@@ -1,7 +1,7 @@
 # PPO training of the shipped forest policy (forestsim train). Every key is a field of
 # forestsim.train.TrainConfig; override any with --set key=value (world.* reaches into
 # forestsim.config.WorldConfig, e.g. --set world.task.goal_x_m=48).
-total_timesteps: 3000000   # agent decisions at 10 Hz, all envs together
+total_timesteps: 2000000   # agent decisions at 10 Hz, all envs together (≈ 20 min here)
 n_envs: 32
 n_steps: 128               # per env per update -> 4096 decisions per PPO update
 batch_size: 512
@@ -20,7 +20,7 @@ activation: relu
 normalize_reward: true     # VecNormalize on rewards only; the policy sees raw observations
 seed: 1
 torch_threads: 1
-eval_every: 250000
+eval_every: 100000
 eval_episodes: 100
 eval_seed: 12345
 checkpoint_every: 250000
@@ -37,3 +37,8 @@ world:
     mount_yaw_error_deg: 1.0
   drone:
     velocity_tau_s: 0.15   # PX4-like velocity tracking lag
+  observe_velocity: true   # the measured body velocity as two extra inputs (PX4's estimate)
+  # Shielded PPO: actions pass the velocity shield (forestsim.shield) in the loop, and the
+  # export puts it in the ONNX graph. Without it PPO reached only 20-30 % in 0.8 M
+  # decisions; with it 91.5 % over 1000 held-out forests after 2 M decisions (20 min).
+  shield: {}
