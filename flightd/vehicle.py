@@ -237,7 +237,8 @@ class Vehicle:
 
     async def _seed(self) -> None:
         """Fill the state from MAVSDK's cached values: its streams only report on the next
-        message, so without this the flight mode reads UNKNOWN for up to a heartbeat period."""
+        message, so without this the flight mode reads UNKNOWN for up to a heartbeat period
+        and health reads False until the next SYS_STATUS."""
         tel = self._tel
         with contextlib.suppress(Exception):
             mode = await asyncio.wait_for(tel.flight_mode(), 1.0)
@@ -247,6 +248,11 @@ class Vehicle:
             armed = await asyncio.wait_for(tel.armed(), 1.0)
             in_air = await asyncio.wait_for(tel.in_air(), 1.0)
             self._update(armed=bool(armed), in_air=bool(in_air))
+        with contextlib.suppress(Exception):
+            # the SYS_STATUS that came with the first heartbeat arrived before our
+            # subscription; without this health reads False until the next one (up to ~1 s)
+            if bool(await asyncio.wait_for(tel.health_all_ok(), 1.0)):
+                self._update(health_ok=True)
 
     async def wait_healthy(self, timeout_s: float = 10.0) -> None:
         """Wait until MAVSDK's ``health_all_ok`` (sensors, local+global position, home) is True.
