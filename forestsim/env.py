@@ -115,12 +115,15 @@ class ForestVecEnv(VecEnv):
         self._actions: np.ndarray | None = None
         self.render_mode = None
 
-    def _new_forest(self, i: int) -> None:
-        ss = np.random.SeedSequence([TRAIN_DOMAIN, self._seed, i, int(self._episode[i])])
-        self._episode[i] += 1
-        self.world.reset_env(i, ss)
-        self._ret[i] = 0.0
-        self._len[i] = 0
+    def _new_forests(self, idx) -> None:
+        seeds = []
+        for i in idx:
+            seeds.append(np.random.SeedSequence([TRAIN_DOMAIN, self._seed, int(i),
+                                                 int(self._episode[i])]))
+            self._episode[i] += 1
+            self._ret[i] = 0.0
+            self._len[i] = 0
+        self.world.reset_envs(idx, seeds)
 
     def seed(self, seed: int | None = None):
         if seed is not None:
@@ -129,8 +132,7 @@ class ForestVecEnv(VecEnv):
         return [self._seed] * self.num_envs
 
     def reset(self):
-        for i in range(self.num_envs):
-            self._new_forest(i)
+        self._new_forests(np.arange(self.num_envs))
         return env_observation(self.world)
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -152,8 +154,8 @@ class ForestVecEnv(VecEnv):
             info["episode"] = {"r": float(self._ret[i]), "l": int(self._len[i]), "t": 0.0}
             info["is_success"] = info["outcome"] == "success"
             infos[i] = info
-            self._new_forest(i)
-        if len(finished):  # the first observation of each new episode, in one pass
+        if len(finished):  # new episodes: their first revolutions and observations in one pass
+            self._new_forests(finished)
             obs[finished] = env_observation(self.world)[finished]
         assert (self.world.outcome == RUNNING).all()
         return obs, rew.astype(np.float32), done, infos

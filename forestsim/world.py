@@ -79,6 +79,18 @@ class BatchWorld:
 
     # ------------------------------------------------------------------ reset
     def reset_env(self, i: int, seed: np.random.SeedSequence | int) -> None:
+        self.reset_envs([i], [seed])
+
+    def reset_envs(self, idx, seeds) -> None:
+        """New episodes for worlds ``idx`` (one seed each), their first revolutions taken
+        in one batched cast — the same draws, per world, as one ``reset_env`` at a time."""
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        for i, seed in zip(idx.tolist(), seeds):
+            self._reset_state(i, seed)
+        if len(idx):
+            self._scan(idx)
+
+    def _reset_state(self, i: int, seed: np.random.SeedSequence | int) -> None:
         ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
         forest_ss, noise_ss = ss.spawn(2)
         forest = generate_forest(self.cfg, np.random.default_rng(forest_ss))
@@ -104,7 +116,6 @@ class BatchWorld:
         if dc.max_action_delay_steps > 0:
             self.delay_steps[i] = self.rngs[i].integers(0, dc.max_action_delay_steps + 1)
         self.prev_v_req[i] = 0.0
-        self._scan(np.array([i]))
 
     def forest_of(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         m = self.tree_r[i] > 0
@@ -159,8 +170,9 @@ class BatchWorld:
             f = np.clip(np.mod(true_cw, 360.0) / 360.0, 0.0, 1.0) * self.sps
             i0 = np.minimum(np.floor(f).astype(np.int64), self.sps - 1)
             w = (f - i0)[..., None]
-            p0 = np.take_along_axis(hist, i0[..., None].repeat(2, -1), axis=1)
-            p1 = np.take_along_axis(hist, (i0 + 1)[..., None].repeat(2, -1), axis=1)
+            rows_s = np.arange(S)[:, None]
+            p0 = hist[rows_s, i0]  # (S, M, 2)
+            p1 = hist[rows_s, i0 + 1]
             origins = p0 * (1 - w) + p1 * w
             mid = 0.5 * (hist[:, 0] + hist[:, -1])
             move = 0.5 * np.hypot(*(hist[:, -1] - hist[:, 0]).T) + 1e-6
