@@ -121,6 +121,10 @@ class Pipeline:
         self.last_ranges = ranges
         self.stats.nearest_m = float(np.min(ranges))
         obs = normalise(ranges, self.pcfg.range_max_m)
+        if self.policy.needs_velocity and self.last_state is None:
+            # no vehicle state has arrived yet (start-up): nothing to fly, and not a policy
+            # failure — the supervisor hovers without a policy output
+            return self._count(out)
         try:
             forward, left = self.policy.act(obs, self._body_velocity())
         except PolicyFailure as e:

@@ -32,6 +32,19 @@ def rev(t: float = 0.0, d: float = 5.0) -> Revolution:
     return Revolution(t, a, np.full(a.shape, d))
 
 
+def test_a_velocity_policy_waits_for_the_first_vehicle_state_without_a_failure() -> None:
+    from flightd.config import SHIPPED_POLICY
+
+    cfg = defaults()
+    pol = Policy(SHIPPED_POLICY, cfg.perception_config())
+    assert pol.needs_velocity
+    p = Pipeline(cfg, pol)
+    ds = p.on_revolution(rev(), 0.0)
+    assert p.stats.policy_failures == 0 and len(ds) == 1
+    assert all(d.command != Command.POLICY for d in ds)
+    assert not pol.inference_ms  # not run at all
+
+
 def test_pipeline_feeds_the_supervisor_and_flags_nan(tmp_path: Path) -> None:
     cfg = defaults()
     nan = Policy(write_model(tmp_path / "n.onnx", PolicyContract(), add_nan=True),
