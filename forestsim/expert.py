@@ -55,6 +55,13 @@ class Planner:
         return out
 
 
+def _towards(v: np.ndarray, target: np.ndarray, step: float) -> np.ndarray:
+    """Move ``v`` towards ``target`` by at most ``step`` (a vector limit on the last axis)."""
+    dv = target - v
+    norm = np.hypot(dv[..., 0], dv[..., 1])
+    return v + dv * np.minimum(1.0, step / np.maximum(norm, 1e-9))[..., None]
+
+
 def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.1,
                    margin_m: float = 0.25, planner: Planner | None = None,
                    model_vehicle: bool = False) -> np.ndarray:
@@ -91,19 +98,13 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
     px4 = dc.vehicle == "px4"
     for h in range(H):
         if lagged and px4:  # the command ramps at max_acc, the vehicle lags behind it
-            dv = v_req - vc
-            norm = np.hypot(dv[..., 0], dv[..., 1])
-            vc = vc + dv * np.minimum(1.0, dv_max / np.maximum(norm, 1e-9))[..., None]
+            vc = _towards(vc, v_req, dv_max)
             v = v + lag * (vc - v)
+        elif lagged:  # the paper's vehicle: a lagged request, then the acceleration limit
+            vc = vc + lag * (v_req - vc)
+            v = _towards(v, vc, dv_max)
         else:
-            if lagged:
-                vc = vc + lag * (v_req - vc)
-                dv = vc - v
-            else:
-                dv = v_req - v
-            norm = np.hypot(dv[..., 0], dv[..., 1])
-            scale = np.minimum(1.0, dv_max / np.maximum(norm, 1e-9))
-            v = v + dv * scale[..., None]
+            v = _towards(v, v_req, dv_max)
         p = p + v * step_s
         dx = p[..., 0:1] - tx[:, None, :]
         dy = p[..., 1:2] - ty[:, None, :]

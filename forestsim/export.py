@@ -186,16 +186,15 @@ def max_abs_difference(model_path: str | Path | list, onnx_path: str | Path, n: 
     if world is None and "forestsim.world" in meta:
         world = WorldConfig.from_dict(json.loads(meta["forestsim.world"]))
     w = world or WorldConfig()
-    if shield is not None:
-        actor = with_shield(actor, shield, w, n_in - (2 if w.observe_velocity else 0))
     obs = np.random.default_rng(seed).uniform(-1, 1, (n, n_in)).astype(np.float32)
     if shield is not None:
+        n_b = n_in - (2 if w.observe_velocity else 0)
+        actor = with_shield(actor, shield, w, n_b)
         # No beam closer than 0.2 m beyond the shield's standoff: there, every direction
         # is blocked, the command is zero in both runtimes, and which near-tied beam the
         # projection removes first (an argmax on float32 actor outputs) leaves residuals
         # of ~1e-4 m/s that differ between them. Outside that region they agree to 1e-7.
         h = w.sensor.range_max_m / 2
-        n_b = n_in - (2 if w.observe_velocity else 0)
         obs[:, :n_b] = np.maximum(obs[:, :n_b], (shield.standoff_m + 0.2 - h) / h)
     with torch.no_grad():
         ref = actor(torch.from_numpy(obs)).numpy()

@@ -72,8 +72,8 @@ class _SerialProtocol(asyncio.Protocol):
         o._rx += data
         o._rx_event.set()
         # streaming: a short read means the OS buffer is drained; stop watching the fd until
-        # the consumer's next coalescing tick (``AsyncLidar._resume_reading``), so the loop
-        # wakes ~40 times a second instead of once per USB/pty chunk
+        # the consumer's next paced wake-up (``AsyncLidar._resume_reading``), so the loop
+        # wakes about once per revolution instead of once per USB/pty chunk
         if o._throttle and self.transport is not None and len(data) < _READ_CHUNK:
             self.transport.pause_reading()
 

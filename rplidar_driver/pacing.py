@@ -25,11 +25,6 @@ class RevolutionPacer:
         self.period_s: float | None = None  # smoothed revolution period
         self._missed = False
 
-    def reset(self) -> None:
-        """Forget the timing (the scan was restarted or the port re-opened)."""
-        self._end = self.period_s = None
-        self._missed = False
-
     def delivered(self, scans: Iterable[Scan]) -> None:
         for sc in scans:
             if self._end is not None:
