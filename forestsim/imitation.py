@@ -12,6 +12,10 @@ Read top to bottom:
    mistakes, not just to imitate perfect flights.
 3. Fit the actor's mean to all labels so far (mean squared error), a few epochs.
 4. Evaluate on held-out forests after every round; keep the best as ``best.zip``.
+
+The world is the training configuration's, so with ``configs/ppo.yaml``'s default
+``world.shield`` the flown commands pass the velocity shield and the export carries it;
+``--set world.shield=null`` trains without it (as forest_v2's members were).
 """
 
 from __future__ import annotations
