@@ -72,7 +72,8 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
     without it they assume the paper's bare acceleration limit.
     With a ``planner``, progress is measured on the forest's cost-to-go map (metres of
     safe path saved) instead of along +x. Measured: the planned expert is the better
-    *pilot* (100 % vs 81.5 % over 200 held-out forests; the myopic one stalls), but the
+    *pilot* (100 % vs 76 % over 100 held-out forests, ``benchmarks/bench_expert.py``;
+    the myopic one stalls), but the
     worse *teacher* — its choices depend on trunks the student cannot see, so the labels
     are harder to imitate (DAgger loss 0.03 vs 0.01) and its students fly worse (85 % vs
     93.5 %, same margin, 200 forests). DAgger therefore uses the myopic expert.

@@ -2,8 +2,9 @@
 
 Why: a short-horizon expert (``forestsim.expert`` without a plan) only sees two seconds
 ahead. In a dense patch every forward command looks unsafe and it hovers until the
-episode times out (measured: 81.5 % success, every failure a timeout, over 200 held-out
-forests), and the students learned their hesitation and their near misses from it. With
+episode times out (``benchmarks/bench_expert.py``: 76 % success, every failure a
+timeout, over 100 held-out forests; the planned expert 100 %), and the students
+learned their hesitation and their near misses from it. With
 the cost-to-go from every point of the forest to the goal line, "progress" means
 "metres of safe path saved", so the expert goes *around* a wall of trunks early instead
 of stalling in front of it.

@@ -1,0 +1,59 @@
+"""How well the privileged DAgger expert flies, myopic vs planned (``forestsim.expert``).
+
+Flies ``expert_actions`` itself (it knows the trees) through N held-out forests of the
+training world (``configs/ppo.yaml`` with the velocity input, shield off: the expert's own
+flying) and prints success at 30 m and the outcome counts, for the myopic expert (progress
+along +x, what DAgger uses) and the planned one (progress on the forest's cost-to-go map,
+``forestsim.planner``). No peers: the original simulator has no expert.
+
+    python benchmarks/bench_expert.py [--n 100] [--margin 0.5] [--horizon 2.0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+
+def fly(n: int, margin: float, horizon: float, planned: bool, seed: int) -> dict:
+    from forestsim.env import EVAL_DOMAIN
+    from forestsim.expert import Planner, expert_actions
+    from forestsim.train import DEFAULT_CONFIG, TrainConfig
+    from forestsim.world import OUTCOMES, RUNNING, BatchWorld
+
+    cfg = TrainConfig.load(DEFAULT_CONFIG, ["world.shield=null"]).world_config()
+    w = BatchWorld(cfg, n)
+    for i in range(n):
+        w.reset_env(i, np.random.SeedSequence([EVAL_DOMAIN, seed, i]))
+    planner = Planner() if planned else None
+    t0 = time.perf_counter()
+    while (w.outcome == RUNNING).any():
+        w.step(expert_actions(w, horizon_s=horizon, margin_m=margin, planner=planner,
+                              model_vehicle=True))
+    counts = {OUTCOMES[k]: int(v) for k, v in enumerate(np.bincount(w.outcome, minlength=5))}
+    return {"success30": float(w.crossed_30.mean()), **counts,
+            "median_clearance_m": float(np.median(w.min_clearance)),
+            "wall_s": time.perf_counter() - t0}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--n", type=int, default=100)
+    ap.add_argument("--margin", type=float, default=0.5)
+    ap.add_argument("--horizon", type=float, default=2.0)
+    ap.add_argument("--seed", type=int, default=2024)
+    a = ap.parse_args()
+    print(f"expert over {a.n} held-out forests (seed {a.seed}), margin {a.margin} m, "
+          f"horizon {a.horizon} s")
+    for name, planned in (("myopic", False), ("planned", True)):
+        r = fly(a.n, a.margin, a.horizon, planned, a.seed)
+        print(f"  {name:8s} success@30 m {100 * r['success30']:5.1f} %  collision "
+              f"{r['collision']:3d}  timeout {r['timeout']:3d}  median clearance "
+              f"{r['median_clearance_m']:.3f} m  ({r['wall_s']:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
