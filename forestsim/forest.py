@@ -4,10 +4,22 @@ Trees are placed by rejection sampling, cell by cell: each cell draws up to
 ``max_tries`` candidates (uniform position, uniform radius); a candidate is kept when its
 bark is at least ``tree_min_gap_m`` from every tree kept before it — in its own cell
 *and* the neighbouring cells — and outside the clear zone around the start, until the
-cell has its count. Keeping "the first candidate that fits, in draw order" is the
-lexicographically-first maximal independent set of the candidates' conflict graph; we
-compute it with vectorised rounds (:func:`_first_fit`) instead of a Python loop, which
-makes a whole world take a few milliseconds instead of the original's 130 ms.
+cell has its count. Cells are filled in four passes of non-adjacent cells
+(``(ix % 2, iy % 2)``).
+
+Two implementations of the same process, fed by the same two draws (the count, then one
+``(cells, candidates, 3)`` block of uniforms), so a seed gives the same forest either way:
+
+* :func:`generate_forest_reference` — vectorised numpy: conflict pairs from a k-d tree
+  and the lexicographically-first maximal independent set in rounds (:func:`_first_fit`),
+  truncated to the count. A few milliseconds a world (the original loop took 130 ms).
+* :func:`generate_forest` — the plain sequential loop, compiled (numba, part of the
+  ``sim`` extra), with a bucket grid for the neighbour search. Why: the simulator resets a
+  world every episode and the numpy version spent its time building pair arrays; the loop
+  examines only the candidates it needs (it stops when a cell is full) and is ~20× faster.
+  It reproduces the reference bit for bit (same formulas, same ``np.hypot``/libm
+  ``hypot``, same comparisons — the tests compare both over hundreds of seeds and
+  configs). Without numba it *is* the reference.
 
 Layout: cell ``(ix, iy)`` spans ``x0 + ix·s ≤ x < x0 + (ix+1)·s`` and likewise in y.
 The grid covers the corridor plus one cell of sensing margin on every side, so the
@@ -16,6 +28,7 @@ drone's cell always has all eight neighbours while it is in bounds.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,22 +100,35 @@ def _first_fit(n: int, lo_ix: np.ndarray, hi_ix: np.ndarray, alive: np.ndarray) 
         state[lo_ix[winners[hi_ix] & (state[lo_ix] == 0)]] = -1
 
 
-def generate_forest(cfg: WorldConfig, rng: np.random.Generator) -> Forest:
-    """Cells are filled in four passes of non-adjacent cells (``(ix % 2, iy % 2)``), so
+def _draw(cfg: WorldConfig, rng: np.random.Generator) -> tuple[GridSpec, int, np.ndarray]:
+    """The only random draws of a forest, in this order: the episode's count per cell,
+    then ``u`` of shape ``(cells, candidates, 3)`` (x, y, radius in [0, 1)). Everything
+    after is deterministic, so both placements below give the same forest for a seed."""
+    fc = cfg.forest
+    grid = GridSpec.for_config(cfg)
+    lo, hi = fc.trees_per_cell
+    target = int(rng.integers(lo, hi + 1))
+    n_cand = int(min(fc.max_tries, max(4 * target, 60)))
+    u = rng.random((grid.n_cells, n_cand, 3))
+    return grid, target, u
+
+
+def generate_forest_reference(cfg: WorldConfig, rng: np.random.Generator) -> Forest:
+    """The vectorised numpy placement (the reference, and the fallback without numba).
+
+    Cells are filled in four passes of non-adjacent cells (``(ix % 2, iy % 2)``), so
     within a pass no two cells interact, and each candidate is tested against the trees
     already placed in neighbouring cells by earlier passes — exactly what a cell-by-cell
     rejection-sampling loop does, without the loop. Within a cell, the first-fit set
     truncated to the cell's count *is* the sequential process (a candidate's fate depends
     only on earlier candidates)."""
     fc = cfg.forest
-    grid = GridSpec.for_config(cfg)
-    lo, hi = fc.trees_per_cell
-    target = int(rng.integers(lo, hi + 1))
-    n_cand = int(min(fc.max_tries, max(4 * target, 60)))
+    grid, target, u = _draw(cfg, rng)
+    hi = fc.trees_per_cell[1]
+    n_cand = u.shape[1]
     C = grid.n_cells
     ix = np.repeat(np.arange(grid.nx), grid.ny)
     iy = np.tile(np.arange(grid.ny), grid.nx)
-    u = rng.random((C, n_cand, 3))
     cx = grid.x0 + (ix[:, None] + u[..., 0]) * grid.cell
     cy = grid.y0 + (iy[:, None] + u[..., 1]) * grid.cell
     cr = fc.tree_radius_m[0] + u[..., 2] * (fc.tree_radius_m[1] - fc.tree_radius_m[0])
@@ -152,4 +178,131 @@ def generate_forest(cfg: WorldConfig, rng: np.random.Generator) -> Forest:
         placed_xy = np.concatenate([placed_xy, np.stack([cx[cell_ids, slots],
                                                          cy[cell_ids, slots]], axis=1)])
         placed_r = np.concatenate([placed_r, cr[cell_ids, slots]])
+    return Forest(grid=grid, xy=xy, r=r, count=count, trees_per_cell=target)
+
+
+# --------------------------------------------------------------------------------------
+# The sequential rejection sampler, compiled. Same arithmetic as the reference, term for
+# term: x = x0 + (ix + u0)·s, r = r0 + u2·(r1 − r0), the clear zone as
+# ``hypot(x, y) − r >= clear``, a conflict as ``d <= |reach|`` (the k-d tree's query
+# radius — a cKDTree query with a negative radius acts as its absolute value) and
+# ``d < (r_a + r_b) + gap`` with ``d = hypot(dx, dy)`` — numba's math.hypot is libm's
+# hypot, as np.hypot is (Python's own math.hypot is not, which is why the tests' scalar
+# loops use np.hypot). The bucket grid and the squared-distance skip only decide which
+# pairs get the exact test; their margins are generous, so they never drop a conflict.
+#
+# Within a pass the reference takes the first-fit set over *all* candidates and then
+# truncates each cell to its count. When same-pass cells cannot interact (|reach| below
+# the one-cell gap between them, always in practice) a cell's surplus candidates affect
+# nothing, so the loop stops when the cell is full. Otherwise (a gap or radius of a cell's
+# size) the surplus first-fit trees still block candidates of other cells of the pass, as
+# in the reference: the loop runs every candidate and retires the surplus at pass end.
+try:
+    import numba as _numba
+except ImportError:  # pragma: no cover - numba is in the sim extra
+    _numba = None
+
+
+def _place_py(u, nx, ny, x0, y0, s, r0, dr, gap, clear, areach, target, stop_early,
+              xy, r, count):  # pragma: no cover - compiled
+    C, n_cand = u.shape[0], u.shape[1]
+    # buckets of side b >= |reach|: a conflicting tree is in the 3 × 3 around a candidate
+    W, H = nx * s, ny * s
+    b = max(areach * (1.0 + 1e-6) + 1e-9, W / 256.0, H / 256.0)
+    nbx = int(W / b) + 1
+    nby = int(H / b) + 1
+    lim = areach * (1.0 + 1e-6) + 1e-9
+    lim2 = lim * lim
+    head = np.full(nbx * nby, -1, dtype=np.int64)
+    cap = C * n_cand if not stop_early else C * max(min(target, n_cand), 0)
+    tx = np.empty(cap)
+    ty = np.empty(cap)
+    tr = np.empty(cap)
+    nxt = np.empty(cap, dtype=np.int64)
+    rank = np.empty(cap, dtype=np.int64)
+    dead = np.zeros(cap, dtype=np.bool_)
+    n = 0
+    for colour in range(4):
+        first = n
+        for cell in range(C):
+            ix = cell // ny
+            iy = cell - ix * ny
+            if (ix % 2) * 2 + iy % 2 != colour:
+                continue
+            k = 0
+            for j in range(n_cand):
+                if stop_early and k >= target:
+                    break
+                x = x0 + (ix + u[cell, j, 0]) * s
+                y = y0 + (iy + u[cell, j, 1]) * s
+                rr = r0 + u[cell, j, 2] * dr
+                if not (math.hypot(x, y) - rr >= clear):
+                    continue
+                bx = min(max(int(np.floor((x - x0) / b)), 0), nbx - 1)
+                by = min(max(int(np.floor((y - y0) / b)), 0), nby - 1)
+                fits = True
+                for qx in range(max(bx - 1, 0), min(bx + 2, nbx)):
+                    for qy in range(max(by - 1, 0), min(by + 2, nby)):
+                        t = head[qx * nby + qy]
+                        while t >= 0:
+                            if not dead[t]:
+                                dx = tx[t] - x
+                                dy = ty[t] - y
+                                if dx * dx + dy * dy <= lim2:
+                                    d = math.hypot(dx, dy)
+                                    if d <= areach and d < (tr[t] + rr) + gap:
+                                        fits = False
+                                        break
+                            t = nxt[t]
+                        if not fits:
+                            break
+                    if not fits:
+                        break
+                if not fits:
+                    continue
+                q = bx * nby + by
+                tx[n] = x
+                ty[n] = y
+                tr[n] = rr
+                rank[n] = k
+                nxt[n] = head[q]
+                head[q] = n
+                n += 1
+                if k < target:
+                    xy[cell, k, 0] = x
+                    xy[cell, k, 1] = y
+                    r[cell, k] = rr
+                k += 1
+            count[cell] = max(min(k, target), 0)
+        for t in range(first, n):  # the surplus of a full cell is not a tree
+            if rank[t] >= target:
+                dead[t] = True
+
+
+_place = (_numba.njit(cache=True, nogil=True)(_place_py) if _numba is not None else None)
+HAVE_COMPILED_FOREST = _place is not None
+
+
+def generate_forest(cfg: WorldConfig, rng: np.random.Generator) -> Forest:
+    """A world's forest: the draws of :func:`_draw`, placed by the compiled sequential
+    sampler — bitwise the forest of :func:`generate_forest_reference` for the same rng
+    state, in well under a millisecond. Without numba, the reference itself."""
+    if _place is None:
+        return generate_forest_reference(cfg, rng)
+    fc = cfg.forest
+    grid, target, u = _draw(cfg, rng)
+    T = fc.trees_per_cell[1]
+    C = grid.n_cells
+    xy = np.full((C, T, 2), PAD_XY)
+    r = np.zeros((C, T))
+    count = np.zeros(C, dtype=np.int64)
+    r0 = float(fc.tree_radius_m[0])
+    dr = float(fc.tree_radius_m[1] - fc.tree_radius_m[0])
+    gap = float(fc.tree_min_gap_m)
+    areach = abs(float(2 * fc.tree_radius_m[1] + fc.tree_min_gap_m))
+    s = float(grid.cell)
+    # same-pass cells are a full cell apart: closer than |reach| only if |reach| ~ s
+    stop_early = areach * (1.0 + 1e-6) + 1e-9 < s
+    _place(u, grid.nx, grid.ny, grid.x0, grid.y0, s, r0, dr, gap, float(fc.clear_zone_m),
+           areach, target, stop_early, xy, r, count)
     return Forest(grid=grid, xy=xy, r=r, count=count, trees_per_cell=target)

@@ -2,7 +2,9 @@
 
 Counts per cell, radii, bark-to-bark gap across *all* pairs (including pairs that
 straddle a cell border), the clear zone around the start, trees inside the cell they are
-bucketed in (the 3×3 neighbourhood search relies on it), padding, determinism by seed.
+bucketed in (the 3×3 neighbourhood search relies on it), padding, determinism by seed —
+and the compiled sampler against the numpy reference, bit for bit, over many seeds and
+configs (including the rare one where cells of the same pass interact).
 """
 
 from __future__ import annotations
@@ -13,8 +15,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.distance import pdist
 
+from forestsim import forest as forest_mod
 from forestsim.config import WorldConfig
-from forestsim.forest import PAD_XY, GridSpec, generate_forest
+from forestsim.forest import (
+    HAVE_COMPILED_FOREST,
+    PAD_XY,
+    Forest,
+    GridSpec,
+    generate_forest,
+    generate_forest_reference,
+)
 from forestsim.world import BatchWorld
 
 CFG = WorldConfig()
@@ -190,3 +200,202 @@ def test_sequential_reference_satisfies_the_constraints():
     xy, r = sequential_reference(CFG, 0)
     assert min_bark_gap(xy, r) >= fc.tree_min_gap_m
     assert (np.hypot(xy[:, 0], xy[:, 1]) - r).min() >= fc.clear_zone_m
+
+
+# ---------------------------------------------------------------- compiled vs reference
+def assert_same_forest(a: Forest, b: Forest) -> None:
+    """Bitwise: same count drawn, same trees in the same slots, same padding."""
+    assert a.trees_per_cell == b.trees_per_cell
+    assert a.grid == b.grid
+    for x, y in ((a.xy, b.xy), (a.r, b.r), (a.count, b.count)):
+        assert x.shape == y.shape and x.dtype == y.dtype
+        assert x.tobytes() == y.tobytes()
+
+
+def assert_same_as_reference(cfg: WorldConfig, seeds) -> None:
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        fast = generate_forest(cfg, rng)
+        after_fast = rng.random()  # ... and it left the rng where the reference does
+        rng = np.random.default_rng(seed)
+        ref = generate_forest_reference(cfg, rng)
+        assert after_fast == rng.random(), f"seed {seed}: rng stream differs"
+        assert_same_forest(fast, ref)
+
+
+needs_numba = pytest.mark.skipif(not HAVE_COMPILED_FOREST, reason="numba not installed")
+
+
+@needs_numba
+def test_compiled_equals_reference_default_config_300_seeds():
+    assert_same_as_reference(CFG, range(300))
+
+
+def test_world_seed_sequences_give_the_reference_forest():
+    """The simulator seeds forests with spawned SeedSequences, not ints."""
+    for s in range(10):
+        forest_ss, _ = np.random.SeedSequence(s).spawn(2)
+        a = generate_forest(CFG, np.random.default_rng(forest_ss))
+        forest_ss, _ = np.random.SeedSequence(s).spawn(2)
+        assert_same_forest(a, generate_forest_reference(CFG, np.random.default_rng(forest_ss)))
+
+
+OTHER_CONFIGS = {
+    "count_1": {"forest": {"trees_per_cell": (1, 1)}},
+    "count_60": {"forest": {"trees_per_cell": (60, 60)}},
+    "count_0_5": {"forest": {"trees_per_cell": (0, 5)}},
+    "dense_gap_2": {"forest": {"trees_per_cell": (60, 60), "tree_min_gap_m": 2.0}},
+    "gap_0": {"forest": {"tree_min_gap_m": 0.0}},
+    "gap_negative": {"forest": {"tree_min_gap_m": -0.5}},  # trees may overlap a little
+    "thin_trees": {"forest": {"tree_radius_m": (0.05, 0.1)}},
+    "thick_trees": {"forest": {"tree_radius_m": (0.5, 1.0), "trees_per_cell": (60, 90)}},
+    "one_radius": {"forest": {"tree_radius_m": (0.3, 0.3)}},  # r_i + r_j + gap == reach
+    # an inverted range: radii exceed the k-d tree's query radius, which then decides
+    "inverted_radii": {"forest": {"tree_radius_m": (0.55, 0.15)}},
+    "clear_0": {"forest": {"clear_zone_m": 0.0}},
+    "clear_6": {"forest": {"clear_zone_m": 6.0}},
+    "tries_5": {"forest": {"max_tries": 5}},  # cells stay under-filled
+    "tries_40_gap_2": {"forest": {"max_tries": 40, "tree_min_gap_m": 2.0}},
+    "wide_task": {"task": {"goal_x_m": 48.0, "corridor_half_width_m": 24.0}},
+    "cell_10": {"forest": {"cell_size_m": 10.0, "trees_per_cell": (10, 30)}},
+}
+
+
+@needs_numba
+@pytest.mark.parametrize("name", sorted(OTHER_CONFIGS))
+def test_compiled_equals_reference_other_configs(name):
+    assert_same_as_reference(CFG.with_(**OTHER_CONFIGS[name]), range(40))
+
+
+# Cells of the same pass are one cell apart; when |reach| = 2·r_max + gap is not below
+# the cell size they can conflict, and the reference's surplus first-fit trees (beyond a
+# cell's count) still block candidates of other cells. The compiled loop must then not
+# stop at the count.
+INTERACTING = {
+    "small_cells": {"forest": {"cell_size_m": 1.0, "trees_per_cell": (1, 1), "max_tries": 20,
+                               "clear_zone_m": 0.0}},
+    "huge_gap": {"forest": {"tree_min_gap_m": 15.0, "trees_per_cell": (1, 3),
+                            "max_tries": 30, "clear_zone_m": 0.0}},
+}
+
+
+def place_compiled(cfg: WorldConfig, seed: int, stop_early: bool) -> np.ndarray:
+    """The compiled placement with the early stop forced on or off (its ``r`` array)."""
+    fc = cfg.forest
+    grid, target, u = forest_mod._draw(cfg, np.random.default_rng(seed))
+    T = fc.trees_per_cell[1]
+    xy = np.full((grid.n_cells, T, 2), PAD_XY)
+    r = np.zeros((grid.n_cells, T))
+    count = np.zeros(grid.n_cells, dtype=np.int64)
+    r0, r1 = fc.tree_radius_m
+    forest_mod._place(u, grid.nx, grid.ny, grid.x0, grid.y0, float(grid.cell), float(r0),
+                      float(r1 - r0), float(fc.tree_min_gap_m), float(fc.clear_zone_m),
+                      abs(2 * r1 + fc.tree_min_gap_m), target, stop_early, xy, r, count)
+    return r
+
+
+@needs_numba
+@pytest.mark.parametrize("name", sorted(INTERACTING))
+def test_compiled_equals_reference_when_same_pass_cells_interact(name):
+    assert_same_as_reference(CFG.with_(**INTERACTING[name]), range(15))
+
+
+@needs_numba
+def test_same_pass_interaction_is_real_in_small_cells():
+    """Guard for the test above: with 1 m cells and |reach| = 1.6 m, stopping every cell
+    at its count gives other forests than the reference (the surplus trees matter)."""
+    cfg = CFG.with_(**INTERACTING["small_cells"])
+    differs = [not np.array_equal(place_compiled(cfg, s, True),
+                                  generate_forest_reference(cfg, np.random.default_rng(s)).r)
+               for s in range(10)]
+    assert sum(differs) >= 3
+
+
+@needs_numba
+def test_early_stop_changes_nothing_in_the_normal_regime():
+    """The other side of the same reasoning: with |reach| below the cell size, running
+    every candidate (surplus retired at pass end) and stopping at the count agree."""
+    for seed in range(20):
+        np.testing.assert_array_equal(place_compiled(CFG, seed, True),
+                                      place_compiled(CFG, seed, False))
+
+
+@needs_numba
+@settings(max_examples=30, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    counts=st.tuples(st.integers(0, 80), st.integers(0, 80)).map(sorted),
+    radii=st.tuples(st.floats(0.05, 1.0), st.floats(0.05, 1.0)).map(sorted),
+    gap=st.floats(0.0, 3.0),
+    clear=st.floats(0.0, 10.0),
+    tries=st.integers(1, 300),
+    cell=st.sampled_from([4.0, 8.0, 16.0]),
+)
+def test_compiled_equals_reference_for_any_config(seed, counts, radii, gap, clear, tries,
+                                                  cell):
+    cfg = CFG.with_(forest={"trees_per_cell": tuple(counts), "tree_radius_m": tuple(radii),
+                            "tree_min_gap_m": gap, "clear_zone_m": clear,
+                            "max_tries": tries, "cell_size_m": cell})
+    assert_same_as_reference(cfg, [seed])
+
+
+def test_without_numba_generate_forest_is_the_reference(monkeypatch):
+    monkeypatch.setattr(forest_mod, "_place", None)
+    for seed in range(3):
+        assert_same_forest(generate_forest(CFG, np.random.default_rng(seed)),
+                           generate_forest_reference(CFG, np.random.default_rng(seed)))
+
+
+def exact_sequential(cfg: WorldConfig, seed: int) -> Forest:
+    """The rejection sampler as a plain loop, in the reference's exact arithmetic, into
+    the same slots: cell by cell in pass order, candidates in draw order, a candidate
+    kept when ``hypot(x, y) − r >= clear`` and, for every tree kept so far anywhere,
+    not (``d <= reach`` and ``d < (r_a + r_b) + gap``); a cell stops at its count.
+    Checks, independently of numba, that the reference's truncated first-fit sets are
+    this loop (stopping at the count drops nothing that would have mattered)."""
+    fc = cfg.forest
+    rng = np.random.default_rng(seed)
+    g, target, u = forest_mod._draw(cfg, rng)
+    r0, r1 = fc.tree_radius_m
+    reach = abs(2 * r1 + fc.tree_min_gap_m)
+    T = fc.trees_per_cell[1]
+    xy = np.full((g.n_cells, T, 2), PAD_XY)
+    r = np.zeros((g.n_cells, T))
+    count = np.zeros(g.n_cells, dtype=np.int64)
+    kx: list[float] = []
+    ky: list[float] = []
+    kr: list[float] = []
+    order = sorted(range(g.n_cells), key=lambda c: ((c // g.ny) % 2 * 2 + (c % g.ny) % 2, c))
+    for c in order:
+        ix, iy = divmod(c, g.ny)
+        cx = g.x0 + (ix + u[c, :, 0]) * g.cell
+        cy = g.y0 + (iy + u[c, :, 1]) * g.cell
+        cr = r0 + u[c, :, 2] * (r1 - r0)
+        clear = np.hypot(cx, cy) - cr >= fc.clear_zone_m
+        k = 0
+        for j in range(u.shape[1]):
+            if k == target:
+                break
+            if not clear[j]:
+                continue
+            if kx:
+                d = np.hypot(np.asarray(kx) - cx[j], np.asarray(ky) - cy[j])
+                if ((d <= reach) & (d < (np.asarray(kr) + cr[j]) + fc.tree_min_gap_m)).any():
+                    continue
+            kx.append(cx[j])
+            ky.append(cy[j])
+            kr.append(cr[j])
+            xy[c, k] = cx[j], cy[j]
+            r[c, k] = cr[j]
+            k += 1
+        count[c] = k
+    return Forest(grid=g, xy=xy, r=r, count=count, trees_per_cell=target)
+
+
+@pytest.mark.parametrize("name,seeds", [("default", range(4)), ("tries_5", range(4)),
+                                        ("dense_gap_2", range(2)), ("clear_6", range(2))])
+def test_reference_is_the_sequential_loop_that_stops_at_the_count(name, seeds):
+    cfg = CFG if name == "default" else CFG.with_(**OTHER_CONFIGS[name])
+    for seed in seeds:
+        assert_same_forest(exact_sequential(cfg, seed),
+                           generate_forest_reference(cfg, np.random.default_rng(seed)))
