@@ -124,60 +124,82 @@ except ImportError:  # pragma: no cover - numba is in the sim extra
     _numba = None
 
 
+def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_deg, sign,
+                   res_deg, margin, txy, tr, n_trees, range_max, out):  # pragma: no cover
+    """One world: ``n_trees`` trees ``txy``/``tr`` against its ``M`` samples (unit vectors
+    ``ux``/``uy``, origins ``ox``/``oy`` when ``use_origins`` else the point ``mx, my``).
+    Writes ranges into ``out`` (M,), ``inf`` where nothing within ``range_max`` is hit.
+    Shared by :func:`cast_linear` and the simulator's compiled step (forestsim.kernel)."""
+    M = out.shape[0]
+    to_deg = 180.0 / np.pi
+    for j in range(M):
+        out[j] = np.inf
+    for k in range(n_trees):
+        r = tr[k]
+        if r <= 0.0:
+            continue
+        cx, cy = txy[k, 0], txy[k, 1]
+        dx, dy = cx - mx, cy - my
+        d2 = dx * dx + dy * dy
+        reach = r + move
+        lim = range_max + reach
+        if d2 >= lim * lim:
+            continue
+        d = np.sqrt(d2)
+        if d <= reach:  # the origin may be inside/at the tree: every beam
+            lo, cnt = 0, M
+        else:
+            phi = np.arctan2(dy, dx)
+            alpha = np.arcsin(min(reach / max(d, 1e-12), 1.0))
+            ia = (((phi - alpha) * to_deg - mount_deg) * sign - phase_deg) / res_deg
+            ib = (((phi + alpha) * to_deg - mount_deg) * sign - phase_deg) / res_deg
+            # beams whose nominal index lies in [ia, ib] widened by the margin (plus 1e-6
+            # for the rounding of phi and alpha): no more, no fewer
+            lo = int(np.ceil(min(ia, ib) - margin - 1e-6))
+            cnt = min(int(np.floor(max(ia, ib) + margin + 1e-6)) - lo + 1, M)
+        rr = r * r
+        for q in range(cnt):
+            j = (lo + q) % M
+            if use_origins:
+                wx, wy = cx - ox[j], cy - oy[j]
+            else:
+                wx, wy = dx, dy
+            b = wx * ux[j] + wy * uy[j]
+            qq = wx * wx + wy * wy - rr
+            disc = b * b - qq
+            if disc < 0.0:
+                continue
+            t = b - np.sqrt(disc)
+            if t >= 0.0 or qq < 0.0:
+                t = max(t, 0.0)
+                if t < out[j]:
+                    out[j] = t
+    for j in range(M):
+        if out[j] > range_max:
+            out[j] = np.inf
+
+
+_cast_world = (_numba.njit(cache=True, nogil=True)(_cast_world_py)
+               if _numba is not None else None)
+
+
 def _cast_linear_py(mid, move, origins, use_origins, angles, mount_deg, phase_deg, sign,
                     res_deg, margin, txy, tr, range_max, out):  # pragma: no cover - compiled
     S, M = angles.shape
-    K = tr.shape[1]
     ux = np.empty(M)
     uy = np.empty(M)
-    to_deg = 180.0 / np.pi
+    ox = np.zeros(M)
+    oy = np.zeros(M)
     for s in range(S):
         for j in range(M):
-            out[s, j] = np.inf
             ux[j] = np.cos(angles[s, j])
             uy[j] = np.sin(angles[s, j])
-        mx, my = mid[s, 0], mid[s, 1]
-        for k in range(K):
-            r = tr[s, k]
-            if r <= 0.0:
-                continue
-            cx, cy = txy[s, k, 0], txy[s, k, 1]
-            dx, dy = cx - mx, cy - my
-            d2 = dx * dx + dy * dy
-            reach = r + move[s]
-            lim = range_max + reach
-            if d2 >= lim * lim:
-                continue
-            d = np.sqrt(d2)
-            if d <= reach:  # the origin may be inside/at the tree: every beam
-                lo, cnt = 0, M
-            else:
-                phi = np.arctan2(dy, dx)
-                alpha = np.arcsin(min(reach / max(d, 1e-12), 1.0))
-                ia = (((phi - alpha) * to_deg - mount_deg[s]) * sign - phase_deg[s]) / res_deg
-                ib = (((phi + alpha) * to_deg - mount_deg[s]) * sign - phase_deg[s]) / res_deg
-                lo = int(np.floor(min(ia, ib) - margin))
-                cnt = min(int(np.ceil(max(ia, ib) + margin)) - lo + 1, M)
-            for q in range(cnt):
-                j = (lo + q) % M
-                if use_origins:
-                    ox, oy = origins[s, j, 0], origins[s, j, 1]
-                else:
-                    ox, oy = mx, my
-                wx, wy = cx - ox, cy - oy
-                b = wx * ux[j] + wy * uy[j]
-                qq = wx * wx + wy * wy - r * r
-                disc = b * b - qq
-                if disc < 0.0:
-                    continue
-                t = b - np.sqrt(disc)
-                if t >= 0.0 or qq < 0.0:
-                    t = max(t, 0.0)
-                    if t < out[s, j]:
-                        out[s, j] = t
-        for j in range(M):
-            if out[s, j] > range_max:
-                out[s, j] = np.inf
+            if use_origins:
+                ox[j] = origins[s, j, 0]
+                oy[j] = origins[s, j, 1]
+        _cast_world(mid[s, 0], mid[s, 1], move[s], ox, oy, use_origins, ux, uy, mount_deg[s],
+                    phase_deg[s], sign, res_deg, margin, txy[s], tr[s], tr.shape[1], range_max,
+                    out[s])
 
 
 _cast_linear = (_numba.njit(cache=True, nogil=True)(_cast_linear_py)

@@ -14,8 +14,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import forestsim.world
 from flightd.perception import PerceptionConfig
+from forestsim import kernel
 from forestsim.config import WorldConfig, realistic_sensor
 from forestsim.forest import PAD_XY
 from forestsim.raycast import HAVE_COMPILED_CAST, cast_brute, cast_intervals, cast_linear
@@ -48,7 +48,8 @@ def hand_cast(o: tuple[float, float], angle_rad: float, trees) -> float:
 
 def ccw_cast(origins: np.ndarray, trees_xy: np.ndarray, trees_r: np.ndarray,
              phase_deg: np.ndarray | None = None) -> np.ndarray:
-    """cast_intervals with nominal CCW beams ``phase + j·res`` (S worlds)."""
+    """cast_intervals with nominal CCW beams ``phase + j·res`` (S worlds) — and the compiled
+    cast the simulator steps with (``cast_linear``), which must agree exactly."""
     S = len(origins)
     phase = np.zeros(S) if phase_deg is None else phase_deg
     ang = np.deg2rad(phase[:, None] + np.arange(M)[None, :] * RES)
@@ -56,8 +57,11 @@ def ccw_cast(origins: np.ndarray, trees_xy: np.ndarray, trees_r: np.ndarray,
     def index_of_angle(a, world):
         return (np.rad2deg(a) - phase[world]) / RES
 
-    return cast_intervals(origins, 0.0, None, ang, index_of_angle, 0.0,
-                          trees_xy, trees_r, RANGE), ang
+    got = cast_intervals(origins, 0.0, None, ang, index_of_angle, 0.0, trees_xy, trees_r, RANGE)
+    compiled = cast_linear(origins, np.zeros(S), None, ang, np.zeros(S), phase, 1.0, RES, 0.0,
+                           trees_xy, trees_r, RANGE)
+    assert_same(compiled, got)
+    return got, ang
 
 
 def capped(t: np.ndarray) -> np.ndarray:
@@ -201,37 +205,52 @@ def test_world_revolution_matches_hand_reference_in_sensor_convention():
     assert (rev.distance_m == 0).sum() > 100  # open sky is invalid, not 16 m
 
 
+class CheckedWorld(BatchWorld):
+    """A world that checks every revolution it takes (the compiled step's, in
+    ``forestsim.kernel``): recomputed from the state at that moment, its exact ranges must
+    equal brute force on the same rays *and* the numpy reference (``cast_intervals``), its
+    sample origins must lie within the move radius, and the revolution the world reports
+    must be those ranges through the sensor model."""
+
+    checked = 0
+
+    def _perceive(self, idx):
+        p, s = self._params(), self._state()
+        for i in np.asarray(idx).tolist():
+            (angle, exact, ux, uy, ox, oy, mx, my, move, txy, tr) = kernel.exact_revolution(
+                i, p, s, int(self.rev_count[i]) - 1)
+            ang = np.arctan2(uy, ux)[None]
+            np.testing.assert_allclose(np.hypot(ux, uy), 1.0, rtol=0, atol=1e-13)
+            origins = np.stack([ox, oy], axis=1)[None]
+            ref = capped(cast_brute(origins, ang, txy[None], tr[None]))
+            assert_same(exact[None], ref)
+            mount = np.array([self.perception.mount_yaw_deg + self.mount_err_deg[i]])
+            sign = 1.0 if self.perception.upside_down else -1.0
+            c0 = (int(self.rev_count[i]) - 1) * (kernel.DRAWS_PER_SAMPLE * M + 1)
+            phase = np.array([kernel.uniform(self.noise_key[i], c0 + kernel.DRAWS_PER_SAMPLE * M)
+                              * RES if self.cfg.sensor.random_phase else 0.0])
+
+            def index_of_angle(a_rad, world, mount=mount, sign=sign, phase=phase):
+                return ((np.rad2deg(a_rad) - mount[world]) * sign - phase[world]) / RES
+
+            margin = 0.5 * self.cfg.sensor.angle_jitter_deg / RES + 1e-9
+            via_numpy = cast_intervals(np.array([[mx, my]]), move, origins, ang,
+                                       index_of_angle, margin, txy[None], tr[None], RANGE)
+            assert_same(via_numpy, ref)
+            dist = np.hypot(ox - mx, oy - my)
+            assert (dist <= move + 1e-9).all()
+            expect = kernel.sensor_ranges(p, self.noise_key[i], int(self.rev_count[i]) - 1,
+                                          exact)
+            np.testing.assert_array_equal(self._rev_dist[i], expect)
+            np.testing.assert_array_equal(self._rev_angle[i], angle)
+            CheckedWorld.checked += 1
+        super()._perceive(idx)
+
+
 @pytest.fixture
-def checked_cast(monkeypatch):
-    """Wrap the world's cast: every call must equal brute force on the same samples, both
-    compiled (numba) and through the numpy reference (``cast_intervals``)."""
-    calls = []
-
-    def wrapper(origin_mid, move_radius, sample_origins, angles_rad, mount_deg, phase_deg,
-                sign, res_deg, index_margin, tree_xy, tree_r, range_max):
-        got = cast_linear(origin_mid, move_radius, sample_origins, angles_rad, mount_deg,
-                          phase_deg, sign, res_deg, index_margin, tree_xy, tree_r, range_max)
-
-        def index_of_angle(a_rad, world):
-            return ((np.rad2deg(a_rad) - mount_deg[world]) * sign - phase_deg[world]) / res_deg
-
-        via_numpy = cast_intervals(origin_mid, move_radius, sample_origins, angles_rad,
-                                   index_of_angle, index_margin, tree_xy, tree_r, range_max)
-        o = origin_mid if sample_origins is None else sample_origins
-        m = tree_r > 0
-        ref = cast_brute(o, angles_rad, np.where(m[..., None], tree_xy, PAD_XY),
-                         np.where(m, tree_r, 0.0))
-        ref = np.where(ref <= range_max, ref, np.inf)
-        assert_same(got, ref)
-        assert_same(via_numpy, ref)
-        if sample_origins is not None:  # every sample origin is within the move radius
-            dist = np.hypot(*(sample_origins - origin_mid[:, None, :]).transpose(2, 0, 1))
-            assert (dist <= np.asarray(move_radius).reshape(-1, 1) + 1e-9).all()
-        calls.append(len(angles_rad))
-        return got
-
-    monkeypatch.setattr(forestsim.world, "cast_linear", wrapper)
-    return calls
+def checked_world():
+    CheckedWorld.checked = 0
+    return CheckedWorld
 
 
 def test_the_compiled_cast_is_in_use():
@@ -245,25 +264,25 @@ def test_the_compiled_cast_is_in_use():
     PerceptionConfig(mount_yaw_deg=30.0, upside_down=True),
     PerceptionConfig(mount_yaw_deg=-117.0),
 ])
-def test_world_cast_with_all_realism_switches_equals_brute(checked_cast, perception):
+def test_world_cast_with_all_realism_switches_equals_brute(checked_world, perception):
     sensor = realistic_sensor()
     cfg = CFG.with_(sensor={**vars(sensor), "angle_jitter_deg": 2.5,
                             "mount_yaw_error_deg": 5.0})
-    w = BatchWorld(cfg, 4, perception=perception)
+    w = checked_world(cfg, 4, perception=perception)
     for i in range(4):
         w.reset_env(i, 31 + i)
     rng = np.random.default_rng(1)
     for _ in range(60):
         w.step(np.clip(rng.normal([0.7, 0.0], 0.6, (4, 2)), -1, 1))
-    assert len(checked_cast) >= 4 + 60 // w.sps
+    assert checked_world.checked >= 4 * (1 + 60 // w.sps) - 4
 
 
-def test_world_cast_near_trunks_with_per_rev_timing(checked_cast):
+def test_world_cast_near_trunks_with_per_rev_timing(checked_world):
     """Moving fast past trunks with per-revolution timing: sample origins spread over
     the last 0.1 s; trees right at the body and straddling the seam behind the drone."""
     cfg = CFG.with_(sensor={**vars(realistic_sensor()), "angle_jitter_deg": 1.0},
                     drone={"max_speed_m_s": 9.0, "drone_radius_m": 0.0})
-    w = BatchWorld(cfg, 1)
+    w = checked_world(cfg, 1)
     w.reset_env(0, 0)
     trees = [(1.0, 0.33, 0.3), (1.4, -0.36, 0.3), (-1.0, 0.0, 0.5), (4.0, 0.02, 0.2)]
     place_trees(w, 0, trees)
@@ -271,7 +290,7 @@ def test_world_cast_near_trunks_with_per_rev_timing(checked_cast):
     w.vcmd[0] = (9.0, 0.0)
     for _ in range(12):
         w.step(np.array([[1.0, 0.0]]))
-    assert len(checked_cast) >= 2
+    assert checked_world.checked >= 3
 
 
 def test_jitter_is_bounded_and_reported_angles_differ_from_nominal():

@@ -1,0 +1,438 @@
+"""The compiled inner loops of :class:`forestsim.world.BatchWorld`: physics and revolutions.
+
+Why compiled: a batch of 64 worlds is small arrays, so a numpy formulation pays for its
+~100 array calls per physics step and ~60 per revolution, not for arithmetic. One loop
+over the worlds, compiled by numba (``sim`` extra), does the same arithmetic with no
+per-call cost — and lets a revolution's random draws, sample origins, ray cast and range
+noise happen in one pass per world instead of in (S, M, 5) temporaries.
+
+What stays numpy, outside: clipping and shielding the actions (``forestsim.shield``), and
+the revolution → observation step, which is ``flightd.perception`` — the code the drone
+runs — applied once per ``BatchWorld.step`` to every revolution the step produced.
+
+Physics per world and physics step (paper eqs. 1–3, forestsim.config's documented fixes):
+vehicle model, swept-disc collision against the world's near trees, the four reward
+components, termination, and a revolution every ``steps_per_scan`` steps. Worlds are
+independent, so the world loop is a ``prange`` (used in parallel only when the caller asks
+for threads).
+
+Random numbers of a revolution are *counter-based* (SplitMix64 of the world's noise key and
+a per-world counter): draw ``q`` of revolution ``c`` of a world is a pure function of
+``(key, c, q)``, so a world's noise does not depend on which other worlds are in the batch
+or on the order in which the compiled loop visits them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+try:
+    import numba
+except ImportError as exc:  # pragma: no cover - numba is in the sim extra
+    raise ImportError("forestsim needs numba (pip install -e '.[sim]')") from exc
+
+from forestsim.raycast import _cast_world
+
+RUNNING, SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3, 4
+K_NEAR = 16  # trees kept per world for the per-step collision test
+DRAWS_PER_SAMPLE = 5  # angle jitter ×2, Box–Muller ×2, dropout
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
+
+
+class Params(NamedTuple):
+    """Every scalar the loops need, from ``WorldConfig`` (see ``params_of``)."""
+
+    dt: float
+    max_speed: float
+    max_acc: float
+    drone_radius: float
+    px4: bool
+    delayed: bool
+    action_repeat: int
+    sps: int
+    max_steps: int
+    goal_x: float
+    milestone_x: float
+    half_width: float
+    x_min: float
+    near_tree_m: float
+    r_near: float
+    r_collision: float
+    r_off_centre: float
+    r_speed: float
+    r_backward: float
+    samples: int
+    res_deg: float
+    range_max: float
+    noise_std: float
+    dropout: float
+    jitter_deg: float
+    random_phase: bool
+    per_rev_timing: bool
+    mount_yaw_deg: float
+    sign: float  # body CCW = mount + sign·sensor CW (−1 upright, +1 upside down)
+    x0: float
+    y0: float
+    cell: float
+    nx: int
+    ny: int
+
+
+class State(NamedTuple):
+    """The batch's arrays (views of ``BatchWorld``'s attributes, updated in place)."""
+
+    pos: np.ndarray  # (n, 2)
+    vel: np.ndarray  # (n, 2)
+    vcmd: np.ndarray  # (n, 2)
+    prev_v_req: np.ndarray  # (n, 2)
+    hist: np.ndarray  # (n, sps + 1, 2) poses over the current revolution
+    steps: np.ndarray  # (n,) int64
+    outcome: np.ndarray  # (n,) int8
+    min_clearance: np.ndarray
+    path_m: np.ndarray
+    crossed_30: np.ndarray  # bool
+    t30_s: np.ndarray
+    path30_m: np.ndarray
+    tau_s: np.ndarray
+    delay_steps: np.ndarray  # int64
+    near_xy: np.ndarray  # (n, K_NEAR, 2)
+    near_r: np.ndarray  # (n, K_NEAR)
+    tree_xy: np.ndarray  # (n, C, T, 2)
+    tree_r: np.ndarray  # (n, C, T)
+    mount_err_deg: np.ndarray
+    noise_key: np.ndarray  # uint64
+    rev_count: np.ndarray  # int64
+    rev_angle_cw: np.ndarray  # (n, M) the latest revolution, sensor convention
+    rev_dist: np.ndarray  # (n, M), 0 = no return
+    ray_cos: np.ndarray  # (M,) cos / sin of sample j's nominal offset sign·j·res (a table:
+    ray_sin: np.ndarray  # a revolution's unit vectors are these rotated, not M cos/sin calls)
+
+
+def _jit(fn):
+    return numba.njit(cache=True, nogil=True)(fn)
+
+
+@_jit
+def uniform(key: np.uint64, counter: int) -> float:
+    """Draw ``counter`` of the stream ``key``: SplitMix64's output function, in [0, 1)."""
+    z = key + np.uint64(counter + 1) * _GOLDEN
+    z = (z ^ (z >> _S30)) * _MIX1
+    z = (z ^ (z >> _S27)) * _MIX2
+    z = z ^ (z >> _S31)
+    return float(z >> _S11) * (1.0 / 9007199254740992.0)
+
+
+@_jit
+def _wrap360(a: float) -> float:
+    """[0, 360) for angles within one turn of it — np.mod's result there, without fmod
+    (``x + 360`` and ``x − 360`` are what fmod's adjustment computes)."""
+    if a < 0.0:
+        a += 360.0
+        return 0.0 if a >= 360.0 else a
+    if a >= 360.0:
+        a -= 360.0
+        return a if a < 360.0 else a % 360.0
+    return a
+
+
+@_jit
+def _gather_trees(i: int, p: Params, s: State, x: float, y: float,
+                  cand_xy: np.ndarray, cand_r: np.ndarray) -> int:
+    """World ``i``'s trees in the 3×3 cells around ``(x, y)`` → ``cand_*``; returns how many."""
+    ix = min(max(math.floor((x - p.x0) / p.cell), 0), p.nx - 1)
+    iy = min(max(math.floor((y - p.y0) / p.cell), 0), p.ny - 1)
+    T = s.tree_r.shape[2]
+    n = 0
+    for ddx in range(-1, 2):
+        cx = min(max(ix + ddx, 0), p.nx - 1)
+        for ddy in range(-1, 2):
+            c = cx * p.ny + min(max(iy + ddy, 0), p.ny - 1)
+            for t in range(T):
+                r = s.tree_r[i, c, t]
+                if r > 0.0:
+                    cand_xy[n, 0] = s.tree_xy[i, c, t, 0]
+                    cand_xy[n, 1] = s.tree_xy[i, c, t, 1]
+                    cand_r[n] = r
+                    n += 1
+    return n
+
+
+@_jit
+def _keep_near_trees(i: int, s: State, x: float, y: float, cand_xy: np.ndarray,
+                     cand_r: np.ndarray, n: int) -> None:
+    """The K_NEAR candidates with the least bark distance from ``(x, y)`` become world
+    ``i``'s near-tree list (padded with far, zero-radius trees)."""
+    best = np.full(K_NEAR, np.inf)
+    best_k = np.full(K_NEAR, -1)
+    for k in range(n):
+        ex, ey = cand_xy[k, 0] - x, cand_xy[k, 1] - y
+        cl = math.sqrt(ex * ex + ey * ey) - cand_r[k]
+        if cl < best[K_NEAR - 1]:  # insertion into the sorted list
+            q = K_NEAR - 1
+            while q > 0 and best[q - 1] > cl:
+                best[q] = best[q - 1]
+                best_k[q] = best_k[q - 1]
+                q -= 1
+            best[q] = cl
+            best_k[q] = k
+    for q in range(K_NEAR):
+        k = best_k[q]
+        if k >= 0:
+            s.near_xy[i, q, 0] = cand_xy[k, 0]
+            s.near_xy[i, q, 1] = cand_xy[k, 1]
+            s.near_r[i, q] = cand_r[k]
+        else:
+            s.near_xy[i, q, 0] = 1.0e6
+            s.near_xy[i, q, 1] = 1.0e6
+            s.near_r[i, q] = 0.0
+
+
+@_jit
+def _sample_rays(i: int, p: Params, s: State, key: np.uint64, c0: int, phase: float,
+                 mount_true: float, angle_out: np.ndarray, ux: np.ndarray, uy: np.ndarray,
+                 ox: np.ndarray, oy: np.ndarray) -> None:
+    """Each sample's true direction (unit vector), its origin at the sample's own time
+    (``per_rev_timing``; else left as given), and its reported angle (→ ``angle_out``)."""
+    M, res, sps = p.samples, p.res_deg, p.sps
+    to_rad = math.pi / 180.0
+    base = (mount_true + p.sign * phase) * to_rad
+    cb, sb = math.cos(base), math.sin(base)
+    # a sample's angle error δ (≤ jitter/2) turns its unit vector by δ; for |δ| < 0.01 rad
+    # the series below is exact to double precision (next terms < 1e-14·δ²)
+    series = 0.5 * p.jitter_deg * to_rad < 0.01
+    for j in range(M):
+        cw = phase + j * res
+        c = cb * s.ray_cos[j] - sb * s.ray_sin[j]  # nominal body angle mount + sign·cw
+        sn = sb * s.ray_cos[j] + cb * s.ray_sin[j]
+        if p.jitter_deg > 0.0:
+            jit = (uniform(key, c0 + DRAWS_PER_SAMPLE * j) - 0.5) * p.jitter_deg
+            cw += jit
+            rep = cw + (uniform(key, c0 + DRAWS_PER_SAMPLE * j + 1) - 0.5) * p.jitter_deg
+            d = p.sign * jit * to_rad
+            if series:
+                d2 = d * d
+                cd = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0 - d2 / 720.0))
+                sd = d * (1.0 - d2 * (1.0 / 6.0 - d2 * (1.0 / 120.0 - d2 / 5040.0)))
+            else:
+                cd, sd = math.cos(d), math.sin(d)
+            c, sn = c * cd - sn * sd, sn * cd + c * sd
+        else:
+            rep = cw
+        angle_out[j] = _wrap360(rep)
+        ux[j] = c
+        uy[j] = sn
+        if p.per_rev_timing:
+            # the revolution sweeps clockwise from 0° over the last scan period
+            f = min(max(_wrap360(cw) / 360.0, 0.0), 1.0) * sps
+            i0 = min(math.floor(f), sps - 1)
+            w = f - i0
+            ox[j] = s.hist[i, i0, 0] * (1 - w) + s.hist[i, i0 + 1, 0] * w
+            oy[j] = s.hist[i, i0, 1] * (1 - w) + s.hist[i, i0 + 1, 1] * w
+
+
+@_jit
+def _sensor_ranges(p: Params, key: np.uint64, c0: int, dist: np.ndarray) -> None:
+    """Exact ranges (``inf`` = no hit) → what the sensor reports: Gaussian noise, 0 beyond
+    range or on a dropout."""
+    for j in range(dist.shape[0]):
+        d = dist[j]
+        if not math.isfinite(d):
+            d = 0.0
+        elif p.noise_std > 0.0:
+            u2 = uniform(key, c0 + DRAWS_PER_SAMPLE * j + 2)
+            u3 = uniform(key, c0 + DRAWS_PER_SAMPLE * j + 3)
+            g = math.sqrt(-2.0 * math.log(max(u2, 1e-12))) * math.cos(2.0 * math.pi * u3)
+            d = max(d + p.noise_std * g, 0.01)
+            if d > p.range_max:
+                d = 0.0
+        if p.dropout > 0.0 and uniform(key, c0 + DRAWS_PER_SAMPLE * j + 4) < p.dropout:
+            d = 0.0
+        dist[j] = d
+
+
+@_jit
+def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
+                exact_out: np.ndarray):
+    """A revolution's geometry: reported angles → ``angle_out``, exact ranges (``inf`` = no
+    hit) → ``exact_out``. Returns the 3×3-cell trees and the rays, for the caller's use."""
+    M, sps = p.samples, p.sps
+    key = s.noise_key[i]
+    nowx, nowy = s.hist[i, sps, 0], s.hist[i, sps, 1]
+    T = s.tree_r.shape[2]
+    cand_xy = np.empty((9 * T, 2))
+    cand_r = np.empty(9 * T)
+    n = _gather_trees(i, p, s, nowx, nowy, cand_xy, cand_r)
+    phase = uniform(key, c0 + DRAWS_PER_SAMPLE * M) * p.res_deg if p.random_phase else 0.0
+    mount_true = p.mount_yaw_deg + s.mount_err_deg[i]
+    ux = np.empty(M)
+    uy = np.empty(M)
+    ox = np.full(M, nowx)
+    oy = np.full(M, nowy)
+    _sample_rays(i, p, s, key, c0, phase, mount_true, angle_out, ux, uy, ox, oy)
+    if p.per_rev_timing:
+        midx = 0.5 * (s.hist[i, 0, 0] + nowx)
+        midy = 0.5 * (s.hist[i, 0, 1] + nowy)
+        mx, my = nowx - s.hist[i, 0, 0], nowy - s.hist[i, 0, 1]
+        move = 0.5 * math.sqrt(mx * mx + my * my) + 1e-6
+    else:
+        midx, midy, move = nowx, nowy, 0.0
+    # nominal sample j sits at body mount + sign·(phase + j·res); true angles stray at most
+    # jitter/2 from it
+    margin = 0.5 * p.jitter_deg / p.res_deg + 1e-9
+    _cast_world(midx, midy, move, ox, oy, p.per_rev_timing, ux, uy, mount_true, phase,
+                p.sign, p.res_deg, margin, cand_xy, cand_r, n, p.range_max, exact_out)
+    return cand_xy, cand_r, n, ux, uy, ox, oy, midx, midy, move
+
+
+@_jit
+def scan_world(i: int, p: Params, s: State) -> None:
+    """Take world ``i``'s revolution at the end of its pose history: refresh its near-tree
+    list and write the revolution (reported CW angles, metres, 0 = invalid) to
+    ``s.rev_angle_cw[i]`` / ``s.rev_dist[i]``. (Small functions on purpose: LLVM
+    optimised one big body markedly worse — 2.5× slower, measured.)"""
+    c0 = s.rev_count[i] * (DRAWS_PER_SAMPLE * p.samples + 1)
+    s.rev_count[i] += 1
+    geometry = _revolution(i, p, s, c0, s.rev_angle_cw[i], s.rev_dist[i])
+    cand_xy, cand_r, n = geometry[0], geometry[1], geometry[2]
+    sps = p.sps
+    _keep_near_trees(i, s, s.hist[i, sps, 0], s.hist[i, sps, 1], cand_xy, cand_r, n)
+    _sensor_ranges(p, s.noise_key[i], c0, s.rev_dist[i])
+
+
+@_jit
+def exact_revolution(i: int, p: Params, s: State, rev_index: int):
+    """For tests: revolution ``rev_index`` of world ``i`` taken from its state now, before
+    the sensor model — ``(reported_angle_cw, exact_ranges, ux, uy, ox, oy, mid_x, mid_y,
+    move_radius, trees_xy, trees_r)``. Changes nothing."""
+    M = p.samples
+    angle = np.empty(M)
+    exact = np.empty(M)
+    c0 = rev_index * (DRAWS_PER_SAMPLE * M + 1)
+    cand_xy, cand_r, n, ux, uy, ox, oy, mx, my, move = _revolution(i, p, s, c0, angle, exact)
+    return angle, exact, ux, uy, ox, oy, mx, my, move, cand_xy[:n].copy(), cand_r[:n].copy()
+
+
+@_jit
+def sensor_ranges(p: Params, key: np.uint64, rev_index: int, exact: np.ndarray) -> np.ndarray:
+    """For tests: the sensor model of :func:`scan_world` applied to a copy of ``exact``."""
+    out = exact.copy()
+    _sensor_ranges(p, key, rev_index * (DRAWS_PER_SAMPLE * p.samples + 1), out)
+    return out
+
+
+def _scan_worlds_py(idx: np.ndarray, p: Params, s: State) -> None:
+    for q in numba.prange(idx.shape[0]):
+        scan_world(idx[q], p, s)
+
+
+def _advance_py(p: Params, s: State, v_req: np.ndarray, reward: np.ndarray,
+                scanned: np.ndarray) -> None:
+    """``action_repeat`` physics steps of every running world; ``reward`` (n,) is summed
+    over them, ``scanned`` (n,) marks worlds that took a revolution."""
+    dt = p.dt
+    step_dv = p.max_acc * dt * p.action_repeat  # the daemon's limit per decision
+    for i in numba.prange(v_req.shape[0]):
+        reward[i] = 0.0
+        scanned[i] = False
+        rqx, rqy = v_req[i, 0], v_req[i, 1]
+        tau = s.tau_s[i]
+        alpha = 1.0 - math.exp(-dt / max(tau, 1e-9)) if tau > 0 else 1.0
+        for k in range(p.action_repeat):
+            if s.outcome[i] != RUNNING:
+                break
+            px, py = s.pos[i, 0], s.pos[i, 1]
+            vx, vy = s.vel[i, 0], s.vel[i, 1]
+            if p.px4:
+                # the daemon rate-limits the command once, when the decision takes effect;
+                # PX4 then tracks it with its lag and no further limit
+                if min(s.delay_steps[i], p.action_repeat - 1) == k:
+                    dx, dy = rqx - s.vcmd[i, 0], rqy - s.vcmd[i, 1]
+                    sc = min(1.0, step_dv / max(math.hypot(dx, dy), 1e-12))
+                    s.vcmd[i, 0] += dx * sc
+                    s.vcmd[i, 1] += dy * sc
+                ax = alpha * (s.vcmd[i, 0] - vx) / dt
+                ay = alpha * (s.vcmd[i, 1] - vy) / dt
+            else:
+                if p.delayed and s.delay_steps[i] > k:
+                    tx, ty = s.prev_v_req[i, 0], s.prev_v_req[i, 1]
+                else:
+                    tx, ty = rqx, rqy
+                s.vcmd[i, 0] = s.vcmd[i, 0] + alpha * (tx - s.vcmd[i, 0])
+                s.vcmd[i, 1] = s.vcmd[i, 1] + alpha * (ty - s.vcmd[i, 1])
+                ax = (s.vcmd[i, 0] - vx) / dt  # eq. (1), clamped on the norm
+                ay = (s.vcmd[i, 1] - vy) / dt
+                an = math.hypot(ax, ay)
+                if an > p.max_acc:
+                    ax *= p.max_acc / an
+                    ay *= p.max_acc / an
+            nvx, nvy = vx + ax * dt, vy + ay * dt  # eq. (2)
+            nx = px + nvx * dt + 0.5 * ax * dt * dt  # eq. (3), with the new v
+            ny = py + nvy * dt + 0.5 * ay * dt * dt
+            # swept collision against the near trees; clearance at the new pose
+            sx, sy = nx - px, ny - py
+            seg2 = max(sx * sx + sy * sy, 1e-18)
+            collided = False
+            clearance = np.inf
+            for q in range(K_NEAR):
+                r = s.near_r[i, q]
+                if r <= 0.0:
+                    continue
+                wx, wy = s.near_xy[i, q, 0] - px, s.near_xy[i, q, 1] - py
+                tt = min(max((wx * sx + wy * sy) / seg2, 0.0), 1.0)
+                hx, hy = wx - tt * sx, wy - tt * sy
+                if math.sqrt(hx * hx + hy * hy) - r - p.drone_radius <= 0.0:
+                    collided = True
+                ex, ey = s.near_xy[i, q, 0] - nx, s.near_xy[i, q, 1] - ny
+                cl = math.sqrt(ex * ex + ey * ey) - r - p.drone_radius
+                clearance = min(clearance, cl)
+            if seg2 > 1e-17:
+                s.path_m[i] += math.sqrt(seg2)
+            s.pos[i, 0], s.pos[i, 1] = nx, ny
+            s.vel[i, 0], s.vel[i, 1] = nvx, nvy
+            s.steps[i] += 1
+            s.min_clearance[i] = min(s.min_clearance[i], clearance)
+            # the paper's four reward components, per physics step
+            rw = p.r_speed * nvx * (p.r_backward if nvx < 0 else 1.0)
+            rw += p.r_off_centre * abs(ny)
+            if clearance < p.near_tree_m:
+                rw += p.r_near
+            if collided:
+                rw += p.r_collision
+            reward[i] += rw
+            # termination, most serious first
+            if not collided and not s.crossed_30[i] and nx >= p.milestone_x:
+                s.crossed_30[i] = True
+                s.t30_s[i] = s.steps[i] * dt
+                s.path30_m[i] = s.path_m[i]
+            if collided:
+                s.outcome[i] = COLLISION
+            elif nx >= p.goal_x:
+                s.outcome[i] = SUCCESS
+            elif abs(ny) > p.half_width or nx < p.x_min:
+                s.outcome[i] = OUT_OF_BOUNDS
+            elif s.steps[i] >= p.max_steps:
+                s.outcome[i] = TIMEOUT
+            # revolution bookkeeping
+            for h in range(p.sps):
+                s.hist[i, h, 0] = s.hist[i, h + 1, 0]
+                s.hist[i, h, 1] = s.hist[i, h + 1, 1]
+            s.hist[i, p.sps, 0], s.hist[i, p.sps, 1] = nx, ny
+            if s.steps[i] % p.sps == 0:
+                scan_world(i, p, s)
+                scanned[i] = True
+        s.prev_v_req[i, 0], s.prev_v_req[i, 1] = rqx, rqy
+
+
+# one serial build (the default: no threads competing with the learner) and one with the
+# world loop spread over numba's threads
+scan_worlds = numba.njit(cache=True, nogil=True)(_scan_worlds_py)
+advance = numba.njit(cache=True, nogil=True)(_advance_py)
+scan_worlds_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_scan_worlds_py)
+advance_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_advance_py)
