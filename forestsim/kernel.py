@@ -38,12 +38,15 @@ from forestsim.raycast import _cast_world
 
 RUNNING, SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3, 4
 K_NEAR = 16  # trees kept per world for the per-step collision test
-DRAWS_PER_SAMPLE = 5  # angle jitter ×2, Box–Muller ×2, dropout
+# 64-bit draws per sample: angle jitter (two 32-bit halves: true and reported angle),
+# range noise (Box–Muller, one pair of 32-bit halves for two samples), dropout
+DRAWS_PER_SAMPLE = 3
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
 _MIX2 = np.uint64(0x94D049BB133111EB)
 _S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
+_S32, _LOW32, _TWO_M32 = np.uint64(32), np.uint64(0xFFFFFFFF), 2.0 ** -32
 
 
 class Params(NamedTuple):
@@ -120,13 +123,33 @@ def _jit(fn):
 
 
 @_jit
-def uniform(key: np.uint64, counter: int) -> float:
-    """Draw ``counter`` of the stream ``key``: SplitMix64's output function, in [0, 1)."""
+def draw(key: np.uint64, counter: int) -> np.uint64:
+    """Draw ``counter`` of the stream ``key``: SplitMix64's output function (64 bits)."""
     z = key + np.uint64(counter + 1) * _GOLDEN
     z = (z ^ (z >> _S30)) * _MIX1
     z = (z ^ (z >> _S27)) * _MIX2
-    z = z ^ (z >> _S31)
-    return float(z >> _S11) * (1.0 / 9007199254740992.0)
+    return z ^ (z >> _S31)
+
+
+@_jit
+def uniform(key: np.uint64, counter: int) -> float:
+    """A uniform in [0, 1) with 53 random bits."""
+    return float(draw(key, counter) >> _S11) * (1.0 / 9007199254740992.0)
+
+
+@_jit
+def _halves(z: np.uint64) -> tuple[float, float]:
+    """Two uniforms in (0, 1] with 32 random bits each, from one draw."""
+    return ((float(z >> _S32) + 1.0) * _TWO_M32,
+            (float(z & _LOW32) + 1.0) * _TWO_M32)
+
+
+@_jit
+def revolution_phase(p: Params, key: np.uint64, c0: int) -> float:
+    """Where (in sensor degrees, within one sample) the revolution starting at draw ``c0``
+    takes its first sample."""
+    return uniform(key, c0 + DRAWS_PER_SAMPLE * p.samples) * p.res_deg \
+        if p.random_phase else 0.0
 
 
 @_jit
@@ -212,9 +235,10 @@ def _sample_rays(i: int, p: Params, s: State, key: np.uint64, c0: int, phase: fl
         c = cb * s.ray_cos[j] - sb * s.ray_sin[j]  # nominal body angle mount + sign·cw
         sn = sb * s.ray_cos[j] + cb * s.ray_sin[j]
         if p.jitter_deg > 0.0:
-            jit = (uniform(key, c0 + DRAWS_PER_SAMPLE * j) - 0.5) * p.jitter_deg
+            u_true, u_rep = _halves(draw(key, c0 + DRAWS_PER_SAMPLE * j))
+            jit = (u_true - 0.5) * p.jitter_deg
             cw += jit
-            rep = cw + (uniform(key, c0 + DRAWS_PER_SAMPLE * j + 1) - 0.5) * p.jitter_deg
+            rep = cw + (u_rep - 0.5) * p.jitter_deg
             d = p.sign * jit * to_rad
             if series:
                 d2 = d * d
@@ -238,23 +262,37 @@ def _sample_rays(i: int, p: Params, s: State, key: np.uint64, c0: int, phase: fl
 
 
 @_jit
+def _report(p: Params, key: np.uint64, c0: int, dist: np.ndarray, j: int, g: float) -> None:
+    """Sample ``j``: exact range → reported range, with the standard normal draw ``g``."""
+    d = dist[j]
+    if not math.isfinite(d):
+        d = 0.0
+    elif p.noise_std > 0.0:
+        d = max(d + p.noise_std * g, 0.01)
+        if d > p.range_max:
+            d = 0.0
+    if p.dropout > 0.0 and uniform(key, c0 + DRAWS_PER_SAMPLE * j + 2) < p.dropout:
+        d = 0.0
+    dist[j] = d
+
+
+@_jit
 def _sensor_ranges(p: Params, key: np.uint64, c0: int, dist: np.ndarray) -> None:
-    """Exact ranges (``inf`` = no hit) → what the sensor reports: Gaussian noise, 0 beyond
-    range or on a dropout."""
-    for j in range(dist.shape[0]):
-        d = dist[j]
-        if not math.isfinite(d):
-            d = 0.0
-        elif p.noise_std > 0.0:
-            u2 = uniform(key, c0 + DRAWS_PER_SAMPLE * j + 2)
-            u3 = uniform(key, c0 + DRAWS_PER_SAMPLE * j + 3)
-            g = math.sqrt(-2.0 * math.log(max(u2, 1e-12))) * math.cos(2.0 * math.pi * u3)
-            d = max(d + p.noise_std * g, 0.01)
-            if d > p.range_max:
-                d = 0.0
-        if p.dropout > 0.0 and uniform(key, c0 + DRAWS_PER_SAMPLE * j + 4) < p.dropout:
-            d = 0.0
-        dist[j] = d
+    """Exact ranges (``inf`` = no hit) → what the sensor reports: Gaussian noise (Box–Muller,
+    one pair for samples 2k and 2k+1), 0 beyond range or on a dropout."""
+    M = dist.shape[0]
+    for j0 in range(0, M, 2):
+        j1 = j0 + 1
+        g0 = g1 = 0.0
+        if p.noise_std > 0.0 and (math.isfinite(dist[j0])
+                                  or (j1 < M and math.isfinite(dist[j1]))):
+            u2, u3 = _halves(draw(key, c0 + DRAWS_PER_SAMPLE * j0 + 1))
+            rad = math.sqrt(-2.0 * math.log(u2))
+            g0 = rad * math.cos(2.0 * math.pi * u3)
+            g1 = rad * math.sin(2.0 * math.pi * u3)
+        _report(p, key, c0, dist, j0, g0)
+        if j1 < M:
+            _report(p, key, c0, dist, j1, g1)
 
 
 @_jit
@@ -269,7 +307,7 @@ def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
     cand_xy = np.empty((9 * T, 2))
     cand_r = np.empty(9 * T)
     n = _gather_trees(i, p, s, nowx, nowy, cand_xy, cand_r)
-    phase = uniform(key, c0 + DRAWS_PER_SAMPLE * M) * p.res_deg if p.random_phase else 0.0
+    phase = revolution_phase(p, key, c0)
     mount_true = p.mount_yaw_deg + s.mount_err_deg[i]
     ux = np.empty(M)
     uy = np.empty(M)

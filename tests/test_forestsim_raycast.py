@@ -227,8 +227,7 @@ class CheckedWorld(BatchWorld):
             mount = np.array([self.perception.mount_yaw_deg + self.mount_err_deg[i]])
             sign = 1.0 if self.perception.upside_down else -1.0
             c0 = (int(self.rev_count[i]) - 1) * (kernel.DRAWS_PER_SAMPLE * M + 1)
-            phase = np.array([kernel.uniform(self.noise_key[i], c0 + kernel.DRAWS_PER_SAMPLE * M)
-                              * RES if self.cfg.sensor.random_phase else 0.0])
+            phase = np.array([kernel.revolution_phase(p, self.noise_key[i], c0)])
 
             def index_of_angle(a_rad, world, mount=mount, sign=sign, phase=phase):
                 return ((np.rad2deg(a_rad) - mount[world]) * sign - phase[world]) / RES
@@ -313,3 +312,17 @@ def test_mount_yaw_error_is_drawn_per_episode(mount):
         w.reset_env(0, s)
         errs.add(float(w.mount_err_deg[0]))
     assert (len(errs) == 5) if mount else (errs == {0.0})
+
+
+def test_bearing_approximation_is_within_the_cast_slack():
+    """The compiled cast finds a trunk's beams from a polynomial atan2; the interval's slack
+    must cover its error with room to spare, at every angle incl. the axes and octants."""
+    from forestsim.raycast import ANGLE_SLACK_DEG, _atan2_approx
+
+    a = np.concatenate([np.linspace(-np.pi, np.pi, 200_001),
+                        np.arange(-8, 9) * np.pi / 4])
+    err = max(abs(math.remainder(_atan2_approx(math.sin(t) * rr, math.cos(t) * rr)
+                                 - math.atan2(math.sin(t), math.cos(t)), 2 * math.pi))
+              for t, rr in zip(a[::50].tolist() + a[-17:].tolist(), [0.3, 7.0, 15.9] * 10**5))
+    assert err < 2e-6
+    assert math.degrees(err) * 10 < ANGLE_SLACK_DEG
