@@ -35,9 +35,10 @@ ORIGINAL_STEPS_PER_S = 1796.0  # original_sim.md, random actions, quiet, median 
 ORIGINAL_RESET_S = 0.13  # original_sim.md, median over seeds 0–29, quiet
 
 
-def steps_per_s(cfg: WorldConfig, n: int, seconds: float, mode: str) -> tuple[float, float]:
+def steps_per_s(cfg: WorldConfig, n: int, seconds: float, mode: str,
+                threads: bool = False) -> tuple[float, float]:
     """(physics env-steps/s, decisions/s) over ``seconds`` of wall time."""
-    venv = ForestVecEnv(n, config=cfg, seed=0)
+    venv = ForestVecEnv(n, config=cfg, seed=0, threads=threads)
     venv.reset()
     rng = np.random.default_rng(0)
     pool = rng.uniform(-1.0, 1.0, (64, n, 2)).astype(np.float32)

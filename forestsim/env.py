@@ -103,9 +103,10 @@ class ForestEnv(gym.Env):
 class ForestVecEnv(VecEnv):
     """N worlds in one batch, SB3 ``VecEnv`` API, auto-reset."""
 
-    def __init__(self, n_envs: int, config: WorldConfig | dict | None = None, seed: int = 0):
+    def __init__(self, n_envs: int, config: WorldConfig | dict | None = None, seed: int = 0,
+                 threads: bool = False):
         self.cfg = _as_config(config)
-        self.world = BatchWorld(self.cfg, n_envs)
+        self.world = BatchWorld(self.cfg, n_envs, threads=threads)
         self.render_mode = None
         super().__init__(n_envs, observation_space(self.world), ACTION_SPACE)
         self._seed = int(seed)

@@ -365,112 +365,137 @@ def sensor_ranges(p: Params, key: np.uint64, rev_index: int, exact: np.ndarray) 
     return out
 
 
-def _scan_worlds_py(idx: np.ndarray, p: Params, s: State) -> None:
+@_jit
+def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.ndarray,
+                   scanned: np.ndarray) -> None:
+    """``action_repeat`` physics steps of world ``i`` (if running): ``reward[i]`` is their
+    sum, ``scanned[i]`` whether it took a revolution."""
+    dt = p.dt
+    step_dv = p.max_acc * dt * p.action_repeat  # the daemon's limit per decision
+    reward[i] = 0.0
+    scanned[i] = False
+    # the action, clipped to the box, × max_speed, its norm limited to max_speed
+    rqx = min(max(actions[i, 0], -1.0), 1.0) * p.max_speed
+    rqy = min(max(actions[i, 1], -1.0), 1.0) * p.max_speed
+    nrm = math.hypot(rqx, rqy)
+    if nrm > p.max_speed:
+        rqx *= p.max_speed / nrm
+        rqy *= p.max_speed / nrm
+    tau = s.tau_s[i]
+    alpha = 1.0 - math.exp(-dt / max(tau, 1e-9)) if tau > 0 else 1.0
+    for k in range(p.action_repeat):
+        if s.outcome[i] != RUNNING:
+            break
+        px, py = s.pos[i, 0], s.pos[i, 1]
+        vx, vy = s.vel[i, 0], s.vel[i, 1]
+        if p.px4:
+            # the daemon rate-limits the command once, when the decision takes effect;
+            # PX4 then tracks it with its lag and no further limit
+            if min(s.delay_steps[i], p.action_repeat - 1) == k:
+                dx, dy = rqx - s.vcmd[i, 0], rqy - s.vcmd[i, 1]
+                sc = min(1.0, step_dv / max(math.hypot(dx, dy), 1e-12))
+                s.vcmd[i, 0] += dx * sc
+                s.vcmd[i, 1] += dy * sc
+            ax = alpha * (s.vcmd[i, 0] - vx) / dt
+            ay = alpha * (s.vcmd[i, 1] - vy) / dt
+        else:
+            if p.delayed and s.delay_steps[i] > k:
+                tx, ty = s.prev_v_req[i, 0], s.prev_v_req[i, 1]
+            else:
+                tx, ty = rqx, rqy
+            s.vcmd[i, 0] = s.vcmd[i, 0] + alpha * (tx - s.vcmd[i, 0])
+            s.vcmd[i, 1] = s.vcmd[i, 1] + alpha * (ty - s.vcmd[i, 1])
+            ax = (s.vcmd[i, 0] - vx) / dt  # eq. (1), clamped on the norm
+            ay = (s.vcmd[i, 1] - vy) / dt
+            an = math.hypot(ax, ay)
+            if an > p.max_acc:
+                ax *= p.max_acc / an
+                ay *= p.max_acc / an
+        nvx, nvy = vx + ax * dt, vy + ay * dt  # eq. (2)
+        nx = px + nvx * dt + 0.5 * ax * dt * dt  # eq. (3), with the new v
+        ny = py + nvy * dt + 0.5 * ay * dt * dt
+        # swept collision against the near trees; clearance at the new pose
+        sx, sy = nx - px, ny - py
+        seg2 = max(sx * sx + sy * sy, 1e-18)
+        collided = False
+        clearance = np.inf
+        for q in range(K_NEAR):
+            r = s.near_r[i, q]
+            if r <= 0.0:
+                continue
+            wx, wy = s.near_xy[i, q, 0] - px, s.near_xy[i, q, 1] - py
+            tt = min(max((wx * sx + wy * sy) / seg2, 0.0), 1.0)
+            hx, hy = wx - tt * sx, wy - tt * sy
+            if math.sqrt(hx * hx + hy * hy) - r - p.drone_radius <= 0.0:
+                collided = True
+            ex, ey = s.near_xy[i, q, 0] - nx, s.near_xy[i, q, 1] - ny
+            cl = math.sqrt(ex * ex + ey * ey) - r - p.drone_radius
+            clearance = min(clearance, cl)
+        if seg2 > 1e-17:
+            s.path_m[i] += math.sqrt(seg2)
+        s.pos[i, 0], s.pos[i, 1] = nx, ny
+        s.vel[i, 0], s.vel[i, 1] = nvx, nvy
+        s.steps[i] += 1
+        s.min_clearance[i] = min(s.min_clearance[i], clearance)
+        # the paper's four reward components, per physics step
+        rw = p.r_speed * nvx * (p.r_backward if nvx < 0 else 1.0)
+        rw += p.r_off_centre * abs(ny)
+        if clearance < p.near_tree_m:
+            rw += p.r_near
+        if collided:
+            rw += p.r_collision
+        reward[i] += rw
+        # termination, most serious first
+        if not collided and not s.crossed_30[i] and nx >= p.milestone_x:
+            s.crossed_30[i] = True
+            s.t30_s[i] = s.steps[i] * dt
+            s.path30_m[i] = s.path_m[i]
+        if collided:
+            s.outcome[i] = COLLISION
+        elif nx >= p.goal_x:
+            s.outcome[i] = SUCCESS
+        elif abs(ny) > p.half_width or nx < p.x_min:
+            s.outcome[i] = OUT_OF_BOUNDS
+        elif s.steps[i] >= p.max_steps:
+            s.outcome[i] = TIMEOUT
+        # revolution bookkeeping
+        for h in range(p.sps):
+            s.hist[i, h, 0] = s.hist[i, h + 1, 0]
+            s.hist[i, h, 1] = s.hist[i, h + 1, 1]
+        s.hist[i, p.sps, 0], s.hist[i, p.sps, 1] = nx, ny
+        if s.steps[i] % p.sps == 0:
+            scan_world(i, p, s)
+            scanned[i] = True
+    s.prev_v_req[i, 0], s.prev_v_req[i, 1] = rqx, rqy
+
+
+# Two builds of each batch loop: serial (the default: no threads competing with a learner)
+# and spread over numba's threads. Separate functions, not one function jitted twice: numba's
+# cache keys on the function, so a second build of the same one would load the first.
+@_jit
+def scan_worlds(idx: np.ndarray, p: Params, s: State) -> None:
+    for q in range(idx.shape[0]):
+        scan_world(idx[q], p, s)
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def scan_worlds_parallel(idx: np.ndarray, p: Params, s: State) -> None:
     for q in numba.prange(idx.shape[0]):
         scan_world(idx[q], p, s)
 
 
-def _advance_py(p: Params, s: State, v_req: np.ndarray, reward: np.ndarray,
-                scanned: np.ndarray) -> None:
-    """``action_repeat`` physics steps of every running world; ``reward`` (n,) is summed
-    over them, ``scanned`` (n,) marks worlds that took a revolution."""
-    dt = p.dt
-    step_dv = p.max_acc * dt * p.action_repeat  # the daemon's limit per decision
-    for i in numba.prange(v_req.shape[0]):
-        reward[i] = 0.0
-        scanned[i] = False
-        rqx, rqy = v_req[i, 0], v_req[i, 1]
-        tau = s.tau_s[i]
-        alpha = 1.0 - math.exp(-dt / max(tau, 1e-9)) if tau > 0 else 1.0
-        for k in range(p.action_repeat):
-            if s.outcome[i] != RUNNING:
-                break
-            px, py = s.pos[i, 0], s.pos[i, 1]
-            vx, vy = s.vel[i, 0], s.vel[i, 1]
-            if p.px4:
-                # the daemon rate-limits the command once, when the decision takes effect;
-                # PX4 then tracks it with its lag and no further limit
-                if min(s.delay_steps[i], p.action_repeat - 1) == k:
-                    dx, dy = rqx - s.vcmd[i, 0], rqy - s.vcmd[i, 1]
-                    sc = min(1.0, step_dv / max(math.hypot(dx, dy), 1e-12))
-                    s.vcmd[i, 0] += dx * sc
-                    s.vcmd[i, 1] += dy * sc
-                ax = alpha * (s.vcmd[i, 0] - vx) / dt
-                ay = alpha * (s.vcmd[i, 1] - vy) / dt
-            else:
-                if p.delayed and s.delay_steps[i] > k:
-                    tx, ty = s.prev_v_req[i, 0], s.prev_v_req[i, 1]
-                else:
-                    tx, ty = rqx, rqy
-                s.vcmd[i, 0] = s.vcmd[i, 0] + alpha * (tx - s.vcmd[i, 0])
-                s.vcmd[i, 1] = s.vcmd[i, 1] + alpha * (ty - s.vcmd[i, 1])
-                ax = (s.vcmd[i, 0] - vx) / dt  # eq. (1), clamped on the norm
-                ay = (s.vcmd[i, 1] - vy) / dt
-                an = math.hypot(ax, ay)
-                if an > p.max_acc:
-                    ax *= p.max_acc / an
-                    ay *= p.max_acc / an
-            nvx, nvy = vx + ax * dt, vy + ay * dt  # eq. (2)
-            nx = px + nvx * dt + 0.5 * ax * dt * dt  # eq. (3), with the new v
-            ny = py + nvy * dt + 0.5 * ay * dt * dt
-            # swept collision against the near trees; clearance at the new pose
-            sx, sy = nx - px, ny - py
-            seg2 = max(sx * sx + sy * sy, 1e-18)
-            collided = False
-            clearance = np.inf
-            for q in range(K_NEAR):
-                r = s.near_r[i, q]
-                if r <= 0.0:
-                    continue
-                wx, wy = s.near_xy[i, q, 0] - px, s.near_xy[i, q, 1] - py
-                tt = min(max((wx * sx + wy * sy) / seg2, 0.0), 1.0)
-                hx, hy = wx - tt * sx, wy - tt * sy
-                if math.sqrt(hx * hx + hy * hy) - r - p.drone_radius <= 0.0:
-                    collided = True
-                ex, ey = s.near_xy[i, q, 0] - nx, s.near_xy[i, q, 1] - ny
-                cl = math.sqrt(ex * ex + ey * ey) - r - p.drone_radius
-                clearance = min(clearance, cl)
-            if seg2 > 1e-17:
-                s.path_m[i] += math.sqrt(seg2)
-            s.pos[i, 0], s.pos[i, 1] = nx, ny
-            s.vel[i, 0], s.vel[i, 1] = nvx, nvy
-            s.steps[i] += 1
-            s.min_clearance[i] = min(s.min_clearance[i], clearance)
-            # the paper's four reward components, per physics step
-            rw = p.r_speed * nvx * (p.r_backward if nvx < 0 else 1.0)
-            rw += p.r_off_centre * abs(ny)
-            if clearance < p.near_tree_m:
-                rw += p.r_near
-            if collided:
-                rw += p.r_collision
-            reward[i] += rw
-            # termination, most serious first
-            if not collided and not s.crossed_30[i] and nx >= p.milestone_x:
-                s.crossed_30[i] = True
-                s.t30_s[i] = s.steps[i] * dt
-                s.path30_m[i] = s.path_m[i]
-            if collided:
-                s.outcome[i] = COLLISION
-            elif nx >= p.goal_x:
-                s.outcome[i] = SUCCESS
-            elif abs(ny) > p.half_width or nx < p.x_min:
-                s.outcome[i] = OUT_OF_BOUNDS
-            elif s.steps[i] >= p.max_steps:
-                s.outcome[i] = TIMEOUT
-            # revolution bookkeeping
-            for h in range(p.sps):
-                s.hist[i, h, 0] = s.hist[i, h + 1, 0]
-                s.hist[i, h, 1] = s.hist[i, h + 1, 1]
-            s.hist[i, p.sps, 0], s.hist[i, p.sps, 1] = nx, ny
-            if s.steps[i] % p.sps == 0:
-                scan_world(i, p, s)
-                scanned[i] = True
-        s.prev_v_req[i, 0], s.prev_v_req[i, 1] = rqx, rqy
+@_jit
+def advance(p: Params, s: State, actions: np.ndarray, reward: np.ndarray,
+            scanned: np.ndarray) -> None:
+    """``action_repeat`` physics steps of every world; ``reward`` (n,) is summed over them,
+    ``scanned`` (n,) marks worlds that took a revolution."""
+    for i in range(actions.shape[0]):
+        _advance_world(i, p, s, actions, reward, scanned)
 
 
-# one serial build (the default: no threads competing with the learner) and one with the
-# world loop spread over numba's threads
-scan_worlds = numba.njit(cache=True, nogil=True)(_scan_worlds_py)
-advance = numba.njit(cache=True, nogil=True)(_advance_py)
-scan_worlds_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_scan_worlds_py)
-advance_parallel = numba.njit(cache=True, nogil=True, parallel=True)(_advance_py)
+@numba.njit(cache=True, nogil=True, parallel=True)
+def advance_parallel(p: Params, s: State, actions: np.ndarray, reward: np.ndarray,
+                     scanned: np.ndarray) -> None:
+    """:func:`advance` with the worlds spread over numba's threads."""
+    for i in numba.prange(actions.shape[0]):
+        _advance_world(i, p, s, actions, reward, scanned)

@@ -96,12 +96,19 @@ class BatchWorld:
         self._reward = np.zeros(n)
         self._scanned = np.zeros(n, dtype=bool)
         self.threads = threads
+        self._p: kernel.Params | None = None
         off = np.deg2rad((1.0 if self.perception.upside_down else -1.0) * 360.0 / M * np.arange(M))
         self._ray_cos, self._ray_sin = np.cos(off), np.sin(off)
         self.last_rev: Revolution | None = None  # the latest revolution, for worlds
         self.last_rev_idx = np.zeros(0, dtype=np.int64)  # ... last_rev_idx
 
     def _params(self) -> kernel.Params:
+        """The kernel's scalars (cached; ``milestone_x_m`` may be set after construction)."""
+        if self._p is None or self._p.milestone_x != self.milestone_x_m:
+            self._p = self._make_params()
+        return self._p
+
+    def _make_params(self) -> kernel.Params:
         cfg, s, d, t, g = self.cfg, self.cfg.sensor, self.cfg.drone, self.cfg.task, self.grid
         return kernel.Params(
             dt=float(d.dt_s), max_speed=float(d.max_speed_m_s), max_acc=float(d.max_acc_m_s2),
@@ -222,18 +229,14 @@ class BatchWorld:
         (zero reward) until :meth:`reset_env`.
         """
         cfg, dc = self.cfg, self.cfg.drone
-        a = np.clip(np.asarray(actions, dtype=np.float64).reshape(self.n, 2), -1.0, 1.0)
+        a = np.ascontiguousarray(np.asarray(actions, dtype=np.float64).reshape(self.n, 2))
         if cfg.shield is not None:
-            a = shield_numpy(self.observation(), a, cfg.shield, self.perception.n_beams,
-                             self.perception.half_range_m, dc.max_speed_m_s,
-                             cfg.observe_velocity)
-        v_req = a * dc.max_speed_m_s
-        nrm = np.hypot(v_req[:, 0], v_req[:, 1])
-        over = nrm > dc.max_speed_m_s
-        v_req[over] *= (dc.max_speed_m_s / nrm[over])[:, None]
+            a = shield_numpy(self.observation(), np.clip(a, -1.0, 1.0), cfg.shield,
+                             self.perception.n_beams, self.perception.half_range_m,
+                             dc.max_speed_m_s, cfg.observe_velocity)
+        # the kernel clips each action to the box, scales it and limits the speed's norm
         fn = kernel.advance_parallel if self.threads else kernel.advance
-        fn(self._params(), self._state(), np.ascontiguousarray(v_req), self._reward,
-           self._scanned)
+        fn(self._params(), self._state(), a, self._reward, self._scanned)
         due = np.flatnonzero(self._scanned)
         if len(due):
             self._perceive(due)
