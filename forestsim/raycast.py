@@ -147,6 +147,35 @@ _atan2_approx = (_numba.njit(cache=True, nogil=True)(_atan2_approx_py)
                  if _numba is not None else _atan2_approx_py)
 
 
+def _hit_beams_py(j0, j1, cx, cy, rr, dx, dy, use_origins, ox, oy, ux, uy,
+                  out):  # pragma: no cover - compiled
+    """Beams ``j0 ≤ j < j1`` against one circle (centre ``cx, cy``, radius² ``rr``; ``dx,
+    dy`` = centre − the common origin): keep the nearest hit in ``out``. Branch-free so
+    the compiler can vectorise it — a hit or a miss is a coin toss a branch predictor
+    loses."""
+    if use_origins:
+        for j in range(j0, j1):
+            wx, wy = cx - ox[j], cy - oy[j]
+            b = wx * ux[j] + wy * uy[j]
+            qq = wx * wx + wy * wy - rr
+            disc = b * b - qq
+            t = b - np.sqrt(max(disc, 0.0))
+            hit = (disc >= 0.0) & ((t >= 0.0) | (qq < 0.0))
+            out[j] = min(out[j], max(t, 0.0) if hit else np.inf)
+    else:
+        qq = dx * dx + dy * dy - rr
+        for j in range(j0, j1):
+            b = dx * ux[j] + dy * uy[j]
+            disc = b * b - qq
+            t = b - np.sqrt(max(disc, 0.0))
+            hit = (disc >= 0.0) & ((t >= 0.0) | (qq < 0.0))
+            out[j] = min(out[j], max(t, 0.0) if hit else np.inf)
+
+
+_hit_beams = (_numba.njit(cache=True, nogil=True)(_hit_beams_py)
+              if _numba is not None else None)
+
+
 def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_deg, sign,
                    res_deg, margin, txy, tr, n_trees, range_max, out):  # pragma: no cover
     """One world: ``n_trees`` trees ``txy``/``tr`` against its ``M`` samples (unit vectors
@@ -186,22 +215,11 @@ def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_d
             lo = int(np.ceil(min(ia, ib) - margin - slack))
             cnt = min(int(np.floor(max(ia, ib) + margin + slack)) - lo + 1, M)
         rr = r * r
-        for q in range(cnt):
-            j = (lo + q) % M
-            if use_origins:
-                wx, wy = cx - ox[j], cy - oy[j]
-            else:
-                wx, wy = dx, dy
-            b = wx * ux[j] + wy * uy[j]
-            qq = wx * wx + wy * wy - rr
-            disc = b * b - qq
-            if disc < 0.0:
-                continue
-            t = b - np.sqrt(disc)
-            if t >= 0.0 or qq < 0.0:
-                t = max(t, 0.0)
-                if t < out[j]:
-                    out[j] = t
+        lo %= M  # the beams lo .. lo+cnt−1, wrapping at M: at most two contiguous runs
+        end = min(lo + cnt, M)
+        _hit_beams(lo, end, cx, cy, rr, dx, dy, use_origins, ox, oy, ux, uy, out)
+        if lo + cnt > M:
+            _hit_beams(0, lo + cnt - M, cx, cy, rr, dx, dy, use_origins, ox, oy, ux, uy, out)
     for j in range(M):
         if out[j] > range_max:
             out[j] = np.inf

@@ -533,3 +533,75 @@ def test_action_delay_holds_the_previous_command_for_the_delay():
     assert np.allclose(w.vel, 0.0)
     w.step(np.array([[1.0, 0.0]]))  # now the first command takes effect
     assert w.vel[0, 0] > 0
+
+
+# ----------------------------------------------------------------------------- compiled step
+def _fly(cfg, n, seeds, threads, steps=40):
+    w = BatchWorld(cfg, n, threads=threads)
+    w.reset_envs(np.arange(n), seeds)
+    rng = np.random.default_rng(9)
+    out = []
+    for _ in range(steps):
+        obs, rew, *_ = w.step(rng.uniform(-1, 1, (n, 2)) + np.array([0.8, 0.0]))
+        out.append((obs.copy(), rew.copy(), w.pos.copy()))
+    return out
+
+
+def test_threads_give_bitwise_the_serial_result():
+    cfg = CFG.with_(sensor=vars(realistic_sensor()), action_repeat=5)
+    a = _fly(cfg, 6, list(range(6)), threads=False)
+    b = _fly(cfg, 6, list(range(6)), threads=True)
+    for (oa, ra, pa), (ob, rb, pb) in zip(a, b):
+        np.testing.assert_array_equal(oa, ob)
+        np.testing.assert_array_equal(ra, rb)
+        np.testing.assert_array_equal(pa, pb)
+
+
+def test_a_worlds_noisy_revolutions_do_not_depend_on_the_batch():
+    """Counter-based revolution noise: world seed 3 flies the same, noise and all, alone
+    or as the third of five worlds (with the same actions)."""
+    cfg = CFG.with_(sensor=vars(realistic_sensor()))
+    w1 = BatchWorld(cfg, 1)
+    w5 = BatchWorld(cfg, 5)
+    w1.reset_env(0, 3)
+    w5.reset_envs(np.arange(5), [10, 11, 3, 12, 13])
+    rng = np.random.default_rng(2)
+    for _ in range(30):
+        a = rng.uniform(-1, 1, (5, 2)) + np.array([0.8, 0.0])
+        o1, r1, *_ = w1.step(a[2:3])
+        o5, r5, *_ = w5.step(a)
+        np.testing.assert_array_equal(o1[0], o5[2])
+        assert r1[0] == r5[2]
+
+
+def test_range_noise_is_gaussian_with_the_configured_std_and_dropouts_at_their_rate():
+    """Reported − exact range over many revolutions: mean ≈ 0, std ≈ noise_std_m, normal
+    tails (Kolmogorov–Smirnov), and the dropout share ≈ dropout_prob."""
+    from scipy import stats
+
+    from forestsim import kernel
+
+    std, drop = 0.05, 0.1
+    cfg = CFG.with_(sensor={"noise_std_m": std, "dropout_prob": drop})
+    w = BatchWorld(cfg, 1)
+    w.reset_env(0, 8)
+    p, s = w._params(), w._state()
+    _, exact, *_ = kernel.exact_revolution(0, p, s, 0)
+    hit = np.isfinite(exact) & (exact < 15.5)
+    assert hit.sum() > 100
+    diffs, dropped, n = [], 0, 0
+    for rev in range(200):
+        rep = kernel.sensor_ranges(p, w.noise_key[0], rev, exact)
+        dropped += int((rep[hit] == 0.0).sum())
+        n += int(hit.sum())
+        keep = hit & (rep > 0)
+        diffs.append(rep[keep] - exact[keep])
+    d = np.concatenate(diffs)
+    assert abs(d.mean()) < 0.002
+    assert d.std() == pytest.approx(std, rel=0.02)
+    assert stats.kstest(d / std, "norm").pvalue > 1e-3
+    assert dropped / n == pytest.approx(drop, abs=0.01)
+    # neighbouring samples share a Box–Muller pair, but not a value
+    rep = kernel.sensor_ranges(p, w.noise_key[0], 0, exact)
+    vals = rep[hit][rep[hit] > 0]
+    assert len(np.unique(vals)) == len(vals)
