@@ -22,9 +22,51 @@ from __future__ import annotations
 
 import numpy as np
 
+# Below this magnitude the rounded quotient a/360 is at most one integer too large,
+# ``q·360`` is exact and ``a − q·360`` is the exact remainder rounded once: bit for bit
+# ``np.mod``. (The true bound is a little higher; no angle comes anywhere near.)
+_EXACT_FLOOR_LIMIT = 2.0**52
+# Below this many elements ``np.mod``'s per-call cost is smaller than the extra passes.
+_FAST_MOD_MIN_SIZE = 1024
+
+
+def _mod360(a: np.ndarray) -> np.ndarray:
+    """Bit for bit ``np.mod(a, 360.0)`` for a float64 array, several times faster.
+
+    ``np.mod`` goes through ``fmod`` element by element (≈10 ns each, the dominant cost of
+    a batch of revolutions); ``a − floor(a/360)·360`` is a handful of vectorised passes.
+    Both round the exact remainder once, so they agree, except where the rounded quotient
+    ``a/360`` lands on the next integer (``a`` a hair below a multiple of 360): the floor
+    is then one too large and the result negative. Those elements, arrays holding NaN,
+    inf or magnitudes ≥ 2⁵², and small arrays (a single revolution, where ``np.mod`` is
+    the cheaper call) are left to ``np.mod`` itself.
+    """
+    if a.size < _FAST_MOD_MIN_SIZE:
+        return np.mod(a, 360.0)
+    lo, hi = a.min(), a.max()  # NaN in a makes both NaN and fails the test
+    if not (lo > -_EXACT_FLOOR_LIMIT and hi < _EXACT_FLOOR_LIMIT):
+        return np.mod(a, 360.0)
+    r = np.divide(a, 360.0)
+    np.floor(r, out=r)
+    r *= 360.0
+    np.subtract(a, r, out=r)
+    if r.min() < 0.0:
+        bad = r < 0.0
+        r[bad] = np.mod(a[bad], 360.0)
+    return r
+
 
 def wrap_deg(angle_deg: np.ndarray | float) -> np.ndarray | float:
-    """Wrap to [0, 360). (``np.mod(-1e-60, 360)`` rounds to 360.0, hence the second step.)"""
+    """Wrap to [0, 360). (``np.mod(-1e-60, 360)`` rounds to 360.0, hence the second step.)
+
+    A float64 array takes the fast exact :func:`_mod360` (same bits as ``np.mod``);
+    anything else (scalars, other dtypes, subclasses) goes through ``np.mod`` directly.
+    """
+    if type(angle_deg) is np.ndarray and angle_deg.dtype == np.float64 and angle_deg.ndim:
+        w = _mod360(angle_deg)
+        if w.size and not w.max() < 360.0:  # (NaN: not < either)
+            w[w >= 360.0] = 0.0
+        return w
     w = np.mod(angle_deg, 360.0)
     return np.where(w >= 360.0, 0.0, w) if isinstance(w, np.ndarray) else (0.0 if w >= 360.0 else w)
 
@@ -38,7 +80,12 @@ def lidar_cw_to_body_ccw_deg(
     Upside-down: the sensor's rotation is seen mirrored from above, so CW θ is CCW +θ.
     """
     sign = 1.0 if upside_down else -1.0
-    return wrap_deg(mount_yaw_deg + sign * np.asarray(angle_cw_deg, dtype=np.float64))
+    rel = sign * np.asarray(angle_cw_deg, dtype=np.float64)
+    if np.ndim(mount_yaw_deg) == 0 and mount_yaw_deg == 0.0:
+        # adding ±0 changes nothing that survives the wrap (it only turns −0 into +0,
+        # which np.mod does as well): skip a pass over the batch
+        return wrap_deg(rel)
+    return wrap_deg(mount_yaw_deg + rel)
 
 
 def body_ccw_to_lidar_cw_deg(

@@ -19,16 +19,25 @@ Steps (each documented where it is implemented):
    16 m → +1 and 0 m → −1.
 
 All functions accept a leading batch dimension: ``(..., samples)`` → ``(..., n_beams)``.
+
+Speed: the simulator calls this on batches of 10–64 revolutions thousands of times a
+second, so the batch path has no per-row Python work, no ``np.mod`` (an ``fmod`` per
+element), no per-bin accumulate, and few large temporaries (on a VM, memory that malloc
+returns to the kernel costs a page fault per 4 KiB when it is touched again). Every
+shortcut keeps the session-2 results bit for bit; ``tests/test_perception.py`` holds
+that implementation as the reference and ``benchmarks/bench_perception.py`` the timings.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
-from flightd.frames import lidar_cw_to_body_ccw_deg
+from flightd.frames import _mod360, lidar_cw_to_body_ccw_deg
 
 
 class PerceptionError(ValueError):
@@ -80,7 +89,12 @@ class PerceptionConfig:
 
 def in_sectors(angle_deg: np.ndarray, sectors: Sequence[tuple[float, float]]) -> np.ndarray:
     """True where ``angle_deg`` (body CCW) lies in any (start, end) sector, wrapping at 360."""
-    a = np.mod(np.asarray(angle_deg, dtype=np.float64), 360.0)
+    a = np.asarray(angle_deg, dtype=np.float64)
+    return _in_sectors_wrapped(_mod360(a) if a.ndim else np.mod(a, 360.0), sectors)
+
+
+def _in_sectors_wrapped(a: np.ndarray, sectors: Sequence[tuple[float, float]]) -> np.ndarray:
+    """:func:`in_sectors` for angles already in [0, 360) (``np.mod`` would return them as is)."""
     mask = np.zeros(a.shape, dtype=bool)
     for start, end in sectors:
         s, e = float(start) % 360.0, float(end) % 360.0
@@ -91,27 +105,84 @@ def in_sectors(angle_deg: np.ndarray, sectors: Sequence[tuple[float, float]]) ->
     return mask
 
 
+@lru_cache(maxsize=64)
+def _blanked_beams(n_beams: int, sectors: tuple[tuple[float, float], ...]) -> np.ndarray:
+    """:meth:`PerceptionConfig.blanked_beams`, computed once per setting (read-only)."""
+    mask = in_sectors(np.arange(n_beams) * (360.0 / n_beams), sectors)
+    mask.flags.writeable = False
+    return mask
+
+
+@lru_cache(maxsize=64)
+def _bin_offsets(rows: int, n_beams: int, dtype: type) -> np.ndarray:
+    """``[[−T], [n − T], [2n − T], …]`` with ``T = rows·n``: each row's first flat bin,
+    less ``T`` (see :func:`_bin_min_rows`). Read-only, shared between calls."""
+    off = (np.arange(rows, dtype=dtype) * n_beams - rows * n_beams).reshape(rows, 1)
+    off.flags.writeable = False
+    return off
+
+
+def _check_shapes(angle: np.ndarray, dist: np.ndarray, valid_shape: tuple[int, ...]) -> None:
+    if angle.shape != dist.shape or valid_shape != dist.shape:
+        raise PerceptionError(
+            f"angle, distance and valid arrays differ in shape: {angle.shape}, {dist.shape}, "
+            f"{valid_shape}"
+        )
+
+
+def _rows(a: np.ndarray) -> tuple[int, int]:
+    """(rows, samples per row) of a ``(..., samples)`` array; a scalar is one sample."""
+    return (math.prod(a.shape[:-1]), a.shape[-1]) if a.ndim else (1, 1)
+
+
 def bin_min(
     angle_ccw_deg: np.ndarray, distance_m: np.ndarray, valid: np.ndarray, n_beams: int
 ) -> np.ndarray:
     """Min-per-bin binning. Returns ``(..., n_beams)`` metres, ``inf`` where a bin got no sample."""
     angle = np.asarray(angle_ccw_deg, dtype=np.float64)
     dist = np.asarray(distance_m, dtype=np.float64)
-    if angle.shape != dist.shape or np.shape(valid) != dist.shape:
-        raise PerceptionError(
-            f"angle, distance and valid arrays differ in shape: {angle.shape}, {dist.shape}, "
-            f"{np.shape(valid)}"
-        )
-    lead = dist.shape[:-1]
-    rows = int(np.prod(lead)) if lead else 1
-    width = 360.0 / n_beams
-    idx = np.floor(np.mod(angle + width / 2.0, 360.0) / width).astype(np.int64) % n_beams
-    flat_idx = (np.arange(rows).reshape(-1, 1) * n_beams + idx.reshape(rows, -1))[
-        np.asarray(valid).reshape(rows, -1)
-    ]
-    out = np.full(rows * n_beams, np.inf)
-    np.minimum.at(out, flat_idx, dist.reshape(rows, -1)[np.asarray(valid).reshape(rows, -1)])
-    return out.reshape(*lead, n_beams)
+    _check_shapes(angle, dist, np.shape(valid))
+    rows, samples = _rows(dist)
+    x = angle.reshape(rows, samples) + (360.0 / n_beams) / 2.0
+    ok = np.asarray(valid, dtype=bool).reshape(rows, samples)
+    # invalid samples may hold anything (NaN: np.minimum.at would warn about it)
+    d2 = np.where(ok, dist.reshape(rows, samples), np.inf)
+    out = _bin_min_rows(_mod360(x), d2, ok, n_beams)
+    return out.reshape(*dist.shape[:-1], n_beams)
+
+
+def _bin_min_rows(
+    shifted_deg: np.ndarray, dist: np.ndarray, valid: np.ndarray, n_beams: int
+) -> np.ndarray:
+    """:func:`bin_min` on ``(rows, samples)`` arrays, ``shifted_deg = mod(angle + w/2, 360)``
+    (a scratch array, overwritten). Returns ``(rows, n_beams)``.
+
+    The bin is ``floor(shifted / w) mod n`` with the same roundings as ever, so that every
+    sample lands where it always did. The quotient is at most ``n`` (by rounding), so the
+    integer ``mod n`` is needed only for that value and for NaN angles (whatever the
+    platform's float → int cast makes of those, exactly as before); everything else is
+    a cheap int32 cast. Invalid samples are not compacted away (a slow boolean pass over
+    two arrays): they are all sent to one extra bin that is then dropped, so one
+    ``np.minimum.at`` over contiguous arrays does the whole batch, valid samples in the
+    same order as before. (Their values never reach a real bin, but must not be NaN:
+    ``np.minimum.at`` would warn.)
+    """
+    rows = shifted_deg.shape[0]
+    x = shifted_deg
+    x /= 360.0 / n_beams
+    np.floor(x, out=x)
+    total = rows * n_beams
+    itype, utype = (np.int32, np.uint32) if 2 * total < 2**31 else (np.int64, np.uint64)
+    idx = x.astype(itype)
+    if idx.size and idx.view(utype).max() >= n_beams:  # negative (NaN) or n
+        bad = (idx < 0) | (idx >= n_beams)
+        idx[bad] = x[bad].astype(np.int64) % n_beams
+    idx += _bin_offsets(rows, n_beams, itype)  # flat bin − total
+    np.multiply(idx, valid, out=idx)  # invalid: 0
+    idx += total  # valid: flat bin; invalid: the extra bin
+    out = np.full(total + 1, np.inf)
+    np.minimum.at(out, idx.reshape(-1), dist.reshape(-1))
+    return out[:total].reshape(rows, n_beams)
 
 
 def fill_invalid(
@@ -122,34 +193,75 @@ def fill_invalid(
     at all becomes all ``range_max_m`` — the caller decides whether that is a fault."""
     r = np.asarray(ranges, dtype=np.float64)
     n = r.shape[-1]
-    lead = r.shape[:-1]
-    r2 = r.reshape(-1, n)
-    valid = np.isfinite(r2)
-    out = r2.copy()
-    if valid.all():
-        return out.reshape(r.shape)
-    ext_valid = np.concatenate([valid, valid], axis=1)
-    pos = np.arange(2 * n)
-    prev = np.maximum.accumulate(np.where(ext_valid, pos, -1), axis=1)[:, n:]  # for p = j + n
-    nxt = np.minimum.accumulate(np.where(ext_valid, pos, 4 * n)[:, ::-1], axis=1)[:, ::-1][:, :n]
-    any_valid = valid.any(axis=1, keepdims=True)
-    prev_c = np.clip(prev, 0, 2 * n - 1) % n
-    nxt_c = np.clip(nxt, 0, 2 * n - 1) % n
-    rows = np.arange(r2.shape[0]).reshape(-1, 1)
-    neighbour = np.minimum(r2[rows, prev_c], r2[rows, nxt_c])
-    gap = (nxt + n) - prev - 1  # length of the run of empty bins containing j
-    short = gap <= max_gap
+    out = r.reshape(-1, n).copy()
+    return _fill_rows(out, range_max_m, max_gap, always_fill).reshape(r.shape)
+
+
+def _fill_rows(
+    r2: np.ndarray, range_max_m: float, max_gap: int, always_fill: np.ndarray | None
+) -> np.ndarray:
+    """:func:`fill_invalid` on ``(rows, n)``, in place, run by run instead of bin by bin.
+
+    Every maximal circular run of empty bins has one left and one right valid neighbour
+    and one length, which decide the fill of all its bins; so the per-bin work is one
+    scan for where the runs begin and end, and one scatter of each run's fill value over
+    its bins. The runs are found on a copy of the validity mask with a "valid" sentinel
+    before every row (so no run crosses rows): its value changes exactly at run starts
+    and ends. A run across a row's seam shows up as a head and a tail piece; both take
+    the row's last and first valid bins as neighbours and the wrapped length as gap,
+    as the bin-by-bin rule does.
+    """
+    rows, n = r2.shape
+    w = n + 1
+    g = np.ones(rows * w + 1, dtype=bool)  # [sentinel, row 0, sentinel, row 1, …, sentinel]
+    valid = g[:-1].reshape(rows, w)[:, 1:]
+    np.isfinite(r2, out=valid)
+    change = np.flatnonzero(g[1:] != g[:-1])  # g[c] != g[c + 1]
+    if not change.size:
+        return r2
+    row = change[0::2] // w
+    start = change[0::2] - row  # flat bin: g index row·w + 1 + col → row·n + col
+    end = change[1::2] - row - 1  # last empty bin of the run
+    row0 = row * n
+    first = valid.argmax(axis=1)  # first valid bin of each row (0 when none)
+    last = (n - 1) - valid[:, ::-1].argmax(axis=1)
+    left = np.where(start > row0, start - 1, row0 + last[row])
+    right = np.where(end < row0 + (n - 1), end + 1, row0 + first[row])
+    gap = right - left - 1  # empty bins between the neighbours, circularly
+    gap[gap < 0] += n
+    flat = r2.reshape(-1)
+    neighbour = np.minimum(flat[left], flat[right])
+    lengths = end - start + 1
+    any_valid = lengths < n  # a run as long as the row: no valid bin at all
+    per_bin = np.repeat(np.where((gap <= max_gap) & any_valid, neighbour, range_max_m), lengths)
+    empty = ~valid
     if always_fill is not None:
-        short = short | np.broadcast_to(np.asarray(always_fill, dtype=bool), short.shape)
-    fill = np.where(short & any_valid, neighbour, range_max_m)
-    out = np.where(valid, r2, fill)
-    return out.reshape(*lead, n)
+        always = np.broadcast_to(np.asarray(always_fill, dtype=bool), r2.shape)[empty]
+        if always.any():
+            nearer = np.repeat(np.where(any_valid, neighbour, range_max_m), lengths)
+            per_bin = np.where(always, nearer, per_bin)
+    r2[empty] = per_bin
+    return r2
 
 
 def normalise(ranges_m: np.ndarray, range_max_m: float) -> np.ndarray:
     """The paper's eq. (4): ``(r − h) / h`` with ``h = range_max/2``, clipped to [−1, 1]."""
+    x = np.subtract(np.asarray(ranges_m, dtype=np.float64), range_max_m / 2.0)
+    return _normalise_inplace(x, range_max_m)
+
+
+def _normalise_inplace(x: np.ndarray, range_max_m: float, centred: bool = True) -> np.ndarray:
+    """:func:`normalise` on a float64 scratch array, which is overwritten; ``centred``:
+    ``h`` was already subtracted. Dividing by a power of two ``h`` (16 m → 8) is a
+    multiplication by its exact reciprocal: the same correctly rounded result, cheaper."""
     h = range_max_m / 2.0
-    return np.clip((np.asarray(ranges_m, dtype=np.float64) - h) / h, -1.0, 1.0).astype(np.float32)
+    if not centred:
+        x -= h
+    if math.frexp(h)[0] == 0.5:
+        x *= 1.0 / h
+    else:
+        x /= h
+    return x.clip(-1.0, 1.0, out=x).astype(np.float32)
 
 
 def scan_to_ranges(
@@ -157,21 +269,46 @@ def scan_to_ranges(
 ) -> np.ndarray:
     """Steps 1–4: raw revolution (sensor CW angles, metres, 0 = invalid) → beam ranges (m)."""
     dist = np.asarray(distance_m, dtype=np.float64)
-    angle_body = lidar_cw_to_body_ccw_deg(angle_cw_deg, cfg.mount_yaw_deg, cfg.upside_down)
-    valid = np.isfinite(dist) & (dist > 0.0)
+    angle_body = np.asarray(
+        lidar_cw_to_body_ccw_deg(angle_cw_deg, cfg.mount_yaw_deg, cfg.upside_down)
+    )
+    _check_shapes(angle_body, dist, dist.shape)
+    rows, samples = _rows(dist)
+    d2 = dist.reshape(rows, samples)
+    body = angle_body.reshape(rows, samples)  # a fresh array: used as scratch below
+    # valid: finite and > 0. A +inf sample that passes ``> 0`` changes no minimum, so it
+    # is as good as invalid; only NaN must not reach np.minimum.at (it would warn)
+    valid = d2 > 0.0
+    if d2.size and not d2.max() < np.inf:  # rare: +inf or NaN present
+        d2 = np.where(valid, d2, np.inf)
     if cfg.blanked_sectors_deg:
-        valid &= ~in_sectors(angle_body, cfg.blanked_sectors_deg)
-    clipped = np.clip(np.where(valid, dist, 0.0), cfg.range_min_m, cfg.range_max_m)
-    binned = bin_min(angle_body, clipped, valid, cfg.n_beams)
-    always = cfg.blanked_beams() if cfg.blanked_sectors_deg else None
-    return fill_invalid(binned, cfg.range_max_m, cfg.max_fill_gap_beams, always)
+        valid &= ~_in_sectors_wrapped(body, cfg.blanked_sectors_deg)
+    # body angles are in [0, 360): mod(a + w/2, 360) is one exact subtraction where needed
+    body += cfg.beam_width_deg / 2.0
+    np.subtract(body, 360.0, out=body, where=body >= 360.0)
+    # Binning and filling the raw distances and clipping the result to the sensor limits
+    # gives the same bits as clipping every sample first (clipping is monotonic, so it
+    # commutes with the minima, and range_max is its own clip), without a copy of the
+    # whole batch.
+    ranges = _bin_min_rows(body, d2, valid, cfg.n_beams)
+    always = (
+        _blanked_beams(cfg.n_beams, tuple(map(tuple, cfg.blanked_sectors_deg)))
+        if cfg.blanked_sectors_deg
+        else None
+    )
+    _fill_rows(ranges, cfg.range_max_m, cfg.max_fill_gap_beams, always)
+    ranges.clip(cfg.range_min_m, cfg.range_max_m, out=ranges)
+    return ranges.reshape(*dist.shape[:-1], cfg.n_beams)
 
 
 def scan_to_observation(
     angle_cw_deg: np.ndarray, distance_m: np.ndarray, cfg: PerceptionConfig
 ) -> np.ndarray:
     """The whole pipeline: raw revolution → float32 observation in [−1, 1]."""
-    return normalise(scan_to_ranges(angle_cw_deg, distance_m, cfg), cfg.range_max_m)
+    # scan_to_ranges returns a fresh array: normalise it in place
+    return _normalise_inplace(
+        scan_to_ranges(angle_cw_deg, distance_m, cfg), cfg.range_max_m, centred=False
+    )
 
 
 def valid_fraction(distance_m: np.ndarray) -> float:

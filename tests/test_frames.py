@@ -10,6 +10,7 @@ from flightd.frames import (
     flu_to_frd,
     frd_to_flu,
     lidar_cw_to_body_ccw_deg,
+    wrap_deg,
 )
 
 
@@ -51,3 +52,17 @@ def test_angle_conversion_round_trips(cw, mount, flip):
 def test_flu_to_frd_left_is_negative_right_up_is_negative_down():
     assert flu_to_frd(1.0, 0.5, 0.2, 10.0) == (1.0, -0.5, -0.2, -10.0)
     assert frd_to_flu(*flu_to_frd(0.3, -0.7, 0.1, -5.0)) == pytest.approx((0.3, -0.7, 0.1, -5.0))
+
+
+@pytest.mark.parametrize("size", [1, 5000])  # np.mod itself, and the fast floor-based path
+def test_wrap_deg_edge_cases_land_in_0_360(size):
+    edge = np.array([-1e-60, 360.0, -360.0, 720.0, -0.0, np.nextafter(360.0, 0.0), -1e-320])
+    got = wrap_deg(np.tile(edge, size))[: edge.size]
+    assert got.tolist() == [0.0, 0.0, 0.0, 0.0, 0.0, np.nextafter(360.0, 0.0), 0.0]
+    assert not np.signbit(got).any()
+
+
+def test_wrap_deg_keeps_scalars_scalar_and_float32_float32():
+    assert wrap_deg(-1e-60) == 0.0 and np.ndim(wrap_deg(370.0)) == 0
+    assert wrap_deg(np.float32([-90.0, 450.0])).dtype == np.float32
+    assert wrap_deg(np.arange(-720, 720, dtype=np.int64)).dtype == np.float64

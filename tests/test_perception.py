@@ -1,14 +1,19 @@
 """Revolution → observation: binning, filling, normalisation, conventions."""
 
+import warnings
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from flightd.frames import lidar_cw_to_body_ccw_deg, wrap_deg
 from flightd.perception import (
     PerceptionConfig,
     PerceptionError,
+    bin_min,
     fill_invalid,
+    in_sectors,
     normalise,
     scan_to_observation,
     scan_to_ranges,
@@ -105,3 +110,368 @@ def test_bad_config_is_refused_with_a_message():
         PerceptionConfig(range_min_m=5, range_max_m=1)
     with pytest.raises(PerceptionError, match="differ in shape"):
         scan_to_ranges(np.zeros(3), np.zeros(4), PerceptionConfig())
+
+
+# ---------------------------------------------------------------- reference (session 2)
+# The implementations as they were before the batch speed-up, copied verbatim (renamed).
+# The fast code must agree with them bit for bit; see the hypothesis tests below.
+
+
+def _reference_wrap_deg(angle_deg):
+    w = np.mod(angle_deg, 360.0)
+    return np.where(w >= 360.0, 0.0, w) if isinstance(w, np.ndarray) else (0.0 if w >= 360.0 else w)
+
+
+def _reference_lidar_cw_to_body_ccw_deg(angle_cw_deg, mount_yaw_deg=0.0, upside_down=False):
+    sign = 1.0 if upside_down else -1.0
+    return _reference_wrap_deg(mount_yaw_deg + sign * np.asarray(angle_cw_deg, dtype=np.float64))
+
+
+def _reference_in_sectors(angle_deg, sectors):
+    a = np.mod(np.asarray(angle_deg, dtype=np.float64), 360.0)
+    mask = np.zeros(a.shape, dtype=bool)
+    for start, end in sectors:
+        s, e = float(start) % 360.0, float(end) % 360.0
+        if s <= e:
+            mask |= (a >= s) & (a <= e)
+        else:  # wraps through 0
+            mask |= (a >= s) | (a <= e)
+    return mask
+
+
+def _reference_bin_min(angle_ccw_deg, distance_m, valid, n_beams):
+    angle = np.asarray(angle_ccw_deg, dtype=np.float64)
+    dist = np.asarray(distance_m, dtype=np.float64)
+    if angle.shape != dist.shape or np.shape(valid) != dist.shape:
+        raise PerceptionError(
+            f"angle, distance and valid arrays differ in shape: {angle.shape}, {dist.shape}, "
+            f"{np.shape(valid)}"
+        )
+    lead = dist.shape[:-1]
+    rows = int(np.prod(lead)) if lead else 1
+    width = 360.0 / n_beams
+    idx = np.floor(np.mod(angle + width / 2.0, 360.0) / width).astype(np.int64) % n_beams
+    flat_idx = (np.arange(rows).reshape(-1, 1) * n_beams + idx.reshape(rows, -1))[
+        np.asarray(valid).reshape(rows, -1)
+    ]
+    out = np.full(rows * n_beams, np.inf)
+    np.minimum.at(out, flat_idx, dist.reshape(rows, -1)[np.asarray(valid).reshape(rows, -1)])
+    return out.reshape(*lead, n_beams)
+
+
+def _reference_fill_invalid(ranges, range_max_m, max_gap, always_fill=None):
+    r = np.asarray(ranges, dtype=np.float64)
+    n = r.shape[-1]
+    lead = r.shape[:-1]
+    r2 = r.reshape(-1, n)
+    valid = np.isfinite(r2)
+    out = r2.copy()
+    if valid.all():
+        return out.reshape(r.shape)
+    ext_valid = np.concatenate([valid, valid], axis=1)
+    pos = np.arange(2 * n)
+    prev = np.maximum.accumulate(np.where(ext_valid, pos, -1), axis=1)[:, n:]  # for p = j + n
+    nxt = np.minimum.accumulate(np.where(ext_valid, pos, 4 * n)[:, ::-1], axis=1)[:, ::-1][:, :n]
+    any_valid = valid.any(axis=1, keepdims=True)
+    prev_c = np.clip(prev, 0, 2 * n - 1) % n
+    nxt_c = np.clip(nxt, 0, 2 * n - 1) % n
+    rows = np.arange(r2.shape[0]).reshape(-1, 1)
+    neighbour = np.minimum(r2[rows, prev_c], r2[rows, nxt_c])
+    gap = (nxt + n) - prev - 1  # length of the run of empty bins containing j
+    short = gap <= max_gap
+    if always_fill is not None:
+        short = short | np.broadcast_to(np.asarray(always_fill, dtype=bool), short.shape)
+    fill = np.where(short & any_valid, neighbour, range_max_m)
+    out = np.where(valid, r2, fill)
+    return out.reshape(*lead, n)
+
+
+def _reference_normalise(ranges_m, range_max_m):
+    h = range_max_m / 2.0
+    return np.clip((np.asarray(ranges_m, dtype=np.float64) - h) / h, -1.0, 1.0).astype(np.float32)
+
+
+def _reference_scan_to_ranges(angle_cw_deg, distance_m, cfg):
+    dist = np.asarray(distance_m, dtype=np.float64)
+    angle_body = _reference_lidar_cw_to_body_ccw_deg(angle_cw_deg, cfg.mount_yaw_deg,
+                                                     cfg.upside_down)
+    valid = np.isfinite(dist) & (dist > 0.0)
+    if cfg.blanked_sectors_deg:
+        valid &= ~_reference_in_sectors(angle_body, cfg.blanked_sectors_deg)
+    clipped = np.clip(np.where(valid, dist, 0.0), cfg.range_min_m, cfg.range_max_m)
+    binned = _reference_bin_min(angle_body, clipped, valid, cfg.n_beams)
+    always = (_reference_in_sectors(np.arange(cfg.n_beams) * cfg.beam_width_deg,
+                                    cfg.blanked_sectors_deg)
+              if cfg.blanked_sectors_deg else None)
+    return _reference_fill_invalid(binned, cfg.range_max_m, cfg.max_fill_gap_beams, always)
+
+
+def _reference_scan_to_observation(angle_cw_deg, distance_m, cfg):
+    return _reference_normalise(_reference_scan_to_ranges(angle_cw_deg, distance_m, cfg),
+                                cfg.range_max_m)
+
+
+# ------------------------------------------------ fast implementation == reference
+
+ANGLE_SPECIALS = np.array([0.0, -0.0, 360.0, -360.0, 720.0, -1e-60, 1e-300, -1e-320, 180.0,
+                           np.nextafter(360.0, 0.0), -np.nextafter(360.0, 0.0), 0.5, -0.5,
+                           1e15, -1e15, 2.0**52 + 2.0, -(2.0**53), 1e300])
+DIST_SPECIALS = np.array([0.0, -0.0, -1.0, np.nan, np.inf, -np.inf, 1e-9, 0.15, 16.0, 17.0,
+                          1e300])
+SHAPES = st.sampled_from(["1d", "rows", "grid"])
+# 169, 237, 255: 360 / (360 / n) rounds below n, so mod(a + w/2, 360) = 360 would bin wrongly
+N_BEAMS = st.one_of(st.sampled_from([4, 5, 7, 90, 169, 180, 237, 255, 359, 360, 361, 500, 720]),
+                    st.integers(4, 720))
+SECTORS = st.lists(st.tuples(st.floats(0, 360), st.floats(0, 360)), max_size=3).map(tuple)
+
+
+def _same_bits(a, b) -> bool:
+    """Equal shape, dtype and bits (so −0.0 ≠ 0.0 and NaN == NaN of the same pattern)."""
+    a, b = np.asarray(a), np.asarray(b)
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return False
+    return a.tobytes() == b.tobytes()
+
+
+def _lead(kind: str, rng: np.random.Generator) -> tuple[int, ...]:
+    if kind == "1d":
+        return ()
+    if kind == "rows":
+        return (int(rng.integers(1, 13)),)
+    return (int(rng.integers(1, 4)), int(rng.integers(1, 4)))
+
+
+def _revolutions(rng, lead, samples, n_beams, cfg, special_angles):
+    """Sensor-convention batches with every kind of row the simulator or a sensor makes."""
+    rows = int(np.prod(lead)) if lead else 1
+    res = 360.0 / max(samples, 1)
+    j = np.arange(samples)
+    ang = np.empty((rows, samples))
+    dist = rng.uniform(0.05, 20.0, (rows, samples))
+    for i in range(rows):
+        a_mode = rng.integers(0, 5)
+        if a_mode == 0:  # one revolution as the sensor reports it, in [0, 360)
+            ang[i] = np.mod(rng.uniform(0, res) + j * res + rng.uniform(-0.3, 0.3, samples), 360)
+        elif a_mode == 1:  # unwrapped: a little below 0 and beyond 360
+            ang[i] = j * res + rng.uniform(-2.0, 2.0, samples)
+        elif a_mode == 2:  # anywhere
+            ang[i] = rng.uniform(-1e3, 1e3, samples)
+        elif a_mode == 3:  # exactly on (body) bin edges, and an ulp either side
+            w = 360.0 / n_beams
+            edge = (rng.integers(0, n_beams, samples) + 0.5) * w
+            edge = np.where(rng.random(samples) < 0.3, np.nextafter(edge, -np.inf), edge)
+            edge = np.where(rng.random(samples) < 0.3, np.nextafter(edge, np.inf), edge)
+            sign = 1.0 if cfg.upside_down else -1.0
+            ang[i] = sign * (edge - cfg.mount_yaw_deg)
+        else:  # near every beam's centre in turn: with valid distances, no empty bin
+            w = 360.0 / n_beams
+            centre = (j % n_beams) * w + rng.uniform(-0.25, 0.25, samples) * w
+            sign = 1.0 if cfg.upside_down else -1.0
+            ang[i] = sign * (centre - cfg.mount_yaw_deg)
+        d_mode = rng.integers(0, 6)
+        if d_mode == 0:  # random dropouts
+            dist[i, rng.random(samples) < rng.uniform(0, 0.9)] = 0.0
+        elif d_mode == 1:  # no return at all
+            dist[i] = 0.0
+        elif d_mode == 2 and samples:  # a single valid sample
+            keep = rng.integers(0, samples)
+            dist[i, np.arange(samples) != keep] = 0.0
+        elif d_mode == 3:  # open sky through body 0° (a gap across the seam)
+            body = np.mod(-ang[i] if not cfg.upside_down else ang[i], 360.0)
+            half = rng.uniform(0.5, 40.0)
+            dist[i, (body < half) | (body > 360.0 - half)] = 0.0
+        elif d_mode == 4:  # negative, NaN, inf, beyond the range
+            pick = rng.random(samples) < 0.3
+            dist[i, pick] = rng.choice(DIST_SPECIALS, int(pick.sum()))
+        # d_mode 5: every sample valid
+    if special_angles and samples:
+        pick = rng.random((rows, samples)) < 0.05
+        ang[pick] = rng.choice(ANGLE_SPECIALS, int(pick.sum()))
+    return ang.reshape(*lead, samples), dist.reshape(*lead, samples)
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), kind=SHAPES, samples=st.integers(0, 800),
+       n_beams=N_BEAMS, gap=st.integers(0, 5), sectors=SECTORS, upside_down=st.booleans(),
+       mount=st.one_of(st.just(0.0), st.sampled_from([90.0, -45.5, 359.9, 720.25]),
+                       st.floats(-720, 720)),
+       specials=st.booleans())
+def test_scan_to_observation_is_bit_identical_to_the_reference(
+        seed, kind, samples, n_beams, gap, sectors, upside_down, mount, specials):
+    rng = np.random.default_rng(seed)
+    cfg = PerceptionConfig(n_beams=n_beams, max_fill_gap_beams=gap, blanked_sectors_deg=sectors,
+                           upside_down=upside_down, mount_yaw_deg=mount)
+    ang, dist = _revolutions(rng, _lead(kind, rng), samples, n_beams, cfg, specials)
+    ang0, dist0 = ang.copy(), dist.copy()
+    ranges = scan_to_ranges(ang, dist, cfg)
+    assert _same_bits(ranges, _reference_scan_to_ranges(ang, dist, cfg))
+    obs = scan_to_observation(ang, dist, cfg)
+    assert _same_bits(obs, _reference_scan_to_observation(ang, dist, cfg))
+    assert _same_bits(ang, ang0) and _same_bits(dist, dist0)  # inputs untouched
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), rows=st.integers(1, 70), n_beams=N_BEAMS)
+def test_simulator_sized_batches_are_bit_identical_to_the_reference(seed, rows, n_beams):
+    # what forestsim hands over: 360 samples per revolution, jittered, ~30 % no return
+    rng = np.random.default_rng(seed)
+    cfg = PerceptionConfig(n_beams=n_beams)
+    ang = np.mod(rng.uniform(0, 1, (rows, 1)) + np.arange(360) + rng.uniform(-0.15, 0.15,
+                                                                              (rows, 360)), 360)
+    dist = np.where(rng.random((rows, 360)) < 0.3, 0.0, rng.uniform(0.1, 20.0, (rows, 360)))
+    assert _same_bits(scan_to_observation(ang, dist, cfg),
+                      _reference_scan_to_observation(ang, dist, cfg))
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), kind=SHAPES, n_beams=N_BEAMS)
+def test_nan_and_inf_angles_land_where_they_always_did(seed, kind, n_beams):
+    # garbage in: NaN angles go to whatever bin the platform's float → int cast gives
+    rng = np.random.default_rng(seed)
+    cfg = PerceptionConfig(n_beams=n_beams)
+    ang, dist = _revolutions(rng, _lead(kind, rng), 400, n_beams, cfg, True)
+    ang[rng.random(ang.shape) < 0.1] = np.nan
+    ang[rng.random(ang.shape) < 0.05] = np.inf
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # "invalid value encountered in cast"
+        assert _same_bits(scan_to_observation(ang, dist, cfg),
+                          _reference_scan_to_observation(ang, dist, cfg))
+
+
+def test_bad_distances_raise_no_warning():
+    # NaN/inf/negative distances are invalid samples, silently (as before)
+    ang = np.tile(np.arange(360.0), (64, 1))
+    dist = np.resize(DIST_SPECIALS, (64, 360))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        obs = scan_to_observation(ang, dist, PerceptionConfig())
+    assert _same_bits(obs, _reference_scan_to_observation(ang, dist, PerceptionConfig()))
+
+
+@settings(max_examples=100, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), kind=SHAPES, samples=st.integers(0, 600),
+       n_beams=N_BEAMS, wide=st.booleans())
+def test_bin_min_is_bit_identical_to_the_reference(seed, kind, samples, n_beams, wide):
+    rng = np.random.default_rng(seed)
+    lead = _lead(kind, rng)
+    shape = (*lead, samples)
+    ang = rng.uniform(-1e3, 1e3, shape) if wide else rng.uniform(0, 360, shape)
+    if samples:
+        pick = rng.random(shape) < 0.05
+        ang[pick] = rng.choice(ANGLE_SPECIALS, int(pick.sum()))
+    dist = rng.uniform(0, 20, shape)
+    pick = rng.random(shape) < 0.1
+    dist[pick] = rng.choice(DIST_SPECIALS, int(pick.sum()))  # NaN even where valid
+    valid = rng.random(shape) < rng.uniform(0, 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # NaN minima warn in both
+        assert _same_bits(bin_min(ang, dist, valid, n_beams),
+                          _reference_bin_min(ang, dist, valid, n_beams))
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), kind=SHAPES, n_beams=N_BEAMS,
+       gap=st.one_of(st.integers(0, 5), st.integers(0, 800)),
+       always=st.sampled_from([None, "beams", "rows"]))
+def test_fill_invalid_is_bit_identical_to_the_reference(seed, kind, n_beams, gap, always):
+    rng = np.random.default_rng(seed)
+    lead = _lead(kind, rng)
+    rows = int(np.prod(lead)) if lead else 1
+    r = rng.uniform(0.1, 20, (rows, n_beams))
+    for i in range(rows):
+        mode = rng.integers(0, 6)
+        if mode == 0:
+            r[i, rng.random(n_beams) < rng.uniform(0, 1)] = np.inf
+        elif mode == 1:  # all invalid
+            r[i] = np.inf
+        elif mode == 2:  # one valid bin
+            r[i, np.arange(n_beams) != rng.integers(0, n_beams)] = np.inf
+        elif mode == 3:  # a gap across the seam
+            k = rng.integers(1, n_beams)
+            r[i, :rng.integers(0, k + 1)] = np.inf
+            r[i, k:] = np.inf
+        elif mode == 4:  # NaN and -inf count as invalid, -0.0 and negatives as valid
+            pick = rng.random(n_beams) < 0.3
+            r[i, pick] = rng.choice([np.nan, -np.inf, np.inf, -0.0, 0.0, -3.0], int(pick.sum()))
+        # mode 5: all valid
+    r = r.reshape(*lead, n_beams)
+    mask = None
+    if always == "beams":
+        mask = rng.random(n_beams) < 0.3
+    elif always == "rows":
+        mask = rng.random((rows, n_beams)) < 0.3
+    r0 = r.copy()
+    assert _same_bits(fill_invalid(r, 16.0, gap, mask), _reference_fill_invalid(r, 16.0, gap, mask))
+    assert _same_bits(r, r0)
+
+
+@pytest.mark.parametrize("n_beams", [169, 237, 255, 338, 360])
+def test_an_angle_whose_shifted_value_rounds_to_360_stays_in_beam_0(n_beams):
+    hw = 360.0 / n_beams / 2.0
+    body = np.array([360.0 - hw, np.nextafter(360.0 - hw, 0.0), np.nextafter(360.0 - hw, 400.0)])
+    dist, valid = np.array([1.0, 2.0, 3.0]), np.ones(3, bool)
+    assert _same_bits(bin_min(body, dist, valid, n_beams),
+                      _reference_bin_min(body, dist, valid, n_beams))
+    cfg = PerceptionConfig(n_beams=n_beams, upside_down=True)  # body = sensor angle
+    assert _same_bits(scan_to_ranges(body, dist, cfg), _reference_scan_to_ranges(body, dist, cfg))
+
+
+@settings(max_examples=60, deadline=None)
+@given(values=st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=50),
+       range_max=st.sampled_from([16.0, 12.0, 25.5, 1e-3, 3.0, 10.0]), tile=st.integers(1, 600),
+       seed=st.integers(0, 2**32 - 1))
+def test_normalise_is_bit_identical_to_the_reference(values, range_max, tile, seed):
+    typical = np.random.default_rng(seed).uniform(0.0, 2.0 * range_max, 500)
+    # ranges where (r − h)·(1/h) and (r − h)/h differ even after the float32 rounding
+    tricky = [2.1078677773475643, 2.394185364246368, 1.592992097139359, 1.6659040749073033]
+    r = np.concatenate([np.tile(np.array(values, dtype=np.float64), tile), typical, tricky])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        assert _same_bits(normalise(r, range_max), _reference_normalise(r, range_max))
+
+
+@settings(max_examples=100, deadline=None)
+@given(values=st.lists(st.floats(allow_nan=True, allow_infinity=True), min_size=1, max_size=40),
+       tile=st.sampled_from([1, 30, 2000]), mount=st.floats(-1e4, 1e4),
+       upside_down=st.booleans())
+def test_angle_wrap_is_bit_identical_to_np_mod(values, tile, mount, upside_down):
+    # tile ≥ 1024 elements takes the fast floor-based path, smaller arrays np.mod itself
+    a = np.tile(np.concatenate([values, ANGLE_SPECIALS]), tile)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # np.mod(inf) is invalid
+        w = wrap_deg(a)
+        assert _same_bits(w, _reference_wrap_deg(a))
+        assert _same_bits(lidar_cw_to_body_ccw_deg(a, mount, upside_down),
+                          _reference_lidar_cw_to_body_ccw_deg(a, mount, upside_down))
+        for x in values[:5]:
+            assert _same_bits(wrap_deg(x), _reference_wrap_deg(x))
+    finite = np.isfinite(w)
+    assert np.all((w[finite] >= 0.0) & (w[finite] < 360.0))
+
+
+def test_angles_a_hair_below_a_multiple_of_360_wrap_exactly():
+    # where the rounded quotient a/360 reaches the next integer, floor overshoots by one
+    k = np.arange(-3000, 3000) * 360.0
+    a = np.concatenate([np.nextafter(k, -np.inf), np.nextafter(k, np.inf), k,
+                        k - 1e-12, k + 1e-12, -np.geomspace(1e-320, 1e-6, 500)])
+    assert _same_bits(wrap_deg(a), _reference_wrap_deg(a))
+    rng = np.random.default_rng(0)
+    for lo in (2.0**50, 2.0**51, 2.0**52, 2.0**53, 2.0**58):  # where floor(a/360)·360 rounds
+        big = rng.uniform(lo, 2.0 * lo, 2000) * rng.choice([-1.0, 1.0], 2000)
+        assert _same_bits(wrap_deg(big), _reference_wrap_deg(big))
+    assert _same_bits(in_sectors(a, ((350.0, 10.0),)), _reference_in_sectors(a, ((350.0, 10.0),)))
+
+
+def test_empty_batch_gives_an_empty_observation():
+    # (the session-2 code raised numpy's reshape error on zero rows)
+    obs = scan_to_observation(np.zeros((0, 360)), np.zeros((0, 360)), PerceptionConfig())
+    assert obs.shape == (0, 360) and obs.dtype == np.float32
+
+
+def test_outputs_are_fresh_arrays():
+    cfg = PerceptionConfig(blanked_sectors_deg=((170.0, 190.0),))
+    ang, dist = np.tile(np.arange(360.0), (4, 1)), np.full((4, 360), 5.0)
+    first = scan_to_ranges(ang, dist, cfg)
+    first[:] = -1.0  # must not leak into a cache or the next call
+    assert _same_bits(scan_to_ranges(ang, dist, cfg), _reference_scan_to_ranges(ang, dist, cfg))
+    assert not np.shares_memory(scan_to_observation(ang, dist, cfg), ang)

@@ -1,0 +1,276 @@
+"""Cost of ``flightd.perception.scan_to_observation`` (revolution → observation) on batches,
+stage by stage, against the session-2 implementation ("v0") measured in the same run.
+
+Why: the daemon runs this once per revolution (10 Hz, one row), but ``forestsim`` runs
+the very same code on every simulated revolution of a batch of worlds: 10–64 rows per
+call, up to thousands of calls per second. The simulator's budget is ≈ 10 µs per row at
+64 rows, with a low fixed cost per call. The peer "v0 (session-2 implementation)" is the
+code as it was before the batch speed-up, copied below verbatim (renamed ``_v0_*``); the
+two must agree bit for bit (checked here on the benchmark inputs as well, and by the
+hypothesis tests in ``tests/test_perception.py``).
+
+Inputs: by default synthetic revolutions like the simulator's at the RPLIDAR's angular
+step (360 samples, angles in [0, 360) with a random phase and ±0.15° jitter, about 30 %
+zero distances: open-sky sectors plus 2 % random dropouts); ``--forestsim`` uses real
+revolutions from ``forestsim.world.BatchWorld`` with the realistic sensor instead.
+
+Stages: ``frames`` (``lidar_cw_to_body_ccw_deg``), ``bin_min``, ``fill_invalid``,
+``normalise``, and ``total`` (the whole ``scan_to_observation``, which also does the
+validity mask and range clipping). Timing: best of ``--repeat`` rounds of a loop of
+≈ ``--round-ms`` each, new and v0 interleaved, so a noisy neighbour hurts both alike.
+
+Run: ``python benchmarks/bench_perception.py [--rows 1 16 64] [--repeat 5] [--forestsim]``.
+Takes a few seconds. The machine is shared: the figures are a best case, the ratio is
+the robust number.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from flightd.frames import lidar_cw_to_body_ccw_deg
+from flightd.perception import (
+    PerceptionConfig,
+    PerceptionError,
+    bin_min,
+    fill_invalid,
+    in_sectors,
+    normalise,
+    scan_to_observation,
+)
+
+# ----------------------------------------------------- v0 (session-2 implementation)
+
+
+def _v0_wrap_deg(angle_deg):
+    w = np.mod(angle_deg, 360.0)
+    return np.where(w >= 360.0, 0.0, w) if isinstance(w, np.ndarray) else (0.0 if w >= 360.0 else w)
+
+
+def _v0_lidar_cw_to_body_ccw_deg(angle_cw_deg, mount_yaw_deg=0.0, upside_down=False):
+    sign = 1.0 if upside_down else -1.0
+    return _v0_wrap_deg(mount_yaw_deg + sign * np.asarray(angle_cw_deg, dtype=np.float64))
+
+
+def _v0_in_sectors(angle_deg, sectors):
+    a = np.mod(np.asarray(angle_deg, dtype=np.float64), 360.0)
+    mask = np.zeros(a.shape, dtype=bool)
+    for start, end in sectors:
+        s, e = float(start) % 360.0, float(end) % 360.0
+        if s <= e:
+            mask |= (a >= s) & (a <= e)
+        else:  # wraps through 0
+            mask |= (a >= s) | (a <= e)
+    return mask
+
+
+def _v0_bin_min(angle_ccw_deg, distance_m, valid, n_beams):
+    angle = np.asarray(angle_ccw_deg, dtype=np.float64)
+    dist = np.asarray(distance_m, dtype=np.float64)
+    if angle.shape != dist.shape or np.shape(valid) != dist.shape:
+        raise PerceptionError(
+            f"angle, distance and valid arrays differ in shape: {angle.shape}, {dist.shape}, "
+            f"{np.shape(valid)}"
+        )
+    lead = dist.shape[:-1]
+    rows = int(np.prod(lead)) if lead else 1
+    width = 360.0 / n_beams
+    idx = np.floor(np.mod(angle + width / 2.0, 360.0) / width).astype(np.int64) % n_beams
+    flat_idx = (np.arange(rows).reshape(-1, 1) * n_beams + idx.reshape(rows, -1))[
+        np.asarray(valid).reshape(rows, -1)
+    ]
+    out = np.full(rows * n_beams, np.inf)
+    np.minimum.at(out, flat_idx, dist.reshape(rows, -1)[np.asarray(valid).reshape(rows, -1)])
+    return out.reshape(*lead, n_beams)
+
+
+def _v0_fill_invalid(ranges, range_max_m, max_gap, always_fill=None):
+    r = np.asarray(ranges, dtype=np.float64)
+    n = r.shape[-1]
+    lead = r.shape[:-1]
+    r2 = r.reshape(-1, n)
+    valid = np.isfinite(r2)
+    out = r2.copy()
+    if valid.all():
+        return out.reshape(r.shape)
+    ext_valid = np.concatenate([valid, valid], axis=1)
+    pos = np.arange(2 * n)
+    prev = np.maximum.accumulate(np.where(ext_valid, pos, -1), axis=1)[:, n:]  # for p = j + n
+    nxt = np.minimum.accumulate(np.where(ext_valid, pos, 4 * n)[:, ::-1], axis=1)[:, ::-1][:, :n]
+    any_valid = valid.any(axis=1, keepdims=True)
+    prev_c = np.clip(prev, 0, 2 * n - 1) % n
+    nxt_c = np.clip(nxt, 0, 2 * n - 1) % n
+    rows = np.arange(r2.shape[0]).reshape(-1, 1)
+    neighbour = np.minimum(r2[rows, prev_c], r2[rows, nxt_c])
+    gap = (nxt + n) - prev - 1  # length of the run of empty bins containing j
+    short = gap <= max_gap
+    if always_fill is not None:
+        short = short | np.broadcast_to(np.asarray(always_fill, dtype=bool), short.shape)
+    fill = np.where(short & any_valid, neighbour, range_max_m)
+    out = np.where(valid, r2, fill)
+    return out.reshape(*lead, n)
+
+
+def _v0_normalise(ranges_m, range_max_m):
+    h = range_max_m / 2.0
+    return np.clip((np.asarray(ranges_m, dtype=np.float64) - h) / h, -1.0, 1.0).astype(np.float32)
+
+
+def _v0_scan_to_observation(angle_cw_deg, distance_m, cfg):
+    dist = np.asarray(distance_m, dtype=np.float64)
+    angle_body = _v0_lidar_cw_to_body_ccw_deg(angle_cw_deg, cfg.mount_yaw_deg, cfg.upside_down)
+    valid = np.isfinite(dist) & (dist > 0.0)
+    if cfg.blanked_sectors_deg:
+        valid &= ~_v0_in_sectors(angle_body, cfg.blanked_sectors_deg)
+    clipped = np.clip(np.where(valid, dist, 0.0), cfg.range_min_m, cfg.range_max_m)
+    binned = _v0_bin_min(angle_body, clipped, valid, cfg.n_beams)
+    always = (
+        _v0_in_sectors(np.arange(cfg.n_beams) * cfg.beam_width_deg, cfg.blanked_sectors_deg)
+        if cfg.blanked_sectors_deg
+        else None
+    )
+    ranges = _v0_fill_invalid(binned, cfg.range_max_m, cfg.max_fill_gap_beams, always)
+    return _v0_normalise(ranges, cfg.range_max_m)
+
+
+# ------------------------------------------------------------------------------ inputs
+
+
+def synthetic_revolutions(rows: int, samples: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(angle_cw_deg, distance_m), each ``(rows, samples)``: what the simulator hands over."""
+    rng = np.random.default_rng(seed)
+    res = 360.0 / samples
+    j = np.arange(samples)
+    angle = rng.uniform(0.0, res, (rows, 1)) + j * res + rng.uniform(-0.15, 0.15, (rows, samples))
+    angle = np.mod(angle, 360.0)
+    # trunks at a smoothly varying range, open sky (no return) in a few random sectors
+    dist = rng.uniform(1.0, 15.0, (rows, 1)) + 3.0 * np.sin(np.deg2rad(angle) * rng.integers(
+        2, 9, (rows, 1))) + rng.normal(0.0, 0.02, (rows, samples))
+    for _ in range(4):
+        centre = rng.uniform(0.0, 360.0, (rows, 1))
+        half = rng.uniform(5.0, 22.0, (rows, 1))
+        dist[np.abs(np.mod(angle - centre + 180.0, 360.0) - 180.0) < half] = 0.0
+    dist[rng.random((rows, samples)) < 0.02] = 0.0
+    return angle, np.maximum(dist, 0.0)
+
+
+def forestsim_revolutions(rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """The revolutions of ``rows`` freshly reset forestsim worlds (realistic sensor)."""
+    import dataclasses
+
+    from forestsim.config import WorldConfig, realistic_sensor
+    from forestsim.world import BatchWorld
+
+    world = BatchWorld(dataclasses.replace(WorldConfig(), sensor=realistic_sensor()), rows)
+    world.reset_envs(np.arange(rows), list(range(rows)))
+    rev = world.last_rev
+    assert rev is not None
+    return rev.angle_cw_deg, rev.distance_m
+
+
+# ------------------------------------------------------------------------------ timing
+
+
+def best_us(fns: list[Callable[[], object]], repeat: int, round_ms: float) -> list[float]:
+    """Best-of-``repeat`` µs per call of each function, rounds interleaved."""
+    loops = []
+    for fn in fns:
+        fn()
+        t0 = time.perf_counter()
+        k = 0
+        while time.perf_counter() - t0 < round_ms / 5e3:
+            fn()
+            k += 1
+        loops.append(max(1, int(k * 5)))
+    best = [float("inf")] * len(fns)
+    for _ in range(repeat):
+        for i, fn in enumerate(fns):
+            t0 = time.perf_counter()
+            for _ in range(loops[i]):
+                fn()
+            best[i] = min(best[i], (time.perf_counter() - t0) / loops[i] * 1e6)
+    return best
+
+
+def minor_faults_per_call(fn: Callable[[], object], calls: int = 50) -> float:
+    """Page faults per call: large temporaries that malloc hands back to the kernel and
+    maps again cost ≈ 1–2 µs per 4 KiB page on a VM, which can outweigh the arithmetic."""
+    fn()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(calls):
+        fn()
+    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / calls
+
+
+def stages(angle: np.ndarray, dist: np.ndarray, cfg: PerceptionConfig):
+    """(name, new, v0) callables per stage, on the intermediate arrays of this input."""
+    body = _v0_lidar_cw_to_body_ccw_deg(angle, cfg.mount_yaw_deg, cfg.upside_down)
+    valid = np.isfinite(dist) & (dist > 0.0)
+    if cfg.blanked_sectors_deg:
+        valid &= ~_v0_in_sectors(body, cfg.blanked_sectors_deg)
+    clipped = np.clip(np.where(valid, dist, 0.0), cfg.range_min_m, cfg.range_max_m)
+    binned = _v0_bin_min(body, clipped, valid, cfg.n_beams)
+    always = (in_sectors(np.arange(cfg.n_beams) * cfg.beam_width_deg, cfg.blanked_sectors_deg)
+              if cfg.blanked_sectors_deg else None)
+    ranges = _v0_fill_invalid(binned, cfg.range_max_m, cfg.max_fill_gap_beams, always)
+    m, u, g, r = cfg.mount_yaw_deg, cfg.upside_down, cfg.max_fill_gap_beams, cfg.range_max_m
+    n = cfg.n_beams
+    return [
+        ("frames", lambda: lidar_cw_to_body_ccw_deg(angle, m, u),
+         lambda: _v0_lidar_cw_to_body_ccw_deg(angle, m, u)),
+        ("bin_min", lambda: bin_min(body, clipped, valid, n),
+         lambda: _v0_bin_min(body, clipped, valid, n)),
+        ("fill_invalid", lambda: fill_invalid(binned, r, g, always),
+         lambda: _v0_fill_invalid(binned, r, g, always)),
+        ("normalise", lambda: normalise(ranges, r), lambda: _v0_normalise(ranges, r)),
+        ("total", lambda: scan_to_observation(angle, dist, cfg),
+         lambda: _v0_scan_to_observation(angle, dist, cfg)),
+    ]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rows", type=int, nargs="+", default=[1, 16, 64])
+    ap.add_argument("--samples", type=int, default=360, help="samples per revolution")
+    ap.add_argument("--beams", type=int, default=360)
+    ap.add_argument("--repeat", type=int, default=5, help="rounds (best is kept)")
+    ap.add_argument("--round-ms", type=float, default=20.0, help="length of one timing round")
+    ap.add_argument("--forestsim", action="store_true",
+                    help="real forestsim revolutions instead of synthetic ones")
+    args = ap.parse_args()
+    cfg = PerceptionConfig(n_beams=args.beams)
+    src = "forestsim (realistic sensor)" if args.forestsim else "synthetic"
+    print(f"scan_to_observation, {args.beams} beams, {src} revolutions; best of "
+          f"{args.repeat} rounds; numpy {np.__version__}")
+    print(f"{'rows':>4}  {'stage':<13}{'new µs/call':>12}{'µs/row':>9}"
+          f"{'v0 µs/call':>12}{'µs/row':>9}{'v0/new':>8}")
+    for rows in args.rows:
+        if args.forestsim:
+            angle, dist = forestsim_revolutions(rows)
+        else:  # the first rows of one batch: the smaller batches are typical too
+            angle, dist = synthetic_revolutions(max(rows, 64), args.samples, seed=0)
+            angle, dist = angle[:rows], dist[:rows]
+        new, old = scan_to_observation(angle, dist, cfg), _v0_scan_to_observation(angle, dist, cfg)
+        if new.dtype != old.dtype or not np.array_equal(new.view(np.int32), old.view(np.int32)):
+            print(f"  {rows} rows: new and v0 observations DIFFER", file=sys.stderr)
+            return 1
+        zeros = float(np.mean(dist == 0.0))
+        for name, f_new, f_old in stages(angle, dist, cfg):
+            t_new, t_old = best_us([f_new, f_old], args.repeat, args.round_ms)
+            print(f"{rows:>4}  {name:<13}{t_new:12.1f}{t_new / rows:9.2f}"
+                  f"{t_old:12.1f}{t_old / rows:9.2f}{t_old / t_new:7.1f}x")
+        faults = [minor_faults_per_call(lambda f=f, a=angle, d=dist: f(a, d, cfg))
+                  for f in (scan_to_observation, _v0_scan_to_observation)]
+        print(f"      ({zeros:.0%} zero distances; observations identical to v0; minor page "
+              f"faults per call: new {faults[0]:.0f}, v0 {faults[1]:.0f})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
