@@ -12,8 +12,12 @@ Peer figures (the original code is not installed here): ≈ 1.8 k env-steps/s on
 core with random actions and a median ``reset()`` of 0.13 s, measured on this machine
 type — ``shared/reference/original_sim.md`` ("Raw speed" and "reset()").
 
-Run: ``python benchmarks/bench_forestsim.py [--seconds 2]``. Single-threaded numpy is
-not forced; set ``OMP_NUM_THREADS=1`` for a strictly one-core figure.
+Two figures per row: the default **one thread** (what a PPO run gets: the learner has the
+other core), and **all cores** (``ForestVecEnv(threads=True)``: the compiled world loop
+spread over numba's threads — 2 on this machine; perception and the rest stay on one).
+The original was measured on one core, so the one-thread column is the like-for-like one.
+
+Run: ``python benchmarks/bench_forestsim.py [--seconds 2] [--sizes 1,16,64]``.
 """
 
 from __future__ import annotations
@@ -73,6 +77,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=2.0, help="wall time per measurement")
     ap.add_argument("--sizes", default="1,16,64")
+    ap.add_argument("--no-threads", action="store_true", help="skip the all-cores column")
     args = ap.parse_args()
     # ForestVecEnv sets render_mode after VecEnv.__init__, which warns once per env
     warnings.filterwarnings("ignore", message="The `render_mode` attribute")
@@ -94,14 +99,22 @@ def main() -> None:
         ("realistic sensor, action_repeat=5",
          base.with_(sensor=vars(realistic_sensor()), action_repeat=5)),
     ]
+    import numba
+
+    cores = numba.config.NUMBA_NUM_THREADS
+    print(f"{'':49s} {'---- one thread ----':>29s}   {f'---- {cores} threads ----':>22s}")
     print(f"{'configuration':36s} {'actions':8s} {'N':>3s} {'env-steps/s':>12s} "
-          f"{'decisions/s':>12s} {'× original':>10s}")
+          f"{'decisions/s':>12s} {'× orig':>7s}   {'env-steps/s':>12s} {'× orig':>7s}")
     for name, cfg in configs:
         for mode in ("random", "forward"):
             for n in sizes:
                 sps, dps = steps_per_s(cfg, n, args.seconds, mode)
-                print(f"{name:36s} {mode:8s} {n:3d} {sps:12,.0f} {dps:12,.0f} "
-                      f"{sps / ORIGINAL_STEPS_PER_S:10.1f}")
+                line = (f"{name:36s} {mode:8s} {n:3d} {sps:12,.0f} {dps:12,.0f} "
+                        f"{sps / ORIGINAL_STEPS_PER_S:7.1f}")
+                if not args.no_threads and n > 1:
+                    tps, _ = steps_per_s(cfg, n, args.seconds, mode, threads=True)
+                    line += f"   {tps:12,.0f} {tps / ORIGINAL_STEPS_PER_S:7.1f}"
+                print(line, flush=True)
     print()
     for name, cfg in configs[:2]:
         t = reset_times_ms(cfg)

@@ -116,8 +116,8 @@ def cast_intervals(
 # --------------------------------------------------------------------------------------
 # The same interval-pruned cast, compiled (numba, part of the ``sim`` extra). Why: the
 # numpy version spends most of its time building (tree, beam) pair arrays; a compiled loop
-# walks each tree's beams in place. Same formulas, same answer (tests compare both with
-# brute force); the numpy version stays the reference and the fallback without numba.
+# walks each tree's beams in place. Same answer (tests compare both with brute force); the
+# numpy version stays the reference. The simulator's step (forestsim.kernel) needs numba.
 try:
     import numba as _numba
 except ImportError:  # pragma: no cover - numba is in the sim extra
