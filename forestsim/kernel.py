@@ -38,9 +38,9 @@ from forestsim.raycast import _cast_world
 
 RUNNING, SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3, 4
 K_NEAR = 16  # trees kept per world for the per-step collision test
-# 64-bit draws per sample: angle jitter (two 32-bit halves: true and reported angle),
-# range noise (Box–Muller, one pair of 32-bit halves for two samples), dropout
-DRAWS_PER_SAMPLE = 3
+# 64-bit draws per sample, each split into two 32-bit uniforms: (true, reported) angle
+# jitter, and (range noise, dropout)
+DRAWS_PER_SAMPLE = 2
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -134,14 +134,44 @@ def draw(key: np.uint64, counter: int) -> np.uint64:
 @_jit
 def uniform(key: np.uint64, counter: int) -> float:
     """A uniform in [0, 1) with 53 random bits."""
-    return float(draw(key, counter) >> _S11) * (1.0 / 9007199254740992.0)
+    return float(np.int64(draw(key, counter) >> _S11)) * (1.0 / 9007199254740992.0)
 
 
 @_jit
 def _halves(z: np.uint64) -> tuple[float, float]:
-    """Two uniforms in (0, 1] with 32 random bits each, from one draw."""
-    return ((float(z >> _S32) + 1.0) * _TWO_M32,
-            (float(z & _LOW32) + 1.0) * _TWO_M32)
+    """Two uniforms in (0, 1) with 32 random bits each, from one draw (via int64: the
+    signed conversion to float is one instruction, the unsigned one is not)."""
+    return ((float(np.int64(z >> _S32)) + 0.5) * _TWO_M32,
+            (float(np.int64(z & _LOW32)) + 0.5) * _TWO_M32)
+
+
+# Acklam's rational approximation of the standard normal quantile (relative error
+# < 1.15e-9): a uniform → a normal draw with one division in the central 95 %, and a log
+# and a square root only in the tails — several times cheaper than Box–Muller's log, sqrt,
+# cos and sin, and one uniform per sample.
+_A = (-3.969683028665376e+01, 2.209460984245205e+02, -2.759285104469687e+02,
+      1.383577518672690e+02, -3.066479806614716e+01, 2.506628277459239e+00)
+_B = (-5.447609879822406e+01, 1.615858368580409e+02, -1.556989798598866e+02,
+      6.680131188771972e+01, -1.328068155288572e+01)
+_C = (-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e+00,
+      -2.549732539343734e+00, 4.374664141464968e+00, 2.938163982698783e+00)
+_D = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e+00,
+      3.754408661907416e+00)
+_P_LOW = 0.02425
+
+
+@_jit
+def normal_quantile(u: float) -> float:
+    """Φ⁻¹(u) for u in (0, 1)."""
+    if u < _P_LOW or u > 1.0 - _P_LOW:
+        q = math.sqrt(-2.0 * math.log(min(u, 1.0 - u)))
+        x = (((((_C[0] * q + _C[1]) * q + _C[2]) * q + _C[3]) * q + _C[4]) * q + _C[5]) / \
+            ((((_D[0] * q + _D[1]) * q + _D[2]) * q + _D[3]) * q + 1.0)
+        return x if u < 0.5 else -x
+    q = u - 0.5
+    r = q * q
+    return (((((_A[0] * r + _A[1]) * r + _A[2]) * r + _A[3]) * r + _A[4]) * r + _A[5]) * q / \
+        (((((_B[0] * r + _B[1]) * r + _B[2]) * r + _B[3]) * r + _B[4]) * r + 1.0)
 
 
 @_jit
@@ -262,37 +292,24 @@ def _sample_rays(i: int, p: Params, s: State, key: np.uint64, c0: int, phase: fl
 
 
 @_jit
-def _report(p: Params, key: np.uint64, c0: int, dist: np.ndarray, j: int, g: float) -> None:
-    """Sample ``j``: exact range → reported range, with the standard normal draw ``g``."""
-    d = dist[j]
-    if not math.isfinite(d):
-        d = 0.0
-    elif p.noise_std > 0.0:
-        d = max(d + p.noise_std * g, 0.01)
-        if d > p.range_max:
-            d = 0.0
-    if p.dropout > 0.0 and uniform(key, c0 + DRAWS_PER_SAMPLE * j + 2) < p.dropout:
-        d = 0.0
-    dist[j] = d
-
-
-@_jit
 def _sensor_ranges(p: Params, key: np.uint64, c0: int, dist: np.ndarray) -> None:
-    """Exact ranges (``inf`` = no hit) → what the sensor reports: Gaussian noise (Box–Muller,
-    one pair for samples 2k and 2k+1), 0 beyond range or on a dropout."""
-    M = dist.shape[0]
-    for j0 in range(0, M, 2):
-        j1 = j0 + 1
-        g0 = g1 = 0.0
-        if p.noise_std > 0.0 and (math.isfinite(dist[j0])
-                                  or (j1 < M and math.isfinite(dist[j1]))):
-            u2, u3 = _halves(draw(key, c0 + DRAWS_PER_SAMPLE * j0 + 1))
-            rad = math.sqrt(-2.0 * math.log(u2))
-            g0 = rad * math.cos(2.0 * math.pi * u3)
-            g1 = rad * math.sin(2.0 * math.pi * u3)
-        _report(p, key, c0, dist, j0, g0)
-        if j1 < M:
-            _report(p, key, c0, dist, j1, g1)
+    """Exact ranges (``inf`` = no hit) → what the sensor reports: Gaussian noise, 0 beyond
+    range or on a dropout."""
+    if p.noise_std <= 0.0 and p.dropout <= 0.0:
+        for j in range(dist.shape[0]):
+            if not math.isfinite(dist[j]):
+                dist[j] = 0.0
+        return
+    for j in range(dist.shape[0]):
+        u_noise, u_drop = _halves(draw(key, c0 + DRAWS_PER_SAMPLE * j + 1))
+        d = dist[j]
+        if not math.isfinite(d) or u_drop < p.dropout:
+            d = 0.0
+        elif p.noise_std > 0.0:
+            d = max(d + p.noise_std * normal_quantile(u_noise), 0.01)
+            if d > p.range_max:
+                d = 0.0
+        dist[j] = d
 
 
 @_jit

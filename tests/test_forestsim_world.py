@@ -605,3 +605,18 @@ def test_range_noise_is_gaussian_with_the_configured_std_and_dropouts_at_their_r
     rep = kernel.sensor_ranges(p, w.noise_key[0], 0, exact)
     vals = rep[hit][rep[hit] > 0]
     assert len(np.unique(vals)) == len(vals)
+
+
+def test_normal_quantile_matches_scipy():
+    """The range noise's uniform → normal map (Acklam's approximation) against scipy's
+    exact quantile, centre and tails, and symmetric."""
+    from scipy import stats
+
+    from forestsim import kernel
+
+    u = np.concatenate([np.linspace(1e-9, 1 - 1e-9, 20001), [2**-33, 0.02425, 0.5, 0.97575]])
+    got = np.array([kernel.normal_quantile(float(x)) for x in u])
+    np.testing.assert_allclose(got, stats.norm.ppf(u), rtol=2e-9, atol=1e-12)
+    assert kernel.normal_quantile(0.5) == 0.0
+    np.testing.assert_allclose(got[:100], -np.array([kernel.normal_quantile(1 - x)
+                                                     for x in u[:100]]), rtol=1e-9)
