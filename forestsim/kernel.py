@@ -210,8 +210,8 @@ def _gather_trees(i: int, p: Params, s: State, x: float, y: float,
             for t in range(T):
                 r = s.tree_r[i, c, t]
                 if r > 0.0:
-                    cand_xy[n, 0] = s.tree_xy[i, c, t, 0]
-                    cand_xy[n, 1] = s.tree_xy[i, c, t, 1]
+                    cand_xy[0, n] = s.tree_xy[i, c, t, 0]
+                    cand_xy[1, n] = s.tree_xy[i, c, t, 1]
                     cand_r[n] = r
                     n += 1
     return n
@@ -225,8 +225,12 @@ def _keep_near_trees(i: int, s: State, x: float, y: float, cand_xy: np.ndarray,
     best = np.full(K_NEAR, np.inf)
     best_k = np.full(K_NEAR, -1)
     for k in range(n):
-        ex, ey = cand_xy[k, 0] - x, cand_xy[k, 1] - y
-        cl = math.sqrt(ex * ex + ey * ey) - cand_r[k]
+        ex, ey = cand_xy[0, k] - x, cand_xy[1, k] - y
+        e2 = ex * ex + ey * ey
+        worst = best[K_NEAR - 1] + cand_r[k]  # clearance < worst ⟺ distance < worst
+        if worst <= 0.0 or e2 >= worst * worst:  # most candidates: no square root
+            continue
+        cl = math.sqrt(e2) - cand_r[k]
         if cl < best[K_NEAR - 1]:  # insertion into the sorted list
             q = K_NEAR - 1
             while q > 0 and best[q - 1] > cl:
@@ -238,8 +242,8 @@ def _keep_near_trees(i: int, s: State, x: float, y: float, cand_xy: np.ndarray,
     for q in range(K_NEAR):
         k = best_k[q]
         if k >= 0:
-            s.near_xy[i, q, 0] = cand_xy[k, 0]
-            s.near_xy[i, q, 1] = cand_xy[k, 1]
+            s.near_xy[i, q, 0] = cand_xy[0, k]
+            s.near_xy[i, q, 1] = cand_xy[1, k]
             s.near_r[i, q] = cand_r[k]
         else:
             s.near_xy[i, q, 0] = 1.0e6
@@ -321,7 +325,7 @@ def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
     key = s.noise_key[i]
     nowx, nowy = s.hist[i, sps, 0], s.hist[i, sps, 1]
     T = s.tree_r.shape[2]
-    cand_xy = np.empty((9 * T, 2))
+    cand_xy = np.empty((2, 9 * T))  # x row, y row
     cand_r = np.empty(9 * T)
     n = _gather_trees(i, p, s, nowx, nowy, cand_xy, cand_r)
     phase = revolution_phase(p, key, c0)
@@ -342,7 +346,8 @@ def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
     # jitter/2 from it
     margin = 0.5 * p.jitter_deg / p.res_deg + 1e-9
     _cast_world(midx, midy, move, ox, oy, p.per_rev_timing, ux, uy, mount_true, phase,
-                p.sign, p.res_deg, margin, cand_xy, cand_r, n, p.range_max, exact_out)
+                p.sign, p.res_deg, margin, cand_xy[0], cand_xy[1], cand_r, n, p.range_max,
+                exact_out)
     return cand_xy, cand_r, n, ux, uy, ox, oy, midx, midy, move
 
 
@@ -371,7 +376,7 @@ def exact_revolution(i: int, p: Params, s: State, rev_index: int):
     exact = np.empty(M)
     c0 = rev_index * (DRAWS_PER_SAMPLE * M + 1)
     cand_xy, cand_r, n, ux, uy, ox, oy, mx, my, move = _revolution(i, p, s, c0, angle, exact)
-    return angle, exact, ux, uy, ox, oy, mx, my, move, cand_xy[:n].copy(), cand_r[:n].copy()
+    return angle, exact, ux, uy, ox, oy, mx, my, move, cand_xy[:, :n].T.copy(), cand_r[:n].copy()
 
 
 @_jit

@@ -129,17 +129,15 @@ ANGLE_SLACK_DEG = 1e-3  # > 10× the bearing approximation's error, plus roundin
 
 def _atan2_approx_py(y: float, x: float) -> float:  # pragma: no cover - compiled
     """atan2 to within 1.7e-6 rad (an odd minimax polynomial on [0, 1], octant-reduced;
-    the error was measured on 2 M points), several times cheaper than libm's."""
+    the error was measured on 2 M points). Branch-free (selects), so a loop over trees
+    calling it vectorises."""
     ax, ay = abs(x), abs(y)
-    swap = ay > ax
-    z = ax / ay if swap else ay / ax
+    z = min(ax, ay) / max(max(ax, ay), 1e-300)
     z2 = z * z
     a = z * (0.99997726 + z2 * (-0.33262347 + z2 * (0.19354346 + z2 * (
         -0.11643287 + z2 * (0.05265332 + z2 * -0.01172120)))))
-    if swap:
-        a = 0.5 * np.pi - a
-    if x < 0.0:
-        a = np.pi - a
+    a = 0.5 * np.pi - a if ay > ax else a
+    a = np.pi - a if x < 0.0 else a
     return -a if y < 0.0 else a
 
 
@@ -177,45 +175,60 @@ _hit_beams = (_numba.njit(cache=True, nogil=True)(_hit_beams_py)
 
 
 def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_deg, sign,
-                   res_deg, margin, txy, tr, n_trees, range_max, out):  # pragma: no cover
-    """One world: ``n_trees`` trees ``txy``/``tr`` against its ``M`` samples (unit vectors
-    ``ux``/``uy``, origins ``ox``/``oy`` when ``use_origins`` else the point ``mx, my``).
-    Writes ranges into ``out`` (M,), ``inf`` where nothing within ``range_max`` is hit.
-    Shared by :func:`cast_linear` and the simulator's compiled step (forestsim.kernel)."""
+                   res_deg, margin, tx, ty, tr, n_trees, range_max, out):  # pragma: no cover
+    """One world: ``n_trees`` trees (centres ``tx``, ``ty``, radii ``tr``) against its
+    ``M`` samples (unit vectors ``ux``/``uy``, origins ``ox``/``oy`` when ``use_origins``
+    else the point ``mx, my``). Writes ranges into ``out`` (M,), ``inf`` where nothing
+    within ``range_max`` is hit. Shared by :func:`cast_linear` and the simulator's
+    compiled step (forestsim.kernel).
+
+    Two passes: every tree's beam interval in a branch-free loop the compiler vectorises
+    (most trees are out of range, and atan2 / asin are replaced by cheap bounds), then the
+    exact test for each beam of each visible tree."""
     M = out.shape[0]
-    to_deg = 180.0 / np.pi
-    slack = ANGLE_SLACK_DEG / res_deg
-    for j in range(M):
-        out[j] = np.inf
+    # nominal index of body angle a (rad): (a·to_deg − mount)·sign − phase) / res = a·k + k0
+    k_ang = 180.0 / np.pi * sign / res_deg
+    k0 = (-mount_deg * sign - phase_deg) / res_deg
+    widen = margin + ANGLE_SLACK_DEG / res_deg
+    lo_a = np.empty(n_trees, dtype=np.int64)
+    cnt_a = np.empty(n_trees, dtype=np.int64)
     for k in range(n_trees):
         r = tr[k]
-        if r <= 0.0:
-            continue
-        cx, cy = txy[k, 0], txy[k, 1]
-        dx, dy = cx - mx, cy - my
+        dx, dy = tx[k] - mx, ty[k] - my
         d2 = dx * dx + dy * dy
         reach = r + move
         lim = range_max + reach
-        if d2 >= lim * lim:
+        # the beams that can reach the trunk: bearing ± (an upper bound of) its angular
+        # radius. Both only ever widen the interval: the bearing's error (< 2e-6 rad) is
+        # covered by the slack, and tan α = reach/√(d² − reach²) ≥ α. The exact test per
+        # beam decides the hit.
+        phi = _atan2_approx(dy, dx)
+        alpha = min(reach / np.sqrt(max(d2 - reach * reach, 1e-300)), np.pi)
+        ia = (phi - alpha) * k_ang + k0
+        ib = (phi + alpha) * k_ang + k0
+        lo = np.ceil(min(ia, ib) - widen)
+        cnt = min(np.floor(max(ia, ib) + widen) - lo + 1.0, M)
+        inside = d2 <= reach * reach  # the origin may be inside/at the tree: every beam
+        lo = 0.0 if inside else lo
+        cnt = M if inside else cnt
+        visible = (r > 0.0) & (d2 < lim * lim)
+        lo_a[k] = int(lo)
+        cnt_a[k] = int(cnt) if visible else 0
+    for j in range(M):
+        out[j] = np.inf
+    for k in range(n_trees):
+        cnt = cnt_a[k]
+        if cnt <= 0:
             continue
-        d = np.sqrt(d2)
-        if d <= reach:  # the origin may be inside/at the tree: every beam
-            lo, cnt = 0, M
-        else:
-            # the beams that can reach the trunk: bearing ± (an upper bound of) its angular
-            # radius. Both are cheap stand-ins for atan2 / asin, and only ever widen the
-            # interval: the bearing's error (< 2e-6 rad) is covered by the slack below,
-            # and tan α = x/√(1−x²) ≥ α = asin x. The exact test per beam decides the hit.
-            phi = _atan2_approx(dy, dx)
-            x = reach / d
-            alpha = min(x / np.sqrt(1.0 - x * x), np.pi)
-            ia = (((phi - alpha) * to_deg - mount_deg) * sign - phase_deg) / res_deg
-            ib = (((phi + alpha) * to_deg - mount_deg) * sign - phase_deg) / res_deg
-            # beams whose nominal index lies in [ia, ib], widened by the margin and slack
-            lo = int(np.ceil(min(ia, ib) - margin - slack))
-            cnt = min(int(np.floor(max(ia, ib) + margin + slack)) - lo + 1, M)
-        rr = r * r
-        lo %= M  # the beams lo .. lo+cnt−1, wrapping at M: at most two contiguous runs
+        cx, cy = tx[k], ty[k]
+        dx, dy = cx - mx, cy - my
+        rr = tr[k] * tr[k]
+        # the beams lo .. lo+cnt−1, wrapping at M: at most two contiguous runs
+        lo = lo_a[k]
+        while lo < 0:
+            lo += M
+        while lo >= M:
+            lo -= M
         end = min(lo + cnt, M)
         _hit_beams(lo, end, cx, cy, rr, dx, dy, use_origins, ox, oy, ux, uy, out)
         if lo + cnt > M:
@@ -244,8 +257,8 @@ def _cast_linear_py(mid, move, origins, use_origins, angles, mount_deg, phase_de
                 ox[j] = origins[s, j, 0]
                 oy[j] = origins[s, j, 1]
         _cast_world(mid[s, 0], mid[s, 1], move[s], ox, oy, use_origins, ux, uy, mount_deg[s],
-                    phase_deg[s], sign, res_deg, margin, txy[s], tr[s], tr.shape[1], range_max,
-                    out[s])
+                    phase_deg[s], sign, res_deg, margin, txy[s, :, 0], txy[s, :, 1], tr[s],
+                    tr.shape[1], range_max, out[s])
 
 
 _cast_linear = (_numba.njit(cache=True, nogil=True)(_cast_linear_py)
