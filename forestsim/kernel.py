@@ -50,7 +50,7 @@ _S32, _LOW32, _TWO_M32 = np.uint64(32), np.uint64(0xFFFFFFFF), 2.0 ** -32
 
 
 class Params(NamedTuple):
-    """Every scalar the loops need, from ``WorldConfig`` (see ``params_of``)."""
+    """Every scalar the loops need, from ``WorldConfig`` (``BatchWorld._make_params``)."""
 
     dt: float
     max_speed: float

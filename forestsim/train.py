@@ -66,6 +66,9 @@ class TrainConfig:
     normalize_reward: bool = True
     seed: int = 1
     torch_threads: int = 1
+    # Spread the simulator's compiled world loop over numba's threads (ForestVecEnv
+    # threads=True): worth it when the learner leaves a core idle, e.g. torch_threads: 1.
+    sim_threads: bool = False
     eval_every: int = 250_000
     eval_episodes: int = 100
     eval_seed: int = 12345
@@ -188,7 +191,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
     if not resume:
         (run / "config.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
 
-    venv = ForestVecEnv(cfg.n_envs, world_cfg, seed=cfg.seed)
+    venv = ForestVecEnv(cfg.n_envs, world_cfg, seed=cfg.seed, threads=cfg.sim_threads)
     if resume and (run / "vecnormalize.pkl").exists():
         venv = VecNormalize.load(str(run / "vecnormalize.pkl"), venv)
     elif cfg.normalize_reward:

@@ -20,6 +20,7 @@ activation: relu
 normalize_reward: true     # VecNormalize on rewards only; the policy sees raw observations
 seed: 1
 torch_threads: 1
+sim_threads: false       # true: the simulator's world loop on numba's threads too (benchmarks/bench_forestsim.py)
 eval_every: 100000
 eval_episodes: 100
 eval_seed: 12345
