@@ -196,9 +196,11 @@ def _wrap360(a: float) -> float:
 
 
 @_jit
-def _gather_trees(i: int, p: Params, s: State, x: float, y: float,
+def _gather_trees(i: int, p: Params, s: State, x: float, y: float, reach: float,
                   cand_xy: np.ndarray, cand_r: np.ndarray) -> int:
-    """World ``i``'s trees in the 3×3 cells around ``(x, y)`` → ``cand_*``; returns how many."""
+    """World ``i``'s trees of the 3×3 cells around ``(x, y)`` whose bark is within
+    ``reach`` of it → ``cand_*`` (trees farther away can neither be seen nor be among the
+    nearest); returns how many."""
     ix = min(max(math.floor((x - p.x0) / p.cell), 0), p.nx - 1)
     iy = min(max(math.floor((y - p.y0) / p.cell), 0), p.ny - 1)
     T = s.tree_r.shape[2]
@@ -209,9 +211,11 @@ def _gather_trees(i: int, p: Params, s: State, x: float, y: float,
             c = cx * p.ny + min(max(iy + ddy, 0), p.ny - 1)
             for t in range(T):
                 r = s.tree_r[i, c, t]
-                if r > 0.0:
-                    cand_xy[0, n] = s.tree_xy[i, c, t, 0]
-                    cand_xy[1, n] = s.tree_xy[i, c, t, 1]
+                tx, ty = s.tree_xy[i, c, t, 0], s.tree_xy[i, c, t, 1]
+                lim = reach + r
+                if r > 0.0 and (tx - x) ** 2 + (ty - y) ** 2 < lim * lim:
+                    cand_xy[0, n] = tx
+                    cand_xy[1, n] = ty
                     cand_r[n] = r
                     n += 1
     return n
@@ -324,10 +328,17 @@ def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
     M, sps = p.samples, p.sps
     key = s.noise_key[i]
     nowx, nowy = s.hist[i, sps, 0], s.hist[i, sps, 1]
+    if p.per_rev_timing:  # every sample's origin lies within ``move`` of ``mid``
+        midx = 0.5 * (s.hist[i, 0, 0] + nowx)
+        midy = 0.5 * (s.hist[i, 0, 1] + nowy)
+        mx, my = nowx - s.hist[i, 0, 0], nowy - s.hist[i, 0, 1]
+        move = 0.5 * math.sqrt(mx * mx + my * my) + 1e-6
+    else:
+        midx, midy, move = nowx, nowy, 0.0
     T = s.tree_r.shape[2]
     cand_xy = np.empty((2, 9 * T))  # x row, y row
     cand_r = np.empty(9 * T)
-    n = _gather_trees(i, p, s, nowx, nowy, cand_xy, cand_r)
+    n = _gather_trees(i, p, s, midx, midy, p.range_max + move, cand_xy, cand_r)
     phase = revolution_phase(p, key, c0)
     mount_true = p.mount_yaw_deg + s.mount_err_deg[i]
     ux = np.empty(M)
@@ -335,13 +346,6 @@ def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
     ox = np.full(M, nowx)
     oy = np.full(M, nowy)
     _sample_rays(i, p, s, key, c0, phase, mount_true, angle_out, ux, uy, ox, oy)
-    if p.per_rev_timing:
-        midx = 0.5 * (s.hist[i, 0, 0] + nowx)
-        midy = 0.5 * (s.hist[i, 0, 1] + nowy)
-        mx, my = nowx - s.hist[i, 0, 0], nowy - s.hist[i, 0, 1]
-        move = 0.5 * math.sqrt(mx * mx + my * my) + 1e-6
-    else:
-        midx, midy, move = nowx, nowy, 0.0
     # nominal sample j sits at body mount + sign·(phase + j·res); true angles stray at most
     # jitter/2 from it
     margin = 0.5 * p.jitter_deg / p.res_deg + 1e-9

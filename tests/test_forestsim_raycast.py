@@ -222,7 +222,8 @@ class CheckedWorld(BatchWorld):
             ang = np.arctan2(uy, ux)[None]
             np.testing.assert_allclose(np.hypot(ux, uy), 1.0, rtol=0, atol=1e-13)
             origins = np.stack([ox, oy], axis=1)[None]
-            ref = capped(cast_brute(origins, ang, txy[None], tr[None]))
+            fxy, fr = self.forest_of(i)  # the whole forest: the cull must lose nothing
+            ref = capped(cast_brute(origins, ang, fxy[None], fr[None]))
             assert_same(exact[None], ref)
             mount = np.array([self.perception.mount_yaw_deg + self.mount_err_deg[i]])
             sign = 1.0 if self.perception.upside_down else -1.0
