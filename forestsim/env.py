@@ -141,8 +141,9 @@ class ForestVecEnv(VecEnv):
 
     def step_wait(self):
         assert self._actions is not None, "step_async first"
-        _, rew, term, trunc = self.world.step(self._actions)
-        obs = env_observation(self.world)
+        obs, rew, term, trunc = self.world.step(self._actions)
+        if self.world.cfg.critic_state:
+            obs = np.concatenate([obs, self.world.critic_state()], axis=1)
         self._ret += rew
         self._len += 1
         done = term | trunc

@@ -97,6 +97,7 @@ class BatchWorld:
         self._scanned = np.zeros(n, dtype=bool)
         self.threads = threads
         self._p: kernel.Params | None = None
+        self._s: kernel.State | None = None
         off = np.deg2rad((1.0 if self.perception.upside_down else -1.0) * 360.0 / M * np.arange(M))
         self._ray_cos, self._ray_sin = np.cos(off), np.sin(off)
         self.last_rev: Revolution | None = None  # the latest revolution, for worlds
@@ -129,14 +130,29 @@ class BatchWorld:
             x0=float(g.x0), y0=float(g.y0), cell=float(g.cell), nx=int(g.nx), ny=int(g.ny),
         )
 
+    # the arrays the compiled kernel reads and writes in place (State's fields, in order)
+    _KERNEL_ARRAYS = ("pos", "vel", "vcmd", "prev_v_req", "hist", "steps", "outcome",
+                      "min_clearance", "path_m", "crossed_30", "t30_s", "path30_m", "tau_s",
+                      "delay_steps", "near_xy", "near_r", "tree_xy", "tree_r", "mount_err_deg",
+                      "noise_key", "rev_count", "_rev_angle", "_rev_dist", "_ray_cos",
+                      "_ray_sin")
+
+    def __setattr__(self, name: str, value) -> None:
+        # The kernel's State holds these very arrays: rebinding one would leave it stepping
+        # the old array. Assign into them instead (``world.pos[i] = ...``).
+        if name in BatchWorld._KERNEL_ARRAYS and name in self.__dict__:
+            raise AttributeError(f"BatchWorld.{name} is shared with the compiled step: assign "
+                                 f"into it ({name}[...] = ...) instead of rebinding it")
+        super().__setattr__(name, value)
+
     def _state(self) -> kernel.State:
-        return kernel.State(
-            self.pos, self.vel, self.vcmd, self.prev_v_req, self.hist, self.steps,
-            self.outcome, self.min_clearance, self.path_m, self.crossed_30, self.t30_s,
-            self.path30_m, self.tau_s, self.delay_steps, self.near_xy, self.near_r,
-            self.tree_xy, self.tree_r, self.mount_err_deg, self.noise_key, self.rev_count,
-            self._rev_angle, self._rev_dist, self._ray_cos, self._ray_sin,
-        )
+        """The kernel's view of the arrays (built once: they are only ever updated in place)."""
+        if self._s is None:
+            self._s = self._make_state()
+        return self._s
+
+    def _make_state(self) -> kernel.State:
+        return kernel.State(*(getattr(self, name) for name in BatchWorld._KERNEL_ARRAYS))
 
     # ------------------------------------------------------------------ reset
     def reset_env(self, i: int, seed: np.random.SeedSequence | int) -> None:

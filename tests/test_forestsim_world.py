@@ -620,3 +620,16 @@ def test_normal_quantile_matches_scipy():
     assert kernel.normal_quantile(0.5) == 0.0
     np.testing.assert_allclose(got[:100], -np.array([kernel.normal_quantile(1 - x)
                                                      for x in u[:100]]), rtol=1e-9)
+
+
+def test_kernel_arrays_cannot_be_rebound():
+    """The compiled step holds the world's arrays: rebinding one is refused (it would be
+    silently ignored), assigning into it works."""
+    w = make_world()
+    with pytest.raises(AttributeError, match="assign into it"):
+        w.pos = np.zeros((1, 2))
+    w.pos[0] = (1.0, 2.0)
+    w.hist[0] = (1.0, 2.0)
+    w.step(np.array([[0.0, 0.0]]))
+    assert w.pos[0, 0] == pytest.approx(1.0)
+    assert w._state().pos is w.pos
