@@ -17,7 +17,7 @@ other core), and **all cores** (``ForestVecEnv(threads=True)``: the compiled wor
 spread over numba's threads — 2 on this machine; perception and the rest stay on one).
 The original was measured on one core, so the one-thread column is the like-for-like one.
 
-Run: ``python benchmarks/bench_forestsim.py [--seconds 2] [--sizes 1,16,64]``.
+Run: ``python benchmarks/bench_forestsim.py [--seconds 0.7] [--repeat 3] [--sizes 1,16,64]``.
 """
 
 from __future__ import annotations
@@ -40,8 +40,10 @@ ORIGINAL_RESET_S = 0.13  # original_sim.md, median over seeds 0–29, quiet
 
 
 def steps_per_s(cfg: WorldConfig, n: int, seconds: float, mode: str,
-                threads: bool = False) -> tuple[float, float]:
-    """(physics env-steps/s, decisions/s) over ``seconds`` of wall time."""
+                threads: bool = False, repeat: int = 3) -> tuple[float, float]:
+    """(physics env-steps/s, decisions/s): the median of ``repeat`` windows of ``seconds``
+    each, one batch flying on through all of them (this VM's speed wanders by ±20 % from
+    second to second; the median of short windows is steadier than one long one)."""
     venv = ForestVecEnv(n, config=cfg, seed=0, threads=threads)
     venv.reset()
     rng = np.random.default_rng(0)
@@ -51,14 +53,16 @@ def steps_per_s(cfg: WorldConfig, n: int, seconds: float, mode: str,
     for k in range(5):  # warm-up
         venv.step(pool[k])
     calls = 0
-    t0 = time.perf_counter()
-    while True:
-        venv.step(pool[calls % 64])
-        calls += 1
-        if calls % 10 == 0 and time.perf_counter() - t0 >= seconds:
-            break
-    dt = time.perf_counter() - t0
-    decisions = calls * n / dt
+    rates = []
+    for _ in range(repeat):
+        c0, t0 = calls, time.perf_counter()
+        while True:
+            venv.step(pool[calls % 64])
+            calls += 1
+            if calls % 10 == 0 and time.perf_counter() - t0 >= seconds:
+                break
+        rates.append((calls - c0) * n / (time.perf_counter() - t0))
+    decisions = statistics.median(rates)
     return decisions * cfg.action_repeat, decisions
 
 
@@ -75,7 +79,9 @@ def reset_times_ms(cfg: WorldConfig, seeds: int = 30) -> list[float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seconds", type=float, default=2.0, help="wall time per measurement")
+    ap.add_argument("--seconds", type=float, default=0.7,
+                    help="wall time of one window (each figure: the median of --repeat)")
+    ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--sizes", default="1,16,64")
     ap.add_argument("--no-threads", action="store_true", help="skip the all-cores column")
     args = ap.parse_args()
@@ -108,11 +114,12 @@ def main() -> None:
     for name, cfg in configs:
         for mode in ("random", "forward"):
             for n in sizes:
-                sps, dps = steps_per_s(cfg, n, args.seconds, mode)
+                sps, dps = steps_per_s(cfg, n, args.seconds, mode, repeat=args.repeat)
                 line = (f"{name:36s} {mode:8s} {n:3d} {sps:12,.0f} {dps:12,.0f} "
                         f"{sps / ORIGINAL_STEPS_PER_S:7.1f}")
                 if not args.no_threads and n > 1:
-                    tps, _ = steps_per_s(cfg, n, args.seconds, mode, threads=True)
+                    tps, _ = steps_per_s(cfg, n, args.seconds, mode, threads=True,
+                                         repeat=args.repeat)
                     line += f"   {tps:12,.0f} {tps / ORIGINAL_STEPS_PER_S:7.1f}"
                 print(line, flush=True)
     print()

@@ -1,4 +1,4 @@
-"""A batch of N forest worlds stepped together in numpy.
+"""A batch of N forest worlds stepped together: numpy arrays, compiled per-world loops.
 
 One ``BatchWorld.step`` advances every world by ``action_repeat`` physics steps of
 ``dt`` (paper eqs. 1–3), checks collisions on every physics step (swept disc, no
