@@ -5,9 +5,9 @@ Why: the daemon runs this once per revolution (10 Hz, one row), but ``forestsim`
 the very same code on every simulated revolution of a batch of worlds: 10–64 rows per
 call, up to thousands of calls per second. The simulator's budget is ≈ 10 µs per row at
 64 rows, with a low fixed cost per call. The peer "v0 (session-2 implementation)" is the
-code as it was before the batch speed-up, copied below verbatim (renamed ``_v0_*``); the
-two must agree bit for bit (checked here on the benchmark inputs as well, and by the
-hypothesis tests in ``tests/test_perception.py``).
+code as it was before the batch speed-up, frozen in ``tests/perception_v0.py`` (one
+copy, shared with the tests); the two must agree bit for bit (checked here on the
+benchmark inputs as well, and by the hypothesis tests in ``tests/test_perception.py``).
 
 Inputs: by default synthetic revolutions like the simulator's at the RPLIDAR's angular
 step (360 samples, angles in [0, 360) with a random phase and ±0.15° jitter, about 30 %
@@ -31,13 +31,13 @@ import resource
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
 from flightd.frames import lidar_cw_to_body_ccw_deg
 from flightd.perception import (
     PerceptionConfig,
-    PerceptionError,
     bin_min,
     fill_invalid,
     in_sectors,
@@ -46,98 +46,9 @@ from flightd.perception import (
 )
 
 # ----------------------------------------------------- v0 (session-2 implementation)
-
-
-def _v0_wrap_deg(angle_deg):
-    w = np.mod(angle_deg, 360.0)
-    return np.where(w >= 360.0, 0.0, w) if isinstance(w, np.ndarray) else (0.0 if w >= 360.0 else w)
-
-
-def _v0_lidar_cw_to_body_ccw_deg(angle_cw_deg, mount_yaw_deg=0.0, upside_down=False):
-    sign = 1.0 if upside_down else -1.0
-    return _v0_wrap_deg(mount_yaw_deg + sign * np.asarray(angle_cw_deg, dtype=np.float64))
-
-
-def _v0_in_sectors(angle_deg, sectors):
-    a = np.mod(np.asarray(angle_deg, dtype=np.float64), 360.0)
-    mask = np.zeros(a.shape, dtype=bool)
-    for start, end in sectors:
-        s, e = float(start) % 360.0, float(end) % 360.0
-        if s <= e:
-            mask |= (a >= s) & (a <= e)
-        else:  # wraps through 0
-            mask |= (a >= s) | (a <= e)
-    return mask
-
-
-def _v0_bin_min(angle_ccw_deg, distance_m, valid, n_beams):
-    angle = np.asarray(angle_ccw_deg, dtype=np.float64)
-    dist = np.asarray(distance_m, dtype=np.float64)
-    if angle.shape != dist.shape or np.shape(valid) != dist.shape:
-        raise PerceptionError(
-            f"angle, distance and valid arrays differ in shape: {angle.shape}, {dist.shape}, "
-            f"{np.shape(valid)}"
-        )
-    lead = dist.shape[:-1]
-    rows = int(np.prod(lead)) if lead else 1
-    width = 360.0 / n_beams
-    idx = np.floor(np.mod(angle + width / 2.0, 360.0) / width).astype(np.int64) % n_beams
-    flat_idx = (np.arange(rows).reshape(-1, 1) * n_beams + idx.reshape(rows, -1))[
-        np.asarray(valid).reshape(rows, -1)
-    ]
-    out = np.full(rows * n_beams, np.inf)
-    np.minimum.at(out, flat_idx, dist.reshape(rows, -1)[np.asarray(valid).reshape(rows, -1)])
-    return out.reshape(*lead, n_beams)
-
-
-def _v0_fill_invalid(ranges, range_max_m, max_gap, always_fill=None):
-    r = np.asarray(ranges, dtype=np.float64)
-    n = r.shape[-1]
-    lead = r.shape[:-1]
-    r2 = r.reshape(-1, n)
-    valid = np.isfinite(r2)
-    out = r2.copy()
-    if valid.all():
-        return out.reshape(r.shape)
-    ext_valid = np.concatenate([valid, valid], axis=1)
-    pos = np.arange(2 * n)
-    prev = np.maximum.accumulate(np.where(ext_valid, pos, -1), axis=1)[:, n:]  # for p = j + n
-    nxt = np.minimum.accumulate(np.where(ext_valid, pos, 4 * n)[:, ::-1], axis=1)[:, ::-1][:, :n]
-    any_valid = valid.any(axis=1, keepdims=True)
-    prev_c = np.clip(prev, 0, 2 * n - 1) % n
-    nxt_c = np.clip(nxt, 0, 2 * n - 1) % n
-    rows = np.arange(r2.shape[0]).reshape(-1, 1)
-    neighbour = np.minimum(r2[rows, prev_c], r2[rows, nxt_c])
-    gap = (nxt + n) - prev - 1  # length of the run of empty bins containing j
-    short = gap <= max_gap
-    if always_fill is not None:
-        short = short | np.broadcast_to(np.asarray(always_fill, dtype=bool), short.shape)
-    fill = np.where(short & any_valid, neighbour, range_max_m)
-    out = np.where(valid, r2, fill)
-    return out.reshape(*lead, n)
-
-
-def _v0_normalise(ranges_m, range_max_m):
-    h = range_max_m / 2.0
-    return np.clip((np.asarray(ranges_m, dtype=np.float64) - h) / h, -1.0, 1.0).astype(np.float32)
-
-
-def _v0_scan_to_observation(angle_cw_deg, distance_m, cfg):
-    dist = np.asarray(distance_m, dtype=np.float64)
-    angle_body = _v0_lidar_cw_to_body_ccw_deg(angle_cw_deg, cfg.mount_yaw_deg, cfg.upside_down)
-    valid = np.isfinite(dist) & (dist > 0.0)
-    if cfg.blanked_sectors_deg:
-        valid &= ~_v0_in_sectors(angle_body, cfg.blanked_sectors_deg)
-    clipped = np.clip(np.where(valid, dist, 0.0), cfg.range_min_m, cfg.range_max_m)
-    binned = _v0_bin_min(angle_body, clipped, valid, cfg.n_beams)
-    always = (
-        _v0_in_sectors(np.arange(cfg.n_beams) * cfg.beam_width_deg, cfg.blanked_sectors_deg)
-        if cfg.blanked_sectors_deg
-        else None
-    )
-    ranges = _v0_fill_invalid(binned, cfg.range_max_m, cfg.max_fill_gap_beams, always)
-    return _v0_normalise(ranges, cfg.range_max_m)
-
+# the frozen copy the bit-identity tests use (tests/perception_v0.py), not a second one
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+import perception_v0 as v0
 
 # ------------------------------------------------------------------------------ inputs
 
@@ -210,27 +121,27 @@ def minor_faults_per_call(fn: Callable[[], object], calls: int = 50) -> float:
 
 def stages(angle: np.ndarray, dist: np.ndarray, cfg: PerceptionConfig):
     """(name, new, v0) callables per stage, on the intermediate arrays of this input."""
-    body = _v0_lidar_cw_to_body_ccw_deg(angle, cfg.mount_yaw_deg, cfg.upside_down)
+    body = v0.lidar_cw_to_body_ccw_deg(angle, cfg.mount_yaw_deg, cfg.upside_down)
     valid = np.isfinite(dist) & (dist > 0.0)
     if cfg.blanked_sectors_deg:
-        valid &= ~_v0_in_sectors(body, cfg.blanked_sectors_deg)
+        valid &= ~v0.in_sectors(body, cfg.blanked_sectors_deg)
     clipped = np.clip(np.where(valid, dist, 0.0), cfg.range_min_m, cfg.range_max_m)
-    binned = _v0_bin_min(body, clipped, valid, cfg.n_beams)
+    binned = v0.bin_min(body, clipped, valid, cfg.n_beams)
     always = (in_sectors(np.arange(cfg.n_beams) * cfg.beam_width_deg, cfg.blanked_sectors_deg)
               if cfg.blanked_sectors_deg else None)
-    ranges = _v0_fill_invalid(binned, cfg.range_max_m, cfg.max_fill_gap_beams, always)
+    ranges = v0.fill_invalid(binned, cfg.range_max_m, cfg.max_fill_gap_beams, always)
     m, u, g, r = cfg.mount_yaw_deg, cfg.upside_down, cfg.max_fill_gap_beams, cfg.range_max_m
     n = cfg.n_beams
     return [
         ("frames", lambda: lidar_cw_to_body_ccw_deg(angle, m, u),
-         lambda: _v0_lidar_cw_to_body_ccw_deg(angle, m, u)),
+         lambda: v0.lidar_cw_to_body_ccw_deg(angle, m, u)),
         ("bin_min", lambda: bin_min(body, clipped, valid, n),
-         lambda: _v0_bin_min(body, clipped, valid, n)),
+         lambda: v0.bin_min(body, clipped, valid, n)),
         ("fill_invalid", lambda: fill_invalid(binned, r, g, always),
-         lambda: _v0_fill_invalid(binned, r, g, always)),
-        ("normalise", lambda: normalise(ranges, r), lambda: _v0_normalise(ranges, r)),
+         lambda: v0.fill_invalid(binned, r, g, always)),
+        ("normalise", lambda: normalise(ranges, r), lambda: v0.normalise(ranges, r)),
         ("total", lambda: scan_to_observation(angle, dist, cfg),
-         lambda: _v0_scan_to_observation(angle, dist, cfg)),
+         lambda: v0.scan_to_observation(angle, dist, cfg)),
     ]
 
 
@@ -256,7 +167,7 @@ def main() -> int:
         else:  # the first rows of one batch: the smaller batches are typical too
             angle, dist = synthetic_revolutions(max(rows, 64), args.samples, seed=0)
             angle, dist = angle[:rows], dist[:rows]
-        new, old = scan_to_observation(angle, dist, cfg), _v0_scan_to_observation(angle, dist, cfg)
+        new, old = scan_to_observation(angle, dist, cfg), v0.scan_to_observation(angle, dist, cfg)
         if new.dtype != old.dtype or not np.array_equal(new.view(np.int32), old.view(np.int32)):
             print(f"  {rows} rows: new and v0 observations DIFFER", file=sys.stderr)
             return 1
@@ -266,7 +177,7 @@ def main() -> int:
             print(f"{rows:>4}  {name:<13}{t_new:12.1f}{t_new / rows:9.2f}"
                   f"{t_old:12.1f}{t_old / rows:9.2f}{t_old / t_new:7.1f}x")
         faults = [minor_faults_per_call(lambda f=f, a=angle, d=dist: f(a, d, cfg))
-                  for f in (scan_to_observation, _v0_scan_to_observation)]
+                  for f in (scan_to_observation, v0.scan_to_observation)]
         print(f"      ({zeros:.0%} zero distances; observations identical to v0; minor page "
               f"faults per call: new {faults[0]:.0f}, v0 {faults[1]:.0f})")
     return 0

@@ -3,6 +3,7 @@
 import warnings
 
 import numpy as np
+import perception_v0 as v0  # the session-2 implementation, frozen (tests/)
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -113,103 +114,8 @@ def test_bad_config_is_refused_with_a_message():
 
 
 # ---------------------------------------------------------------- reference (session 2)
-# The implementations as they were before the batch speed-up, copied verbatim (renamed).
+# The implementations as they were before the batch speed-up: tests/perception_v0.py.
 # The fast code must agree with them bit for bit; see the hypothesis tests below.
-
-
-def _reference_wrap_deg(angle_deg):
-    w = np.mod(angle_deg, 360.0)
-    return np.where(w >= 360.0, 0.0, w) if isinstance(w, np.ndarray) else (0.0 if w >= 360.0 else w)
-
-
-def _reference_lidar_cw_to_body_ccw_deg(angle_cw_deg, mount_yaw_deg=0.0, upside_down=False):
-    sign = 1.0 if upside_down else -1.0
-    return _reference_wrap_deg(mount_yaw_deg + sign * np.asarray(angle_cw_deg, dtype=np.float64))
-
-
-def _reference_in_sectors(angle_deg, sectors):
-    a = np.mod(np.asarray(angle_deg, dtype=np.float64), 360.0)
-    mask = np.zeros(a.shape, dtype=bool)
-    for start, end in sectors:
-        s, e = float(start) % 360.0, float(end) % 360.0
-        if s <= e:
-            mask |= (a >= s) & (a <= e)
-        else:  # wraps through 0
-            mask |= (a >= s) | (a <= e)
-    return mask
-
-
-def _reference_bin_min(angle_ccw_deg, distance_m, valid, n_beams):
-    angle = np.asarray(angle_ccw_deg, dtype=np.float64)
-    dist = np.asarray(distance_m, dtype=np.float64)
-    if angle.shape != dist.shape or np.shape(valid) != dist.shape:
-        raise PerceptionError(
-            f"angle, distance and valid arrays differ in shape: {angle.shape}, {dist.shape}, "
-            f"{np.shape(valid)}"
-        )
-    lead = dist.shape[:-1]
-    rows = int(np.prod(lead)) if lead else 1
-    width = 360.0 / n_beams
-    idx = np.floor(np.mod(angle + width / 2.0, 360.0) / width).astype(np.int64) % n_beams
-    flat_idx = (np.arange(rows).reshape(-1, 1) * n_beams + idx.reshape(rows, -1))[
-        np.asarray(valid).reshape(rows, -1)
-    ]
-    out = np.full(rows * n_beams, np.inf)
-    np.minimum.at(out, flat_idx, dist.reshape(rows, -1)[np.asarray(valid).reshape(rows, -1)])
-    return out.reshape(*lead, n_beams)
-
-
-def _reference_fill_invalid(ranges, range_max_m, max_gap, always_fill=None):
-    r = np.asarray(ranges, dtype=np.float64)
-    n = r.shape[-1]
-    lead = r.shape[:-1]
-    r2 = r.reshape(-1, n)
-    valid = np.isfinite(r2)
-    out = r2.copy()
-    if valid.all():
-        return out.reshape(r.shape)
-    ext_valid = np.concatenate([valid, valid], axis=1)
-    pos = np.arange(2 * n)
-    prev = np.maximum.accumulate(np.where(ext_valid, pos, -1), axis=1)[:, n:]  # for p = j + n
-    nxt = np.minimum.accumulate(np.where(ext_valid, pos, 4 * n)[:, ::-1], axis=1)[:, ::-1][:, :n]
-    any_valid = valid.any(axis=1, keepdims=True)
-    prev_c = np.clip(prev, 0, 2 * n - 1) % n
-    nxt_c = np.clip(nxt, 0, 2 * n - 1) % n
-    rows = np.arange(r2.shape[0]).reshape(-1, 1)
-    neighbour = np.minimum(r2[rows, prev_c], r2[rows, nxt_c])
-    gap = (nxt + n) - prev - 1  # length of the run of empty bins containing j
-    short = gap <= max_gap
-    if always_fill is not None:
-        short = short | np.broadcast_to(np.asarray(always_fill, dtype=bool), short.shape)
-    fill = np.where(short & any_valid, neighbour, range_max_m)
-    out = np.where(valid, r2, fill)
-    return out.reshape(*lead, n)
-
-
-def _reference_normalise(ranges_m, range_max_m):
-    h = range_max_m / 2.0
-    return np.clip((np.asarray(ranges_m, dtype=np.float64) - h) / h, -1.0, 1.0).astype(np.float32)
-
-
-def _reference_scan_to_ranges(angle_cw_deg, distance_m, cfg):
-    dist = np.asarray(distance_m, dtype=np.float64)
-    angle_body = _reference_lidar_cw_to_body_ccw_deg(angle_cw_deg, cfg.mount_yaw_deg,
-                                                     cfg.upside_down)
-    valid = np.isfinite(dist) & (dist > 0.0)
-    if cfg.blanked_sectors_deg:
-        valid &= ~_reference_in_sectors(angle_body, cfg.blanked_sectors_deg)
-    clipped = np.clip(np.where(valid, dist, 0.0), cfg.range_min_m, cfg.range_max_m)
-    binned = _reference_bin_min(angle_body, clipped, valid, cfg.n_beams)
-    always = (_reference_in_sectors(np.arange(cfg.n_beams) * cfg.beam_width_deg,
-                                    cfg.blanked_sectors_deg)
-              if cfg.blanked_sectors_deg else None)
-    return _reference_fill_invalid(binned, cfg.range_max_m, cfg.max_fill_gap_beams, always)
-
-
-def _reference_scan_to_observation(angle_cw_deg, distance_m, cfg):
-    return _reference_normalise(_reference_scan_to_ranges(angle_cw_deg, distance_m, cfg),
-                                cfg.range_max_m)
-
 
 # ------------------------------------------------ fast implementation == reference
 
@@ -304,9 +210,9 @@ def test_scan_to_observation_is_bit_identical_to_the_reference(
     ang, dist = _revolutions(rng, _lead(kind, rng), samples, n_beams, cfg, specials)
     ang0, dist0 = ang.copy(), dist.copy()
     ranges = scan_to_ranges(ang, dist, cfg)
-    assert _same_bits(ranges, _reference_scan_to_ranges(ang, dist, cfg))
+    assert _same_bits(ranges, v0.scan_to_ranges(ang, dist, cfg))
     obs = scan_to_observation(ang, dist, cfg)
-    assert _same_bits(obs, _reference_scan_to_observation(ang, dist, cfg))
+    assert _same_bits(obs, v0.scan_to_observation(ang, dist, cfg))
     assert _same_bits(ang, ang0) and _same_bits(dist, dist0)  # inputs untouched
 
 
@@ -320,7 +226,7 @@ def test_simulator_sized_batches_are_bit_identical_to_the_reference(seed, rows, 
                                                                               (rows, 360)), 360)
     dist = np.where(rng.random((rows, 360)) < 0.3, 0.0, rng.uniform(0.1, 20.0, (rows, 360)))
     assert _same_bits(scan_to_observation(ang, dist, cfg),
-                      _reference_scan_to_observation(ang, dist, cfg))
+                      v0.scan_to_observation(ang, dist, cfg))
 
 
 @settings(max_examples=40, deadline=None)
@@ -335,7 +241,7 @@ def test_nan_and_inf_angles_land_where_they_always_did(seed, kind, n_beams):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # "invalid value encountered in cast"
         assert _same_bits(scan_to_observation(ang, dist, cfg),
-                          _reference_scan_to_observation(ang, dist, cfg))
+                          v0.scan_to_observation(ang, dist, cfg))
 
 
 def test_bad_distances_raise_no_warning():
@@ -345,7 +251,7 @@ def test_bad_distances_raise_no_warning():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         obs = scan_to_observation(ang, dist, PerceptionConfig())
-    assert _same_bits(obs, _reference_scan_to_observation(ang, dist, PerceptionConfig()))
+    assert _same_bits(obs, v0.scan_to_observation(ang, dist, PerceptionConfig()))
 
 
 @settings(max_examples=100, deadline=None)
@@ -366,7 +272,7 @@ def test_bin_min_is_bit_identical_to_the_reference(seed, kind, samples, n_beams,
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # NaN minima warn in both
         assert _same_bits(bin_min(ang, dist, valid, n_beams),
-                          _reference_bin_min(ang, dist, valid, n_beams))
+                          v0.bin_min(ang, dist, valid, n_beams))
 
 
 @settings(max_examples=150, deadline=None)
@@ -401,7 +307,7 @@ def test_fill_invalid_is_bit_identical_to_the_reference(seed, kind, n_beams, gap
     elif always == "rows":
         mask = rng.random((rows, n_beams)) < 0.3
     r0 = r.copy()
-    assert _same_bits(fill_invalid(r, 16.0, gap, mask), _reference_fill_invalid(r, 16.0, gap, mask))
+    assert _same_bits(fill_invalid(r, 16.0, gap, mask), v0.fill_invalid(r, 16.0, gap, mask))
     assert _same_bits(r, r0)
 
 
@@ -411,9 +317,9 @@ def test_an_angle_whose_shifted_value_rounds_to_360_stays_in_beam_0(n_beams):
     body = np.array([360.0 - hw, np.nextafter(360.0 - hw, 0.0), np.nextafter(360.0 - hw, 400.0)])
     dist, valid = np.array([1.0, 2.0, 3.0]), np.ones(3, bool)
     assert _same_bits(bin_min(body, dist, valid, n_beams),
-                      _reference_bin_min(body, dist, valid, n_beams))
+                      v0.bin_min(body, dist, valid, n_beams))
     cfg = PerceptionConfig(n_beams=n_beams, upside_down=True)  # body = sensor angle
-    assert _same_bits(scan_to_ranges(body, dist, cfg), _reference_scan_to_ranges(body, dist, cfg))
+    assert _same_bits(scan_to_ranges(body, dist, cfg), v0.scan_to_ranges(body, dist, cfg))
 
 
 @settings(max_examples=60, deadline=None)
@@ -427,7 +333,7 @@ def test_normalise_is_bit_identical_to_the_reference(values, range_max, tile, se
     r = np.concatenate([np.tile(np.array(values, dtype=np.float64), tile), typical, tricky])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        assert _same_bits(normalise(r, range_max), _reference_normalise(r, range_max))
+        assert _same_bits(normalise(r, range_max), v0.normalise(r, range_max))
 
 
 @settings(max_examples=100, deadline=None)
@@ -440,11 +346,11 @@ def test_angle_wrap_is_bit_identical_to_np_mod(values, tile, mount, upside_down)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # np.mod(inf) is invalid
         w = wrap_deg(a)
-        assert _same_bits(w, _reference_wrap_deg(a))
+        assert _same_bits(w, v0.wrap_deg(a))
         assert _same_bits(lidar_cw_to_body_ccw_deg(a, mount, upside_down),
-                          _reference_lidar_cw_to_body_ccw_deg(a, mount, upside_down))
+                          v0.lidar_cw_to_body_ccw_deg(a, mount, upside_down))
         for x in values[:5]:
-            assert _same_bits(wrap_deg(x), _reference_wrap_deg(x))
+            assert _same_bits(wrap_deg(x), v0.wrap_deg(x))
     finite = np.isfinite(w)
     assert np.all((w[finite] >= 0.0) & (w[finite] < 360.0))
 
@@ -454,12 +360,12 @@ def test_angles_a_hair_below_a_multiple_of_360_wrap_exactly():
     k = np.arange(-3000, 3000) * 360.0
     a = np.concatenate([np.nextafter(k, -np.inf), np.nextafter(k, np.inf), k,
                         k - 1e-12, k + 1e-12, -np.geomspace(1e-320, 1e-6, 500)])
-    assert _same_bits(wrap_deg(a), _reference_wrap_deg(a))
+    assert _same_bits(wrap_deg(a), v0.wrap_deg(a))
     rng = np.random.default_rng(0)
     for lo in (2.0**50, 2.0**51, 2.0**52, 2.0**53, 2.0**58):  # where floor(a/360)·360 rounds
         big = rng.uniform(lo, 2.0 * lo, 2000) * rng.choice([-1.0, 1.0], 2000)
-        assert _same_bits(wrap_deg(big), _reference_wrap_deg(big))
-    assert _same_bits(in_sectors(a, ((350.0, 10.0),)), _reference_in_sectors(a, ((350.0, 10.0),)))
+        assert _same_bits(wrap_deg(big), v0.wrap_deg(big))
+    assert _same_bits(in_sectors(a, ((350.0, 10.0),)), v0.in_sectors(a, ((350.0, 10.0),)))
 
 
 def test_empty_batch_gives_an_empty_observation():
@@ -473,5 +379,5 @@ def test_outputs_are_fresh_arrays():
     ang, dist = np.tile(np.arange(360.0), (4, 1)), np.full((4, 360), 5.0)
     first = scan_to_ranges(ang, dist, cfg)
     first[:] = -1.0  # must not leak into a cache or the next call
-    assert _same_bits(scan_to_ranges(ang, dist, cfg), _reference_scan_to_ranges(ang, dist, cfg))
+    assert _same_bits(scan_to_ranges(ang, dist, cfg), v0.scan_to_ranges(ang, dist, cfg))
     assert not np.shares_memory(scan_to_observation(ang, dist, cfg), ang)
