@@ -38,15 +38,14 @@ from forestsim.raycast import _cast_world
 
 RUNNING, SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3, 4
 K_NEAR = 16  # trees kept per world for the per-step collision test
-# 64-bit draws per sample, each split into two 32-bit uniforms: (true, reported) angle
-# jitter, and (range noise, dropout)
-DRAWS_PER_SAMPLE = 2
+# One 64-bit draw per sample, split into four uniforms (see ``_sample_uniforms``)
+DRAWS_PER_SAMPLE = 1
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
 _MIX2 = np.uint64(0x94D049BB133111EB)
 _S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
-_S32, _LOW32, _TWO_M32 = np.uint64(32), np.uint64(0xFFFFFFFF), 2.0 ** -32
+_S0, _S12, _S24, _S40 = np.uint64(0), np.uint64(12), np.uint64(24), np.uint64(40)
 
 
 class Params(NamedTuple):
@@ -138,11 +137,20 @@ def uniform(key: np.uint64, counter: int) -> float:
 
 
 @_jit
-def _halves(z: np.uint64) -> tuple[float, float]:
-    """Two uniforms in (0, 1) with 32 random bits each, from one draw (via int64: the
-    signed conversion to float is one instruction, the unsigned one is not)."""
-    return ((float(np.int64(z >> _S32)) + 0.5) * _TWO_M32,
-            (float(np.int64(z & _LOW32)) + 0.5) * _TWO_M32)
+def _field(z: np.uint64, shift: np.uint64, bits: int) -> float:
+    """Bits ``shift .. shift+bits`` of ``z`` as a uniform in (0, 1), at the centre of its
+    2^-bits cell (via int64: the signed conversion to float is one instruction)."""
+    k = np.int64((z >> shift) & np.uint64((1 << bits) - 1))
+    return (float(k) + 0.5) * (1.0 / (1 << bits))
+
+
+@_jit
+def _sample_uniforms(z: np.uint64) -> tuple[float, float, float, float]:
+    """A sample's four uniforms from its one draw: the true and the reported angle's jitter
+    (12 bits each: steps of 1/4096 of the jitter, µm at 16 m), the dropout (16 bits) and
+    the range noise (24 bits: the normal quantile reaches ±5.3 σ)."""
+    return (_field(z, _S0, 12), _field(z, _S12, 12), _field(z, _S24, 16),
+            _field(z, _S40, 24))
 
 
 # Acklam's rational approximation of the standard normal quantile (relative error
@@ -256,7 +264,7 @@ def _keep_near_trees(i: int, s: State, x: float, y: float, cand_xy: np.ndarray,
 
 
 @_jit
-def _sample_rays(i: int, p: Params, s: State, key: np.uint64, c0: int, phase: float,
+def _sample_rays(i: int, p: Params, s: State, z: np.ndarray, phase: float,
                  mount_true: float, angle_out: np.ndarray, ux: np.ndarray, uy: np.ndarray,
                  ox: np.ndarray, oy: np.ndarray) -> None:
     """Each sample's true direction (unit vector), its origin at the sample's own time
@@ -273,7 +281,7 @@ def _sample_rays(i: int, p: Params, s: State, key: np.uint64, c0: int, phase: fl
         c = cb * s.ray_cos[j] - sb * s.ray_sin[j]  # nominal body angle mount + sign·cw
         sn = sb * s.ray_cos[j] + cb * s.ray_sin[j]
         if p.jitter_deg > 0.0:
-            u_true, u_rep = _halves(draw(key, c0 + DRAWS_PER_SAMPLE * j))
+            u_true, u_rep, _, _ = _sample_uniforms(z[j])
             jit = (u_true - 0.5) * p.jitter_deg
             cw += jit
             rep = cw + (u_rep - 0.5) * p.jitter_deg
@@ -300,7 +308,19 @@ def _sample_rays(i: int, p: Params, s: State, key: np.uint64, c0: int, phase: fl
 
 
 @_jit
-def _sensor_ranges(p: Params, key: np.uint64, c0: int, dist: np.ndarray) -> None:
+def _sample_draws(p: Params, key: np.uint64, c0: int) -> np.ndarray:
+    """The revolution's per-sample draws (one each), made once for the angle and the
+    range model; empty when the sensor draws nothing per sample."""
+    if p.jitter_deg <= 0.0 and p.noise_std <= 0.0 and p.dropout <= 0.0:
+        return np.empty(0, dtype=np.uint64)
+    z = np.empty(p.samples, dtype=np.uint64)
+    for j in range(p.samples):
+        z[j] = draw(key, c0 + DRAWS_PER_SAMPLE * j)
+    return z
+
+
+@_jit
+def _sensor_ranges(p: Params, z: np.ndarray, dist: np.ndarray) -> None:
     """Exact ranges (``inf`` = no hit) → what the sensor reports: Gaussian noise, 0 beyond
     range or on a dropout."""
     if p.noise_std <= 0.0 and p.dropout <= 0.0:
@@ -309,7 +329,7 @@ def _sensor_ranges(p: Params, key: np.uint64, c0: int, dist: np.ndarray) -> None
                 dist[j] = 0.0
         return
     for j in range(dist.shape[0]):
-        u_noise, u_drop = _halves(draw(key, c0 + DRAWS_PER_SAMPLE * j + 1))
+        _, _, u_drop, u_noise = _sample_uniforms(z[j])
         d = dist[j]
         if not math.isfinite(d) or u_drop < p.dropout:
             d = 0.0
@@ -324,7 +344,8 @@ def _sensor_ranges(p: Params, key: np.uint64, c0: int, dist: np.ndarray) -> None
 def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
                 exact_out: np.ndarray):
     """A revolution's geometry: reported angles → ``angle_out``, exact ranges (``inf`` = no
-    hit) → ``exact_out``. Returns the 3×3-cell trees and the rays, for the caller's use."""
+    hit) → ``exact_out``. Returns the trees in range, the rays and the per-sample draws,
+    for the caller's use."""
     M, sps = p.samples, p.sps
     key = s.noise_key[i]
     nowx, nowy = s.hist[i, sps, 0], s.hist[i, sps, 1]
@@ -345,14 +366,15 @@ def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
     uy = np.empty(M)
     ox = np.full(M, nowx)
     oy = np.full(M, nowy)
-    _sample_rays(i, p, s, key, c0, phase, mount_true, angle_out, ux, uy, ox, oy)
+    z = _sample_draws(p, key, c0)
+    _sample_rays(i, p, s, z, phase, mount_true, angle_out, ux, uy, ox, oy)
     # nominal sample j sits at body mount + sign·(phase + j·res); true angles stray at most
     # jitter/2 from it
     margin = 0.5 * p.jitter_deg / p.res_deg + 1e-9
     _cast_world(midx, midy, move, ox, oy, p.per_rev_timing, ux, uy, mount_true, phase,
                 p.sign, p.res_deg, margin, cand_xy[0], cand_xy[1], cand_r, n, p.range_max,
                 exact_out)
-    return cand_xy, cand_r, n, ux, uy, ox, oy, midx, midy, move
+    return cand_xy, cand_r, n, ux, uy, ox, oy, midx, midy, move, z
 
 
 @_jit
@@ -367,7 +389,7 @@ def scan_world(i: int, p: Params, s: State) -> None:
     cand_xy, cand_r, n = geometry[0], geometry[1], geometry[2]
     sps = p.sps
     _keep_near_trees(i, s, s.hist[i, sps, 0], s.hist[i, sps, 1], cand_xy, cand_r, n)
-    _sensor_ranges(p, s.noise_key[i], c0, s.rev_dist[i])
+    _sensor_ranges(p, geometry[10], s.rev_dist[i])
 
 
 @_jit
@@ -379,7 +401,8 @@ def exact_revolution(i: int, p: Params, s: State, rev_index: int):
     angle = np.empty(M)
     exact = np.empty(M)
     c0 = rev_index * (DRAWS_PER_SAMPLE * M + 1)
-    cand_xy, cand_r, n, ux, uy, ox, oy, mx, my, move = _revolution(i, p, s, c0, angle, exact)
+    cand_xy, cand_r, n, ux, uy, ox, oy, mx, my, move, _ = _revolution(i, p, s, c0, angle,
+                                                                      exact)
     return angle, exact, ux, uy, ox, oy, mx, my, move, cand_xy[:, :n].T.copy(), cand_r[:n].copy()
 
 
@@ -387,7 +410,8 @@ def exact_revolution(i: int, p: Params, s: State, rev_index: int):
 def sensor_ranges(p: Params, key: np.uint64, rev_index: int, exact: np.ndarray) -> np.ndarray:
     """For tests: the sensor model of :func:`scan_world` applied to a copy of ``exact``."""
     out = exact.copy()
-    _sensor_ranges(p, key, rev_index * (DRAWS_PER_SAMPLE * p.samples + 1), out)
+    z = _sample_draws(p, key, rev_index * (DRAWS_PER_SAMPLE * p.samples + 1))
+    _sensor_ranges(p, z, out)
     return out
 
 
