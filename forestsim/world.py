@@ -246,6 +246,9 @@ class BatchWorld:
         """
         cfg, dc = self.cfg, self.cfg.drone
         a = np.ascontiguousarray(np.asarray(actions, dtype=np.float64).reshape(self.n, 2))
+        if not np.isfinite(a).all():  # a diverged policy: say so, do not fly NaN
+            bad = np.flatnonzero(~np.isfinite(a).all(axis=1)).tolist()
+            raise ValueError(f"actions must be finite; worlds {bad[:10]} got NaN or inf")
         if cfg.shield is not None:
             a = shield_numpy(self.observation(), np.clip(a, -1.0, 1.0), cfg.shield,
                              self.perception.n_beams, self.perception.half_range_m,

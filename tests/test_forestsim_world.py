@@ -633,3 +633,12 @@ def test_kernel_arrays_cannot_be_rebound():
     w.step(np.array([[0.0, 0.0]]))
     assert w.pos[0, 0] == pytest.approx(1.0)
     assert w._state().pos is w.pos
+
+
+def test_non_finite_actions_are_refused_by_name():
+    w = BatchWorld(CFG, 3)
+    for i in range(3):
+        w.reset_env(i, i)
+    with pytest.raises(ValueError, match=r"worlds \[1\] got NaN"):
+        w.step(np.array([[0.5, 0.0], [np.nan, 0.0], [0.0, 0.0]]))
+    assert (w.steps == 0).all()  # nothing moved
