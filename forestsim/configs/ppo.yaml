@@ -41,5 +41,5 @@ world:
   observe_velocity: true   # the measured body velocity as two extra inputs (PX4's estimate)
   # Shielded PPO: actions pass the velocity shield (forestsim.shield) in the loop, and the
   # export puts it in the ONNX graph. Without it PPO reached only 20-30 % in 0.8 M
-  # decisions; with it 92.6 % over 1000 held-out forests after 2 M decisions (20 min).
+  # decisions; with it 92.3 % over 1000 held-out forests after 2 M decisions (20 min).
   shield: {}
