@@ -349,11 +349,16 @@ def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
     M, sps = p.samples, p.sps
     key = s.noise_key[i]
     nowx, nowy = s.hist[i, sps, 0], s.hist[i, sps, 1]
-    if p.per_rev_timing:  # every sample's origin lies within ``move`` of ``mid``
+    if p.per_rev_timing:
+        # every sample's origin lies on the polyline of the revolution's poses, so within
+        # the farthest pose's distance of ``mid`` (the path may bend: not half the chord)
         midx = 0.5 * (s.hist[i, 0, 0] + nowx)
         midy = 0.5 * (s.hist[i, 0, 1] + nowy)
-        mx, my = nowx - s.hist[i, 0, 0], nowy - s.hist[i, 0, 1]
-        move = 0.5 * math.sqrt(mx * mx + my * my) + 1e-6
+        move2 = 0.0
+        for h in range(sps + 1):
+            ex, ey = s.hist[i, h, 0] - midx, s.hist[i, h, 1] - midy
+            move2 = max(move2, ex * ex + ey * ey)
+        move = math.sqrt(move2) + 1e-6
     else:
         midx, midy, move = nowx, nowy, 0.0
     T = s.tree_r.shape[2]

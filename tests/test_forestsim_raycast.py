@@ -327,3 +327,22 @@ def test_bearing_approximation_is_within_the_cast_slack():
               for t, rr in zip(a[::50].tolist() + a[-17:].tolist(), [0.3, 7.0, 15.9] * 10**5))
     assert err < 2e-6
     assert math.degrees(err) * 10 < ANGLE_SLACK_DEG
+
+
+def test_revolution_along_a_bent_path_keeps_every_sample_origin_in_the_cast_bound(
+        checked_world):
+    """Per-revolution timing when the path bends within the revolution (here out and back:
+    the chord is zero): every sample's origin must still lie within the cast's move
+    radius, and the cast must still equal brute force (half the chord would miss trunks)."""
+    cfg = CFG.with_(sensor={**vars(realistic_sensor()), "noise_std_m": 0.0,
+                            "dropout_prob": 0.0})
+    w = checked_world(cfg, 1)
+    w.reset_env(0, 0)
+    trees = [(1.2, 0.9, 0.3), (-0.8, 0.5, 0.2), (0.4, -0.7, 0.25), (2.5, 0.1, 0.4)]
+    place_trees(w, 0, trees)
+    path = np.array([(0.0, 0.0), (0.3, 0.2), (0.6, 0.4), (0.6, 0.4), (0.3, 0.2), (0.0, 0.0)])
+    assert len(path) == w.sps + 1
+    w.hist[0] = path
+    before = checked_world.checked
+    w._scan(np.array([0]))
+    assert checked_world.checked == before + 1
