@@ -323,18 +323,32 @@ def _sample_draws(p: Params, key: np.uint64, c0: int) -> np.ndarray:
 def _sensor_ranges(p: Params, z: np.ndarray, dist: np.ndarray) -> None:
     """Exact ranges (``inf`` = no hit) → what the sensor reports: Gaussian noise, 0 beyond
     range or on a dropout."""
+    M = dist.shape[0]
     if p.noise_std <= 0.0 and p.dropout <= 0.0:
-        for j in range(dist.shape[0]):
+        for j in range(M):
             if not math.isfinite(dist[j]):
                 dist[j] = 0.0
         return
-    for j in range(dist.shape[0]):
-        _, _, u_drop, u_noise = _sample_uniforms(z[j])
+    g = np.zeros(M)
+    if p.noise_std > 0.0:
+        # normal_quantile in two passes: its central formula for every sample in a
+        # branch-free loop the compiler vectorises, then the tails (< 5 %) one by one
+        for j in range(M):
+            q = _field(z[j], _S40, 24) - 0.5
+            r = q * q
+            g[j] = (((((_A[0] * r + _A[1]) * r + _A[2]) * r + _A[3]) * r + _A[4]) * r
+                    + _A[5]) * q / (((((_B[0] * r + _B[1]) * r + _B[2]) * r + _B[3]) * r
+                                     + _B[4]) * r + 1.0)
+        for j in range(M):
+            u = _field(z[j], _S40, 24)
+            if u < _P_LOW or u > 1.0 - _P_LOW:
+                g[j] = normal_quantile(u)
+    for j in range(M):
         d = dist[j]
-        if not math.isfinite(d) or u_drop < p.dropout:
+        if not math.isfinite(d) or _field(z[j], _S24, 16) < p.dropout:
             d = 0.0
         elif p.noise_std > 0.0:
-            d = max(d + p.noise_std * normal_quantile(u_noise), 0.01)
+            d = max(d + p.noise_std * g[j], 0.01)
             if d > p.range_max:
                 d = 0.0
         dist[j] = d
