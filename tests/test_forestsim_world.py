@@ -642,3 +642,25 @@ def test_non_finite_actions_are_refused_by_name():
     with pytest.raises(ValueError, match=r"worlds \[1\] got NaN"):
         w.step(np.array([[0.5, 0.0], [np.nan, 0.0], [0.0, 0.0]]))
     assert (w.steps == 0).all()  # nothing moved
+
+
+def test_evaluation_does_not_depend_on_the_batch_size():
+    """``forestsim evaluate`` promises the same result whatever its batch: every episode's
+    forest and noise come from its own seed, and worlds never interact (here with the
+    realistic sensor and a simple reactive pilot that steers away from the nearest beam)."""
+    from forestsim.evaluate import evaluate
+
+    def act(obs):
+        ranges = obs[:, :360]
+        k = ranges.argmin(axis=1)
+        side = np.where((k > 0) & (k < 180), -1.0, 1.0)  # obstacle left → go right
+        near = ranges.min(axis=1) < -0.75  # closer than 2 m
+        return np.stack([np.full(len(obs), 0.8), np.where(near, 0.8 * side, 0.0)], axis=1)
+
+    cfg = CFG.with_(sensor=vars(realistic_sensor()), action_repeat=5,
+                    task={"max_time_s": 20.0})
+    a = evaluate(act, cfg, episodes=6, seed=3, batch=2)
+    b = evaluate(act, cfg, episodes=6, seed=3, batch=6)
+    keys = ("success", "collision", "out_of_bounds", "timeout", "mean_path_m")
+    assert {k: a[k] for k in keys} == {k: b[k] for k in keys}
+    assert a["collision"] + a["success"] + a["timeout"] + a["out_of_bounds"] == 6
