@@ -17,6 +17,9 @@ other core), and **all cores** (``ForestVecEnv(threads=True)``: the compiled wor
 spread over numba's threads — 2 on this machine; perception and the rest stay on one).
 The original was measured on one core, so the one-thread column is the like-for-like one.
 
+Last, the whole evaluation loop with the shipped policy flying (its ONNX inference
+included), against the original's ≈ 1 k env-steps/s with its policy in the loop.
+
 Run: ``python benchmarks/bench_forestsim.py [--seconds 0.7] [--repeat 3] [--sizes 1,16,64]``.
 """
 
@@ -28,6 +31,7 @@ import platform
 import statistics
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -37,6 +41,28 @@ from forestsim.world import BatchWorld
 
 ORIGINAL_STEPS_PER_S = 1796.0  # original_sim.md, random actions, quiet, median of 3 × 20 s
 ORIGINAL_RESET_S = 0.13  # original_sim.md, median over seeds 0–29, quiet
+ORIGINAL_WITH_POLICY = 993.0  # original_sim.md, whole loop with SB3 predict, quiet
+SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "policies" / "forest_v2.onnx"
+
+
+def with_policy(episodes: int) -> tuple[float, float, float]:
+    """(env-steps/s, decisions, success rate) of ``forestsim evaluate``'s loop flying the
+    shipped ONNX policy (6-member ensemble + shield, onnxruntime) over held-out forests."""
+    from forestsim.cli import _world_for
+    from forestsim.evaluate import evaluate, load_policy
+
+    policy = load_policy(SHIPPED_POLICY)
+    cfg = _world_for(str(SHIPPED_POLICY), [], False)
+    decisions = [0]
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        decisions[0] += len(obs)
+        return policy(obs)
+
+    t0 = time.perf_counter()
+    res = evaluate(act, cfg, episodes=episodes, seed=2024)
+    dt = time.perf_counter() - t0
+    return decisions[0] * cfg.action_repeat / dt, decisions[0], res["success_rate"]
 
 
 def steps_per_s(cfg: WorldConfig, n: int, seconds: float, mode: str,
@@ -84,6 +110,8 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--sizes", default="1,16,64")
     ap.add_argument("--no-threads", action="store_true", help="skip the all-cores column")
+    ap.add_argument("--policy-episodes", type=int, default=100,
+                    help="episodes of the shipped policy in the loop (0: skip)")
     args = ap.parse_args()
     # ForestVecEnv sets render_mode after VecEnv.__init__, which warns once per env
     warnings.filterwarnings("ignore", message="The `render_mode` attribute")
@@ -129,6 +157,12 @@ def main() -> None:
         print(f"reset ({name.split(',')[0]}): median {med:.2f} ms, min {min(t):.2f}, "
               f"max {max(t):.2f} over 30 seeds — {ORIGINAL_RESET_S * 1e3 / med:.0f}× faster "
               "than the original's 130 ms")
+    if args.policy_episodes:
+        sps, dec, ok = with_policy(args.policy_episodes)
+        print(f"\nwith the shipped policy in the loop (forestsim evaluate, batch 50, "
+              f"{args.policy_episodes} held-out forests, {dec:,} decisions, success {ok:.0%}): "
+              f"{sps:,.0f} env-steps/s — {sps / ORIGINAL_WITH_POLICY:.0f}× the original's "
+              f"{ORIGINAL_WITH_POLICY:.0f} with its policy (SB3 predict)")
 
 
 if __name__ == "__main__":
