@@ -41,9 +41,10 @@ def observation_space(world: BatchWorld) -> spaces.Box:
                       2.0 if world.cfg.critic_state else 1.0, (n,), dtype=np.float32)
 
 
-def env_observation(world: BatchWorld) -> np.ndarray:
-    """What the learner sees: the actor's observation, plus the critic's state if enabled."""
-    obs = world.observation()
+def env_observation(world: BatchWorld, obs: np.ndarray | None = None) -> np.ndarray:
+    """What the learner sees: the actor's observation (``obs`` when the caller already has
+    it, as ``BatchWorld.step`` returns it), plus the critic's state if enabled."""
+    obs = world.observation() if obs is None else obs
     if world.cfg.critic_state:
         obs = np.concatenate([obs, world.critic_state()], axis=1)
     return obs
@@ -142,8 +143,7 @@ class ForestVecEnv(VecEnv):
     def step_wait(self):
         assert self._actions is not None, "step_async first"
         obs, rew, term, trunc = self.world.step(self._actions)
-        if self.world.cfg.critic_state:
-            obs = np.concatenate([obs, self.world.critic_state()], axis=1)
+        obs = env_observation(self.world, obs)
         self._ret += rew
         self._len += 1
         done = term | trunc

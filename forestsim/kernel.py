@@ -169,6 +169,15 @@ _P_LOW = 0.02425
 
 
 @_jit
+def _quantile_central(u: float) -> float:
+    """Φ⁻¹(u) by the central formula (exact to 1.15e-9 for _P_LOW ≤ u ≤ 1 − _P_LOW)."""
+    q = u - 0.5
+    r = q * q
+    return (((((_A[0] * r + _A[1]) * r + _A[2]) * r + _A[3]) * r + _A[4]) * r + _A[5]) * q / \
+        (((((_B[0] * r + _B[1]) * r + _B[2]) * r + _B[3]) * r + _B[4]) * r + 1.0)
+
+
+@_jit
 def normal_quantile(u: float) -> float:
     """Φ⁻¹(u) for u in (0, 1)."""
     if u < _P_LOW or u > 1.0 - _P_LOW:
@@ -176,10 +185,14 @@ def normal_quantile(u: float) -> float:
         x = (((((_C[0] * q + _C[1]) * q + _C[2]) * q + _C[3]) * q + _C[4]) * q + _C[5]) / \
             ((((_D[0] * q + _D[1]) * q + _D[2]) * q + _D[3]) * q + 1.0)
         return x if u < 0.5 else -x
-    q = u - 0.5
-    r = q * q
-    return (((((_A[0] * r + _A[1]) * r + _A[2]) * r + _A[3]) * r + _A[4]) * r + _A[5]) * q / \
-        (((((_B[0] * r + _B[1]) * r + _B[2]) * r + _B[3]) * r + _B[4]) * r + 1.0)
+    return _quantile_central(u)
+
+
+@_jit
+def first_draw(p: Params, rev_index: int) -> int:
+    """The counter of revolution ``rev_index``'s first draw: each revolution owns
+    ``DRAWS_PER_SAMPLE · samples`` per-sample draws and one for its phase."""
+    return rev_index * (DRAWS_PER_SAMPLE * p.samples + 1)
 
 
 @_jit
@@ -334,11 +347,7 @@ def _sensor_ranges(p: Params, z: np.ndarray, dist: np.ndarray) -> None:
         # normal_quantile in two passes: its central formula for every sample in a
         # branch-free loop the compiler vectorises, then the tails (< 5 %) one by one
         for j in range(M):
-            q = _field(z[j], _S40, 24) - 0.5
-            r = q * q
-            g[j] = (((((_A[0] * r + _A[1]) * r + _A[2]) * r + _A[3]) * r + _A[4]) * r
-                    + _A[5]) * q / (((((_B[0] * r + _B[1]) * r + _B[2]) * r + _B[3]) * r
-                                     + _B[4]) * r + 1.0)
+            g[j] = _quantile_central(_field(z[j], _S40, 24))
         for j in range(M):
             u = _field(z[j], _S40, 24)
             if u < _P_LOW or u > 1.0 - _P_LOW:
@@ -402,7 +411,7 @@ def scan_world(i: int, p: Params, s: State) -> None:
     list and write the revolution (reported CW angles, metres, 0 = invalid) to
     ``s.rev_angle_cw[i]`` / ``s.rev_dist[i]``. (Small functions on purpose: LLVM
     optimised one big body markedly worse — 2.5× slower, measured.)"""
-    c0 = s.rev_count[i] * (DRAWS_PER_SAMPLE * p.samples + 1)
+    c0 = first_draw(p, s.rev_count[i])
     s.rev_count[i] += 1
     geometry = _revolution(i, p, s, c0, s.rev_angle_cw[i], s.rev_dist[i])
     cand_xy, cand_r, n = geometry[0], geometry[1], geometry[2]
@@ -419,7 +428,7 @@ def exact_revolution(i: int, p: Params, s: State, rev_index: int):
     M = p.samples
     angle = np.empty(M)
     exact = np.empty(M)
-    c0 = rev_index * (DRAWS_PER_SAMPLE * M + 1)
+    c0 = first_draw(p, rev_index)
     cand_xy, cand_r, n, ux, uy, ox, oy, mx, my, move, _ = _revolution(i, p, s, c0, angle,
                                                                       exact)
     return angle, exact, ux, uy, ox, oy, mx, my, move, cand_xy[:, :n].T.copy(), cand_r[:n].copy()
@@ -429,7 +438,7 @@ def exact_revolution(i: int, p: Params, s: State, rev_index: int):
 def sensor_ranges(p: Params, key: np.uint64, rev_index: int, exact: np.ndarray) -> np.ndarray:
     """For tests: the sensor model of :func:`scan_world` applied to a copy of ``exact``."""
     out = exact.copy()
-    z = _sample_draws(p, key, rev_index * (DRAWS_PER_SAMPLE * p.samples + 1))
+    z = _sample_draws(p, key, first_draw(p, rev_index))
     _sensor_ranges(p, z, out)
     return out
 

@@ -98,7 +98,8 @@ class BatchWorld:
         self.threads = threads
         self._p: kernel.Params | None = None
         self._s: kernel.State | None = None
-        off = np.deg2rad((1.0 if self.perception.upside_down else -1.0) * 360.0 / M * np.arange(M))
+        p = self._params()  # sample j's nominal body offset from the mount: sign·j·res
+        off = np.deg2rad(p.sign * p.res_deg * np.arange(M))
         self._ray_cos, self._ray_sin = np.cos(off), np.sin(off)
         self.last_rev: Revolution | None = None  # the latest revolution, for worlds
         self.last_rev_idx = np.zeros(0, dtype=np.int64)  # ... last_rev_idx

@@ -227,7 +227,7 @@ class CheckedWorld(BatchWorld):
             assert_same(exact[None], ref)
             mount = np.array([self.perception.mount_yaw_deg + self.mount_err_deg[i]])
             sign = 1.0 if self.perception.upside_down else -1.0
-            c0 = (int(self.rev_count[i]) - 1) * (kernel.DRAWS_PER_SAMPLE * M + 1)
+            c0 = kernel.first_draw(p, int(self.rev_count[i]) - 1)
             phase = np.array([kernel.revolution_phase(p, self.noise_key[i], c0)])
 
             def index_of_angle(a_rad, world, mount=mount, sign=sign, phase=phase):
