@@ -178,6 +178,7 @@ class SimState:
     vd: float = 0.0
     yaw_deg: float = 0.0
     health_ok: bool = True
+    landed_state: str = "IN_AIR"
     t: float = 0.0
 
 

@@ -220,12 +220,17 @@ class SafetyConfig:
     stop_s: float = 0.5  # zero velocity this long after a breach / goal, then the action
     request_retry_s: float = 1.0  # repeat an unanswered mode request this often
     offboard_stream_s: float = 1.0  # auto: stream setpoints this long before OFFBOARD (PX4)
+    takeoff_settle_s: float = 2.0  # auto: take-off finished and altitude steady this long first
+    settle_vertical_speed_m_s: float = 0.3  # auto: "steady" = vertical speed at most this
 
     def __post_init__(self) -> None:
-        for name in ("fault_hover_s", "stop_s", "request_retry_s", "offboard_stream_s"):
+        for name in ("fault_hover_s", "stop_s", "request_retry_s", "offboard_stream_s",
+                     "takeoff_settle_s"):
             v = getattr(self, name)
             _check(0.0 <= v <= 30.0, name, f"must be in [0, 30] s, got {v}")
         _check(self.request_retry_s > 0, "request_retry_s", "must be > 0")
+        v = self.settle_vertical_speed_m_s
+        _check(0.0 < v <= 5.0, "settle_vertical_speed_m_s", f"must be in (0, 5] m/s, got {v}")
 
 
 _ZENOH_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+")

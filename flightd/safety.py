@@ -25,8 +25,13 @@ Rules (issue 4 §4):
   hover setpoint so PX4 will accept OFFBOARD, and it engages only on the pilot's switch
   *into* OFFBOARD (an edge; a vehicle found already in OFFBOARD is handed back to hold).
 * ``auto`` engagement requests OFFBOARD itself once armed, in the air, healthy and with
-  fresh LiDAR, after streaming for ``offboard_stream_s``; once it has disengaged for any
-  reason it never takes control again until restart (LOCKED_OUT).
+  fresh LiDAR, after streaming for ``offboard_stream_s`` — and only once the take-off has
+  *finished*: PX4 is out of AUTO.TAKEOFF and its landed state is no longer "taking off",
+  and the altitude has been inside the fence band (less its margin) with a vertical speed
+  of at most ``settle_vertical_speed_m_s`` for ``takeoff_settle_s``. PX4 reports "in air"
+  at take-off detection, about 0.2 m into the climb: engaging then would breach the
+  altitude floor at once. Once auto has disengaged for any reason it never takes control
+  again until restart (LOCKED_OUT).
 * RC override: the moment the mode leaves OFFBOARD without our request, the command is
   NONE. Re-engagement needs a new switch into OFFBOARD (pilot) or never happens (auto).
 * Geofence (engage frame, shrunk by the margin, plus the altitude band): breach → zero
@@ -76,6 +81,8 @@ class VehicleUpdate:
     down_m: float = 0.0
     yaw_deg: float = 0.0
     health_ok: bool = True
+    landed_state: str = "UNKNOWN"  # MAVSDK LandedState name: ON_GROUND, TAKING_OFF, IN_AIR, …
+    vd: float = 0.0  # vertical velocity estimate, m/s down
 
 
 @dataclass(frozen=True)
@@ -132,6 +139,7 @@ def from_vehicle_state(state: Any) -> VehicleUpdate:
         in_air=bool(state.in_air), flight_mode=str(state.flight_mode),
         north_m=float(state.north_m), east_m=float(state.east_m), down_m=float(state.down_m),
         yaw_deg=float(state.yaw_deg), health_ok=bool(state.health_ok),
+        landed_state=str(state.landed_state), vd=float(state.vd),
     )
 
 
@@ -199,6 +207,8 @@ class _Vehicle:
     down: float = 0.0
     yaw: float = 0.0
     health_ok: bool = False
+    landed_state: str = "UNKNOWN"
+    vd: float = 0.0
 
 
 @dataclass
@@ -213,6 +223,7 @@ class _Status:
     policy_failure: str | None = None
     aborted: str | None = None
     standby_since: float = 0.0
+    settled_since: float | None = None  # take-off finished and altitude steady since then
     # engagement
     origin: tuple[float, float] = (0.0, 0.0)
     heading_deg: float = 0.0
@@ -353,7 +364,8 @@ class Supervisor:
             self._link_down(t, "vehicle reports link down", ev)
             return None
         s.vehicle = _Vehicle(t, True, u.armed, u.in_air, u.flight_mode, u.north_m, u.east_m,
-                             u.down_m, u.yaw_deg, u.health_ok)
+                             u.down_m, u.yaw_deg, u.health_ok, u.landed_state, u.vd)
+        self._track_settle(u)
         restored = not s.link_up
         s.link_up = True
         flying = u.armed and u.in_air
@@ -404,6 +416,27 @@ class Supervisor:
                      ev)
             return Request.HOLD
         return None
+
+    def _track_settle(self, u: VehicleUpdate) -> None:
+        """When did the take-off finish and the altitude become steady inside the band?"""
+        s, g, sc = self.s, self.cfg.geofence, self.cfg.safety
+        alt = -u.down_m
+        settled = (
+            u.armed and u.in_air and u.flight_mode != "TAKEOFF"
+            and u.landed_state not in ("TAKING_OFF", "LANDING", "ON_GROUND")
+            and math.isfinite(alt) and math.isfinite(u.vd)
+            and g.min_altitude_m + g.margin_m <= alt <= g.max_altitude_m - g.margin_m
+            and abs(u.vd) <= sc.settle_vertical_speed_m_s
+        )
+        if not settled:
+            s.settled_since = None
+        elif s.settled_since is None:
+            s.settled_since = u.t
+
+    def settled(self, t: float) -> bool:
+        """Take-off finished and the altitude steady in the band for ``takeoff_settle_s``."""
+        since = self.s.settled_since
+        return since is not None and t - since >= self.cfg.safety.takeoff_settle_s
 
     def _engage(self, t: float, ev: list[Transition]) -> Request | None:
         s = self.s
@@ -500,10 +533,13 @@ class Supervisor:
             return s.pending
         if (s.state == State.STANDBY and self.auto and s.link_up
                 and t - s.standby_since >= self.cfg.safety.offboard_stream_s
-                and s.vehicle.health_ok and t - s.last_rev_t <= self.cfg.lidar.stale_timeout_s
+                and self.settled(t) and s.vehicle.health_ok
+                and t - s.last_rev_t <= self.cfg.lidar.stale_timeout_s
                 and not s.lidar_fault and not s.policy_failure and not s.aborted):
             s.last_request_t = t
-            self._go(t, State.ENGAGING, "request", "auto engagement: requesting OFFBOARD", ev)
+            self._go(t, State.ENGAGING, "request",
+                     f"auto engagement: take-off finished, altitude {-s.vehicle.down:.1f} m "
+                     "steady; requesting OFFBOARD", ev)
             return Request.START_OFFBOARD
         if s.state == State.ENGAGING and t - s.last_request_t >= 2 * retry:
             s.last_request_t = t

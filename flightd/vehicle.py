@@ -50,6 +50,7 @@ __all__ = [
     "VehicleConnectError",
     "VehicleError",
     "VehicleState",
+    "check_udpin_free",
 ]
 
 #: Connection URL schemes MAVSDK 4.x accepts (bare udp:// and tcp:// are deprecated upstream).
@@ -79,6 +80,35 @@ class VehicleCommandError(VehicleError):
         self.result = result
 
 
+def check_udpin_free(url: str) -> None:
+    """Refuse a ``udpin://`` port that another process has bound.
+
+    MAVSDK binds with address reuse, so a second process on the same port would silently
+    share (and steal) the vehicle's traffic instead of failing: bind it once ourselves,
+    without reuse, to find out. Raises :class:`VehicleConnectError` naming the port.
+    """
+    if not url.startswith("udpin://"):
+        return
+    hostport = url[len("udpin://"):]
+    host, _, port_txt = hostport.rpartition(":")
+    try:
+        port = int(port_txt)
+    except ValueError:
+        raise VehicleConnectError(f"vehicle URL {url!r}: {port_txt!r} is not a UDP port") from None
+    if not 0 < port < 65536:
+        raise VehicleConnectError(f"vehicle URL {url!r}: port {port} is out of range 1–65535")
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        try:
+            sock.bind((host or "0.0.0.0", port))
+        except OSError as exc:
+            raise VehicleConnectError(
+                f"vehicle URL {url}: UDP port {port} is already in use by another process "
+                f"({exc.strerror}); stop it or pick another port"
+            ) from None
+
+
 @dataclass(frozen=True)
 class VehicleState:
     """One consistent view of the vehicle.
@@ -101,6 +131,9 @@ class VehicleState:
     vd: float = math.nan
     yaw_deg: float = math.nan
     health_ok: bool = False
+    #: MAVSDK ``LandedState`` name: ON_GROUND, TAKING_OFF, IN_AIR, LANDING or UNKNOWN. PX4
+    #: says TAKING_OFF while AUTO.TAKEOFF climbs, although ``in_air`` is already True then.
+    landed_state: str = "UNKNOWN"
     t: float = 0.0
 
 
@@ -182,6 +215,7 @@ class Vehicle:
             )
         if not (timeout_s > 0 and math.isfinite(timeout_s)):
             raise VehicleConnectError(f"connect timeout must be > 0 s, got {timeout_s!r}")
+        check_udpin_free(url)
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
         from mavsdk.asyncio.plugins.action import ActionAsync
         from mavsdk.asyncio.plugins.offboard import OffboardAsync
@@ -216,6 +250,11 @@ class Vehicle:
             ("flight_mode", self._watch(self._tel.subscribe_flight_mode, self._on_mode)),
             ("armed", self._watch(self._tel.subscribe_armed, lambda v: {"armed": bool(v)})),
             ("in_air", self._watch(self._tel.subscribe_in_air, lambda v: {"in_air": bool(v)})),
+            (
+                "landed_state",
+                self._watch(self._tel.subscribe_landed_state,
+                            lambda v: {"landed_state": getattr(v, "name", str(v))}),
+            ),
             (
                 "health",
                 self._watch(self._tel.subscribe_health_all_ok, lambda v: {"health_ok": bool(v)}),

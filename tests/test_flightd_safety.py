@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -151,8 +152,75 @@ def test_engagement_refused_without_fresh_lidar() -> None:
 
 
 # ----------------------------------------------------------------------------- auto mode
-def auto_cfg():
-    return with_overrides(defaults(), vehicle={"engagement": "auto"})
+def auto_cfg(**safety):
+    """Auto engagement; the take-off settle time is 0 unless given, so these tests see the
+    streaming rule alone (the settle rule has its own tests below)."""
+    return with_overrides(defaults(), vehicle={"engagement": "auto"},
+                          safety={"takeoff_settle_s": 0.0, **safety})
+
+
+def _auto_standby(sup: Supervisor, t: float, **kw):
+    """A revolution and a vehicle state at ``t``; the vehicle's decision, carrying the
+    revolution's request if that one made it (timers run on every event)."""
+    first = sup.handle(LidarRevolution(t))
+    d = sup.handle(fly(t, **kw))
+    return replace(d, request=first.request or d.request)
+
+
+def test_auto_waits_while_px4_is_still_taking_off() -> None:
+    # PX4 says "in air" at take-off detection, 0.2 m up: AUTO.TAKEOFF and landed state
+    # TAKING_OFF must hold engagement back however long the stream has run
+    sup = Supervisor(auto_cfg(takeoff_settle_s=2.0))
+    for i in range(60):
+        t = i * 0.1
+        d = _auto_standby(sup, t, mode="TAKEOFF", landed_state="TAKING_OFF", down_m=-0.2 - t / 4,
+                          vd=-0.4)
+        assert d.request is None and d.state == State.STANDBY, (t, d)
+    # take-off done: LOITER at 2 m, steady. Engagement 2 s later, not before.
+    requests = []
+    for i in range(60, 100):
+        t = i * 0.1
+        d = _auto_standby(sup, t, mode="HOLD", landed_state="IN_AIR", vd=0.05)
+        if d.request == Request.START_OFFBOARD:
+            requests.append(t)
+    assert requests and requests[0] == pytest.approx(8.0, abs=0.11), requests
+    assert sup.state == State.ENGAGING
+
+
+@pytest.mark.parametrize("bad", [
+    {"down_m": -0.8},  # below the band's floor (1 m) + margin (1 m)
+    {"down_m": -4.5},  # above its ceiling (5 m) − margin
+    {"vd": -0.6},  # still climbing
+    {"landed_state": "TAKING_OFF"},
+    {"mode": "TAKEOFF"},
+    {"down_m": float("nan")},
+])
+def test_auto_never_engages_outside_the_band_or_while_climbing(bad) -> None:
+    sup = Supervisor(auto_cfg(takeoff_settle_s=1.0))
+    kw = {"mode": "HOLD", "landed_state": "IN_AIR", "vd": 0.0, **bad}
+    for i in range(100):
+        d = _auto_standby(sup, i * 0.1, **kw)
+        assert d.request is None, (bad, d)
+    assert sup.state == State.STANDBY
+
+
+def test_auto_settle_restarts_when_the_altitude_moves_again() -> None:
+    sup = Supervisor(auto_cfg(takeoff_settle_s=2.0))
+    for i in range(15):  # 1.4 s steady ...
+        assert _auto_standby(sup, i * 0.1, mode="HOLD", vd=0.0).request is None
+    _auto_standby(sup, 1.5, mode="HOLD", vd=0.5)  # ... then a gust: not steady
+    times = [i * 0.1 for i in range(16, 50)
+             if _auto_standby(sup, i * 0.1, mode="HOLD", vd=0.0).request is not None]
+    assert times and times[0] == pytest.approx(3.6, abs=0.11), times
+
+
+def test_pilot_engagement_does_not_wait_for_the_settle() -> None:
+    # the pilot's switch is the pilot's decision: engaged at once, as before
+    cfg = with_overrides(defaults(), safety={"takeoff_settle_s": 5.0})
+    sup = Supervisor(cfg)
+    sup.handle(LidarRevolution(0.9))
+    sup.handle(fly(0.95, landed_state="IN_AIR"))
+    assert sup.handle(fly(1.0, "OFFBOARD", landed_state="IN_AIR")).state == State.ENGAGED
 
 
 def test_auto_requests_offboard_after_streaming_then_locks_out_after_override() -> None:

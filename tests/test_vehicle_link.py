@@ -90,3 +90,25 @@ def test_link_loss_is_reported_and_recovers(px4):
             await wait_state(v, lambda s: s.connected and s.flight_mode == "HOLD", 6.0)
 
     run(go())
+
+
+def test_udpin_port_taken_by_another_process_is_an_error_not_a_share():
+    # MAVSDK binds with address reuse: without the check, two daemons would split one
+    # vehicle's traffic silently
+    import socket
+
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    other.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    other.bind(("0.0.0.0", 0))
+    port = other.getsockname()[1]
+
+    async def go():
+        v = Vehicle()
+        with pytest.raises(VehicleConnectError, match=f"UDP port {port} is already in use"):
+            await v.connect(f"udpin://0.0.0.0:{port}", 1.0)
+        await v.close()
+
+    try:
+        run(go())
+    finally:
+        other.close()

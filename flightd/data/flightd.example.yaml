@@ -64,6 +64,9 @@ safety:
   stop_s: 0.5                 # geofence breach / goal: zero velocity this long, then the action
   request_retry_s: 1.0        # repeat an unanswered mode request this often
   offboard_stream_s: 1.0      # auto engagement: stream setpoints this long before OFFBOARD
+  takeoff_settle_s: 2.0       # auto engagement: only after PX4 left AUTO.TAKEOFF and the altitude
+                              # stayed inside the fence band (less its margin) this long
+  settle_vertical_speed_m_s: 0.3  # ... with a vertical speed of at most this ("steady")
 
 telemetry:                    # Zenoh; publish-only unless abort_enabled
   enabled: true
