@@ -6,6 +6,7 @@
     forestsim sitl demo --seed 3 --json       # last stdout line: the verdict as JSON
     forestsim sitl demo --render flight.png   # and a picture of the path
     forestsim sitl world --seed 3             # only the world: run flightd yourself
+    forestsim sitl demo --px4 real            # PX4 SITL itself ($PX4_SITL_DIR or --px4-dir)
 
 ``forestsim.cli`` calls :func:`add_sitl_parser` to add these subcommands.
 """
@@ -28,7 +29,7 @@ def _options(a: argparse.Namespace):
     world = _world_config(policy)
     return SitlOptions(seed=a.seed, episode=a.episode, goal_m=a.goal, world=world,
                        personality=a.personality, noise_std_m=a.noise, port=a.port,
-                       max_time_s=a.max_time)
+                       max_time_s=a.max_time, px4=a.px4, px4_dir=a.px4_dir, ekf2=a.ekf2)
 
 
 def _shipped_policy() -> Path:
@@ -56,6 +57,13 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-time", type=float, default=90.0,
                    help="flight time after engagement before 'timeout', s")
     p.add_argument("--policy", help="ONNX policy for flightd (default: the shipped one)")
+    p.add_argument("--px4", choices=["virtual", "real"], default="virtual",
+                   help="the vehicle: our virtual PX4, or PX4 SITL itself (SIH quadrotor)")
+    p.add_argument("--px4-dir", metavar="DIR",
+                   help="real PX4: the build directory holding bin/px4 and etc/ "
+                        "(default: $PX4_SITL_DIR)")
+    p.add_argument("--ekf2", choices=["matched", "stock"], default="matched",
+                   help="real PX4: EKF2 inertial noise matched to SIH's sensors, or PX4's stock")
 
 
 def cmd_demo(a: argparse.Namespace) -> int:
@@ -176,6 +184,14 @@ def _guard(fn):
         if a.policy and not Path(a.policy).exists():
             print(f"forestsim sitl: error: policy file not found: {a.policy}", file=sys.stderr)
             return 2
+        if a.px4 == "real":
+            from forestsim.sitl.real_px4 import Px4SitlError, find_px4
+
+            try:
+                find_px4(a.px4_dir)
+            except Px4SitlError as e:
+                print(f"forestsim sitl: error: {e}", file=sys.stderr)
+                return 2
         try:
             return fn(a)
         except (ValueError, RPLidarError, TimeoutError, RuntimeError) as e:

@@ -121,6 +121,17 @@ class ForestPX4(VirtualPX4):
             m.events["start"] = self.clock()
 
 
+def make_vehicle(o: SitlOptions, port: int):
+    """The world's vehicle: the virtual PX4, or PX4 SITL itself (``o.px4 == "real"``)."""
+    if o.px4 == "virtual":
+        return ForestPX4(port, script=o.script, params=o.params, tau_s=o.tau_s,
+                         yaw_deg=o.start_heading_deg)
+    from forestsim.sitl.real_px4 import RealPX4
+
+    return RealPX4(port, px4_dir=o.px4_dir, params={"MIS_TAKEOFF_ALT": o.takeoff_alt_m, **o.params},
+                   ekf2_matched=o.ekf2 == "matched", script=o.script, yaw_deg=o.start_heading_deg)
+
+
 @dataclass
 class SitlOptions:
     """Everything a SITL flight is made of. Defaults: the paper's world, a 15 m goal."""
@@ -143,6 +154,9 @@ class SitlOptions:
     params: dict[str, float] = field(default_factory=dict)  # PX4 parameters
     script: str = ""  # pilot script (forestsim.sitl.pilot builds them)
     start_heading_deg: float = 0.0  # PX4 yaw at start (0 = north = forest +x)
+    px4: str = "virtual"  # "virtual": forestsim.sitl.px4; "real": PX4 SITL (SIH) as a child
+    px4_dir: str | None = None  # the real PX4's build directory (default: $PX4_SITL_DIR)
+    ekf2: str = "matched"  # real PX4: "matched" EKF2 inertial noise to SIH's, or "stock"
 
     def __post_init__(self) -> None:
         if self.personality not in PERSONALITIES:
@@ -152,6 +166,10 @@ class SitlOptions:
             raise ValueError(f"goal must be a positive distance in metres, got {self.goal_m}")
         if self.seed < 0 or self.episode < 0:
             raise ValueError("seed and episode must be >= 0")
+        if self.px4 not in ("virtual", "real"):
+            raise ValueError(f"px4 must be 'virtual' or 'real', not {self.px4!r}")
+        if self.ekf2 not in ("matched", "stock"):
+            raise ValueError(f"ekf2 must be 'matched' or 'stock', not {self.ekf2!r}")
 
 
 class SitlWorld:
@@ -167,8 +185,7 @@ class SitlWorld:
         self.radius = float(self.cfg.drone.drone_radius_m)
         self.range_max = float(self.cfg.sensor.range_max_m)
         self.port = int(o.port) or free_udp_port()
-        self.vehicle = ForestPX4(self.port, script=o.script, params=o.params, tau_s=o.tau_s,
-                                 yaw_deg=o.start_heading_deg)
+        self.vehicle = make_vehicle(o, self.port)
         self.emulator = Emulator(self._range_fn, personality=o.personality, rpm=o.rpm,
                                  seed=o.seed)
         self._rng = np.random.default_rng([o.seed, o.episode, 17])
