@@ -33,7 +33,8 @@ norm clamp: ``a = (v_req − v0)/dt`` clamped, ``v = v0 + a·dt``,
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from forestsim.shield import ShieldConfig
@@ -105,11 +106,42 @@ class TaskConfig:
 
 
 @dataclass(frozen=True)
+class EstimateConfig:
+    """The flight controller's *estimate* of the vehicle's state, where it differs from the
+    truth (all off when 0). On the drone the policy's velocity input is PX4's velocity
+    estimate turned into the body frame with PX4's estimated heading (``flightd.frames``),
+    and a body-frame velocity setpoint is flown in that estimated heading too — while the
+    LiDAR turns with the true airframe. With a heading error ``e`` (estimated − true, CCW)
+    the vehicle therefore flies the command rotated by ``+e`` in the LiDAR's frame, and its
+    velocity input reports the true velocity rotated by ``−e`` (the command frame), plus the
+    estimate's bias and noise, ``velocity_delay_s`` old. Physics always uses the truth.
+    Per-episode values come from the episode's own seed, per-step noise is counter-based:
+    a world flies the same alone or in any batch. Presets: :func:`px4_estimate`."""
+
+    velocity_bias_std_m_s: float = 0.0  # per-episode constant velocity error, N(0, std) per axis
+    velocity_noise_std_m_s: float = 0.0  # white noise per axis on every decision's velocity input
+    velocity_delay_s: float = 0.0  # the velocity input is this old (whole physics steps)
+    heading_error_std_deg: float = 0.0  # per-episode constant heading error e, N(0, std)
+    heading_drift_deg_per_sqrt_s: float = 0.0  # random walk of e: its std grows as this × √t
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"estimate.{f.name} must be a finite number ≥ 0, not {v!r}")
+
+    @property
+    def enabled(self) -> bool:
+        return any(getattr(self, f.name) != 0 for f in fields(self))
+
+
+@dataclass(frozen=True)
 class WorldConfig:
     forest: ForestConfig = field(default_factory=ForestConfig)
     sensor: SensorConfig = field(default_factory=SensorConfig)
     drone: DroneConfig = field(default_factory=DroneConfig)
     task: TaskConfig = field(default_factory=TaskConfig)
+    estimate: EstimateConfig = field(default_factory=EstimateConfig)
     # Physics steps per agent decision. 1 = the paper's 50 Hz control with the scan
     # held between revolutions; 5 = one decision per revolution (what the daemon does).
     action_repeat: int = 1
@@ -129,6 +161,19 @@ class WorldConfig:
     # the file does not apply it twice).
     shield: ShieldConfig | None = None
 
+    def __post_init__(self) -> None:
+        self.velocity_delay_steps  # noqa: B018 - validates the delay
+
+    @property
+    def velocity_delay_steps(self) -> int:
+        """``estimate.velocity_delay_s`` in physics steps."""
+        delay, dt = self.estimate.velocity_delay_s, self.drone.dt_s
+        k = round(delay / dt)
+        if abs(k * dt - delay) > 1e-9:
+            raise ValueError(f"estimate.velocity_delay_s = {delay} is not a whole number of "
+                             f"physics steps (drone.dt_s = {dt})")
+        return k
+
     @property
     def steps_per_scan(self) -> int:
         k = round(self.sensor.scan_period_s / self.drone.dt_s)
@@ -142,8 +187,11 @@ class WorldConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> WorldConfig:
         def sub(klass, key):
-            vals = dict(d.get(key, {}))
+            vals = dict(d.get(key) or {})
+            known = {f.name for f in fields(klass)}
             for k, v in vals.items():
+                if k not in known:
+                    raise ValueError(f"unknown world key {key}.{k} (known: {sorted(known)})")
                 if isinstance(v, list):
                     vals[k] = tuple(v)
             return klass(**vals)
@@ -153,6 +201,7 @@ class WorldConfig:
             sensor=sub(SensorConfig, "sensor"),
             drone=sub(DroneConfig, "drone"),
             task=sub(TaskConfig, "task"),
+            estimate=estimate_from_dict(d.get("estimate")),
             action_repeat=int(d.get("action_repeat", 1)),
             observe_velocity=bool(d.get("observe_velocity", False)),
             critic_state=bool(d.get("critic_state", False)),
@@ -160,10 +209,12 @@ class WorldConfig:
         )
 
     def with_(self, **sections: Any) -> WorldConfig:
-        """Replace fields inside sections: ``cfg.with_(task={"goal_x_m": 48})``."""
+        """Replace fields inside sections: ``cfg.with_(task={"goal_x_m": 48})``, or a whole
+        section: ``cfg.with_(estimate=px4_estimate())``."""
         kw: dict[str, Any] = {}
         for name, changes in sections.items():
-            if name in ("action_repeat", "observe_velocity", "critic_state", "shield"):
+            if name in ("action_repeat", "observe_velocity", "critic_state", "shield") \
+                    or isinstance(changes, type(getattr(self, name))):
                 kw[name] = changes
             else:
                 kw[name] = replace(getattr(self, name), **changes)
@@ -181,3 +232,43 @@ def realistic_sensor() -> SensorConfig:
         per_rev_timing=True,
         mount_yaw_error_deg=1.0,
     )
+
+
+# PX4's estimate errors, fitted to flights of PX4 SITL (SIH quadrotor, EKF2) against the
+# simulator's truth. Measured: the velocity estimate is off by 0.09–0.15 m/s (per-flight
+# median) with EKF2's noise parameters matched to the simulator, 0.14–0.50 m/s (p95 up to
+# 0.87) with stock EKF2; the heading by 0.5–3° (matched) or 1–21° (stock). Bias and noise
+# split the velocity error evenly (matched) / 5:3 (stock): per-flight medians of
+# |bias + noise| then span 0.07–0.16 m/s and 0.15–0.50 m/s (5–95 % of flights, p95 of a
+# stock flight up to 0.69). The 40 ms delay (two physics steps: the estimate's stream
+# period and link) and the drift (0) were not measured.
+PX4_ESTIMATE = {
+    "matched": EstimateConfig(velocity_bias_std_m_s=0.06, velocity_noise_std_m_s=0.06,
+                              velocity_delay_s=0.04, heading_error_std_deg=1.5),
+    "stock": EstimateConfig(velocity_bias_std_m_s=0.2, velocity_noise_std_m_s=0.12,
+                            velocity_delay_s=0.04, heading_error_std_deg=8.0),
+}
+
+
+def px4_estimate(matched: bool = True) -> EstimateConfig:
+    """PX4's state-estimate errors as measured (see :data:`PX4_ESTIMATE`): ``matched`` =
+    EKF2 noise parameters matched to the simulator, else stock EKF2."""
+    return PX4_ESTIMATE["matched" if matched else "stock"]
+
+
+def estimate_from_dict(d: dict[str, Any] | None) -> EstimateConfig:
+    """The ``estimate`` section of a world dict. ``"preset": "px4_matched"`` (or
+    ``"px4_stock"``) starts from :func:`px4_estimate`; the section's other keys override it —
+    so ``--world estimate.preset=px4_stock`` reaches the CLI's world overrides."""
+    vals = dict(d or {})
+    preset = vals.pop("preset", None)
+    presets = {f"px4_{k}": v for k, v in PX4_ESTIMATE.items()}
+    if preset is not None and preset not in presets:
+        raise ValueError(f"unknown estimate.preset {preset!r} (known: {sorted(presets)})")
+    base = presets[preset] if preset is not None else EstimateConfig()
+    known = {f.name for f in fields(EstimateConfig)}
+    for k in vals:
+        if k not in known:
+            raise ValueError(f"unknown world key estimate.{k} (known: {sorted(known)} "
+                             "and preset)")
+    return replace(base, **vals)

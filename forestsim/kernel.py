@@ -85,6 +85,11 @@ class Params(NamedTuple):
     cell: float
     nx: int
     ny: int
+    # the flight controller's estimate errors (forestsim.config.EstimateConfig)
+    estimate: bool  # any of them on (off: none of the code below runs)
+    vel_noise: float  # white noise std of the velocity input, m/s per axis
+    vel_delay: int  # the velocity input's age, physics steps
+    heading_walk_deg: float  # heading error random walk: std per physics step, degrees
 
 
 class State(NamedTuple):
@@ -115,6 +120,11 @@ class State(NamedTuple):
     rev_dist: np.ndarray  # (n, M), 0 = no return
     ray_cos: np.ndarray  # (M,) cos / sin of sample j's nominal offset sign·j·res (a table:
     ray_sin: np.ndarray  # a revolution's unit vectors are these rotated, not M cos/sin calls)
+    heading_err_deg: np.ndarray  # (n,) estimated − true heading (CCW)
+    vel_bias: np.ndarray  # (n, 2) the velocity estimate's per-episode bias
+    vel_meas: np.ndarray  # (n, 2) the velocity input of the current decision (command frame)
+    vel_hist: np.ndarray  # (n, vel_delay + 1, 2) recent velocities in the command frame
+    est_key: np.ndarray  # (n,) uint64, stream key of the estimate's noise
 
 
 def _jit(fn):
@@ -186,6 +196,40 @@ def normal_quantile(u: float) -> float:
             ((((_D[0] * q + _D[1]) * q + _D[2]) * q + _D[3]) * q + 1.0)
         return x if u < 0.5 else -x
     return _quantile_central(u)
+
+
+@_jit
+def normal(key: np.uint64, counter: int) -> float:
+    """A standard normal draw: Φ⁻¹ of a 53-bit uniform in (0, 1)."""
+    return normal_quantile(_field(draw(key, counter), _S11, 53))
+
+
+# The estimate's draws of a world, counted by the physics step ``s`` they belong to (the
+# step's number after it, 0 at reset): the heading walk's increment after step s, then
+# the velocity input's noise (x, y) of the decision that ends there.
+ESTIMATE_DRAWS_PER_STEP = 3
+
+
+@_jit
+def measure_velocity(i: int, p: Params, s: State) -> None:
+    """World ``i``'s velocity input now: its velocity ``vel_delay`` steps ago in the command
+    frame, plus the estimate's bias and this decision's noise → ``s.vel_meas[i]``."""
+    n = s.steps[i]
+    old = (n + 1) % (p.vel_delay + 1)  # the ring's oldest entry: step n − vel_delay
+    vx = s.vel_hist[i, old, 0] + s.vel_bias[i, 0]
+    vy = s.vel_hist[i, old, 1] + s.vel_bias[i, 1]
+    if p.vel_noise > 0.0:
+        c = ESTIMATE_DRAWS_PER_STEP * n
+        vx += p.vel_noise * normal(s.est_key[i], c + 1)
+        vy += p.vel_noise * normal(s.est_key[i], c + 2)
+    s.vel_meas[i, 0] = vx
+    s.vel_meas[i, 1] = vy
+
+
+@_jit
+def measure_velocities(idx: np.ndarray, p: Params, s: State) -> None:
+    for q in range(idx.shape[0]):
+        measure_velocity(idx[q], p, s)
 
 
 @_jit
@@ -461,11 +505,15 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
         rqy *= p.max_speed / nrm
     tau = s.tau_s[i]
     alpha = 1.0 - math.exp(-dt / max(tau, 1e-9)) if tau > 0 else 1.0
+    ch, sh = 1.0, 0.0  # the heading error's rotation: command frame → true body frame
     for k in range(p.action_repeat):
         if s.outcome[i] != RUNNING:
             break
         px, py = s.pos[i, 0], s.pos[i, 1]
         vx, vy = s.vel[i, 0], s.vel[i, 1]
+        if p.estimate:
+            e = s.heading_err_deg[i] * (math.pi / 180.0)
+            ch, sh = math.cos(e), math.sin(e)
         if p.px4:
             # the daemon rate-limits the command once, when the decision takes effect;
             # PX4 then tracks it with its lag and no further limit
@@ -474,13 +522,18 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
                 sc = min(1.0, step_dv / max(math.hypot(dx, dy), 1e-12))
                 s.vcmd[i, 0] += dx * sc
                 s.vcmd[i, 1] += dy * sc
-            ax = alpha * (s.vcmd[i, 0] - vx) / dt
-            ay = alpha * (s.vcmd[i, 1] - vy) / dt
+            tx, ty = s.vcmd[i, 0], s.vcmd[i, 1]
+            if p.estimate:  # PX4 flies the body setpoint in its estimated heading
+                tx, ty = ch * tx - sh * ty, sh * tx + ch * ty
+            ax = alpha * (tx - vx) / dt
+            ay = alpha * (ty - vy) / dt
         else:
             if p.delayed and s.delay_steps[i] > k:
                 tx, ty = s.prev_v_req[i, 0], s.prev_v_req[i, 1]
             else:
                 tx, ty = rqx, rqy
+            if p.estimate:
+                tx, ty = ch * tx - sh * ty, sh * tx + ch * ty
             s.vcmd[i, 0] = s.vcmd[i, 0] + alpha * (tx - s.vcmd[i, 0])
             s.vcmd[i, 1] = s.vcmd[i, 1] + alpha * (ty - s.vcmd[i, 1])
             ax = (s.vcmd[i, 0] - vx) / dt  # eq. (1), clamped on the norm
@@ -544,7 +597,25 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
         if s.steps[i] % p.sps == 0:
             scan_world(i, p, s)
             scanned[i] = True
+        if p.estimate:
+            _estimate_step(i, p, s, nvx, nvy, ch, sh)
     s.prev_v_req[i, 0], s.prev_v_req[i, 1] = rqx, rqy
+    if p.estimate:
+        measure_velocity(i, p, s)
+
+
+@_jit
+def _estimate_step(i: int, p: Params, s: State, vx: float, vy: float, ch: float,
+                   sh: float) -> None:
+    """After a physics step: its velocity in the command frame (rotated by −e) joins the
+    velocity history, and the heading error takes its random-walk step."""
+    n = s.steps[i]
+    h = n % (p.vel_delay + 1)
+    s.vel_hist[i, h, 0] = ch * vx + sh * vy
+    s.vel_hist[i, h, 1] = -sh * vx + ch * vy
+    if p.heading_walk_deg > 0.0:
+        s.heading_err_deg[i] += p.heading_walk_deg * normal(
+            s.est_key[i], ESTIMATE_DRAWS_PER_STEP * n)
 
 
 # Two builds of each batch loop: serial (the default: no threads competing with a learner)

@@ -10,7 +10,10 @@ The per-world loops (physics, collisions, rewards, revolutions) are compiled:
 :mod:`forestsim.kernel`; this class owns the arrays, resets and the numpy edges.
 
 The drone keeps its heading along +x (the paper's drone does not yaw), so the body
-frame (REP 103 FLU) and the world frame coincide; actions are body (vx, vy).
+frame (REP 103 FLU) and the world frame coincide; actions are body (vx, vy). With
+``cfg.estimate`` on, the flight controller's heading estimate is off by a per-world
+``heading_err_deg``: actions are flown rotated by it, the LiDAR stays in the true frame,
+and the velocity input is the controller's (biased, noisy, delayed) estimate.
 """
 
 from __future__ import annotations
@@ -93,6 +96,12 @@ class BatchWorld:
         self.rev_count = np.zeros(n, dtype=np.int64)
         self._rev_angle = np.zeros((n, M))
         self._rev_dist = np.zeros((n, M))
+        # the flight controller's estimate errors (WorldConfig.estimate), per world
+        self.heading_err_deg = np.zeros(n)  # estimated − true heading (CCW)
+        self.vel_bias = np.zeros((n, 2))
+        self.vel_meas = np.zeros((n, 2))  # the velocity input, m/s in the command frame
+        self.vel_hist = np.zeros((n, cfg.velocity_delay_steps + 1, 2))
+        self.est_key = np.zeros(n, dtype=np.uint64)
         self._reward = np.zeros(n)
         self._scanned = np.zeros(n, dtype=bool)
         self.threads = threads
@@ -112,6 +121,7 @@ class BatchWorld:
 
     def _make_params(self) -> kernel.Params:
         cfg, s, d, t, g = self.cfg, self.cfg.sensor, self.cfg.drone, self.cfg.task, self.grid
+        e = cfg.estimate
         return kernel.Params(
             dt=float(d.dt_s), max_speed=float(d.max_speed_m_s), max_acc=float(d.max_acc_m_s2),
             drone_radius=float(d.drone_radius_m), px4=d.vehicle == "px4",
@@ -129,6 +139,9 @@ class BatchWorld:
             mount_yaw_deg=float(self.perception.mount_yaw_deg),
             sign=1.0 if self.perception.upside_down else -1.0,
             x0=float(g.x0), y0=float(g.y0), cell=float(g.cell), nx=int(g.nx), ny=int(g.ny),
+            estimate=cfg.estimate.enabled, vel_noise=float(e.velocity_noise_std_m_s),
+            vel_delay=int(cfg.velocity_delay_steps),
+            heading_walk_deg=float(e.heading_drift_deg_per_sqrt_s * np.sqrt(d.dt_s)),
         )
 
     # the arrays the compiled kernel reads and writes in place (State's fields, in order)
@@ -136,7 +149,8 @@ class BatchWorld:
                       "min_clearance", "path_m", "crossed_30", "t30_s", "path30_m", "tau_s",
                       "delay_steps", "near_xy", "near_r", "tree_xy", "tree_r", "mount_err_deg",
                       "noise_key", "rev_count", "_rev_angle", "_rev_dist", "_ray_cos",
-                      "_ray_sin")
+                      "_ray_sin", "heading_err_deg", "vel_bias", "vel_meas", "vel_hist",
+                      "est_key")
 
     def __setattr__(self, name: str, value) -> None:
         # The kernel's State holds these very arrays: rebinding one would leave it stepping
@@ -166,6 +180,8 @@ class BatchWorld:
             self._reset_state(i, seed)
         if len(idx):
             self._scan(idx)
+            if self.cfg.estimate.enabled:
+                kernel.measure_velocities(idx, self._params(), self._state())
 
     def _reset_state(self, i: int, seed: np.random.SeedSequence | int) -> None:
         ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
@@ -195,6 +211,14 @@ class BatchWorld:
         self.prev_v_req[i] = 0.0
         self.noise_key[i] = rng.integers(0, 2**64, dtype=np.uint64)
         self.rev_count[i] = 0
+        est = self.cfg.estimate
+        if est.enabled:  # from the episode's own stream, drawn whichever errors are on
+            erng = np.random.default_rng(ss.spawn(1)[0])
+            z = erng.standard_normal(3)
+            self.vel_bias[i] = est.velocity_bias_std_m_s * z[:2]
+            self.heading_err_deg[i] = est.heading_error_std_deg * z[2]
+            self.est_key[i] = erng.integers(0, 2**64, dtype=np.uint64)
+            self.vel_hist[i] = 0.0  # at rest
 
     def forest_of(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         m = self.tree_r[i] > 0
@@ -221,10 +245,12 @@ class BatchWorld:
 
     def observation(self) -> np.ndarray:
         """The agent's observation: the latest revolution's (held between revolutions),
-        plus the current body velocity / max_speed when ``observe_velocity``."""
+        plus the body velocity / max_speed when ``observe_velocity`` — the true one, or
+        the flight controller's estimate of it (``vel_meas``) when ``cfg.estimate`` is on."""
         if not self.cfg.observe_velocity:
             return self.obs.copy()
-        v = np.clip(self.vel / self.cfg.drone.max_speed_m_s, -1.0, 1.0).astype(np.float32)
+        vel = self.vel_meas if self.cfg.estimate.enabled else self.vel
+        v = np.clip(vel / self.cfg.drone.max_speed_m_s, -1.0, 1.0).astype(np.float32)
         return np.concatenate([self.obs, v], axis=1)
 
     N_CRITIC = 3
