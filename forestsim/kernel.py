@@ -85,11 +85,6 @@ class Params(NamedTuple):
     cell: float
     nx: int
     ny: int
-    # the flight controller's estimate errors (forestsim.config.EstimateConfig)
-    estimate: bool  # any of them on (off: none of the code below runs)
-    vel_noise: float  # white noise std of the velocity input, m/s per axis
-    vel_delay: int  # the velocity input's age, physics steps
-    heading_walk_deg: float  # heading error random walk: std per physics step, degrees
 
 
 class State(NamedTuple):
@@ -120,11 +115,22 @@ class State(NamedTuple):
     rev_dist: np.ndarray  # (n, M), 0 = no return
     ray_cos: np.ndarray  # (M,) cos / sin of sample j's nominal offset sign·j·res (a table:
     ray_sin: np.ndarray  # a revolution's unit vectors are these rotated, not M cos/sin calls)
+
+
+class Estimate(NamedTuple):
+    """The flight controller's estimate errors (``forestsim.config.EstimateConfig``): their
+    scalars and the batch's arrays. When they are off the physics loop gets ``None``
+    instead and is compiled without them (``est is not None`` is decided at compile time),
+    so they cost nothing — not even the call's unboxing of these arrays."""
+
+    vel_noise: float  # white noise std of the velocity input, m/s per axis
+    vel_delay: int  # the velocity input's age, physics steps
+    heading_walk_deg: float  # heading error random walk: std per physics step, degrees
     heading_err_deg: np.ndarray  # (n,) estimated − true heading (CCW)
     vel_bias: np.ndarray  # (n, 2) the velocity estimate's per-episode bias
     vel_meas: np.ndarray  # (n, 2) the velocity input of the current decision (command frame)
     vel_hist: np.ndarray  # (n, vel_delay + 1, 2) recent velocities in the command frame
-    est_key: np.ndarray  # (n,) uint64, stream key of the estimate's noise
+    key: np.ndarray  # (n,) uint64, stream key of the estimate's noise
 
 
 def _jit(fn):
@@ -211,25 +217,25 @@ ESTIMATE_DRAWS_PER_STEP = 3
 
 
 @_jit
-def measure_velocity(i: int, p: Params, s: State) -> None:
+def measure_velocity(i: int, s: State, est: Estimate) -> None:
     """World ``i``'s velocity input now: its velocity ``vel_delay`` steps ago in the command
-    frame, plus the estimate's bias and this decision's noise → ``s.vel_meas[i]``."""
+    frame, plus the estimate's bias and this decision's noise → ``est.vel_meas[i]``."""
     n = s.steps[i]
-    old = (n + 1) % (p.vel_delay + 1)  # the ring's oldest entry: step n − vel_delay
-    vx = s.vel_hist[i, old, 0] + s.vel_bias[i, 0]
-    vy = s.vel_hist[i, old, 1] + s.vel_bias[i, 1]
-    if p.vel_noise > 0.0:
+    old = (n + 1) % (est.vel_delay + 1)  # the ring's oldest entry: step n − vel_delay
+    vx = est.vel_hist[i, old, 0] + est.vel_bias[i, 0]
+    vy = est.vel_hist[i, old, 1] + est.vel_bias[i, 1]
+    if est.vel_noise > 0.0:
         c = ESTIMATE_DRAWS_PER_STEP * n
-        vx += p.vel_noise * normal(s.est_key[i], c + 1)
-        vy += p.vel_noise * normal(s.est_key[i], c + 2)
-    s.vel_meas[i, 0] = vx
-    s.vel_meas[i, 1] = vy
+        vx += est.vel_noise * normal(est.key[i], c + 1)
+        vy += est.vel_noise * normal(est.key[i], c + 2)
+    est.vel_meas[i, 0] = vx
+    est.vel_meas[i, 1] = vy
 
 
 @_jit
-def measure_velocities(idx: np.ndarray, p: Params, s: State) -> None:
+def measure_velocities(idx: np.ndarray, s: State, est: Estimate) -> None:
     for q in range(idx.shape[0]):
-        measure_velocity(idx[q], p, s)
+        measure_velocity(idx[q], s, est)
 
 
 @_jit
@@ -489,7 +495,7 @@ def sensor_ranges(p: Params, key: np.uint64, rev_index: int, exact: np.ndarray) 
 
 @_jit
 def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.ndarray,
-                   scanned: np.ndarray) -> None:
+                   scanned: np.ndarray, est: Estimate | None) -> None:
     """``action_repeat`` physics steps of world ``i`` (if running): ``reward[i]`` is their
     sum, ``scanned[i]`` whether it took a revolution."""
     dt = p.dt
@@ -511,8 +517,8 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
             break
         px, py = s.pos[i, 0], s.pos[i, 1]
         vx, vy = s.vel[i, 0], s.vel[i, 1]
-        if p.estimate:
-            e = s.heading_err_deg[i] * (math.pi / 180.0)
+        if est is not None:
+            e = est.heading_err_deg[i] * (math.pi / 180.0)
             ch, sh = math.cos(e), math.sin(e)
         if p.px4:
             # the daemon rate-limits the command once, when the decision takes effect;
@@ -523,7 +529,7 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
                 s.vcmd[i, 0] += dx * sc
                 s.vcmd[i, 1] += dy * sc
             tx, ty = s.vcmd[i, 0], s.vcmd[i, 1]
-            if p.estimate:  # PX4 flies the body setpoint in its estimated heading
+            if est is not None:  # PX4 flies the body setpoint in its estimated heading
                 tx, ty = ch * tx - sh * ty, sh * tx + ch * ty
             ax = alpha * (tx - vx) / dt
             ay = alpha * (ty - vy) / dt
@@ -532,7 +538,7 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
                 tx, ty = s.prev_v_req[i, 0], s.prev_v_req[i, 1]
             else:
                 tx, ty = rqx, rqy
-            if p.estimate:
+            if est is not None:
                 tx, ty = ch * tx - sh * ty, sh * tx + ch * ty
             s.vcmd[i, 0] = s.vcmd[i, 0] + alpha * (tx - s.vcmd[i, 0])
             s.vcmd[i, 1] = s.vcmd[i, 1] + alpha * (ty - s.vcmd[i, 1])
@@ -597,25 +603,25 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
         if s.steps[i] % p.sps == 0:
             scan_world(i, p, s)
             scanned[i] = True
-        if p.estimate:
-            _estimate_step(i, p, s, nvx, nvy, ch, sh)
+        if est is not None:
+            _estimate_step(i, s, est, nvx, nvy, ch, sh)
     s.prev_v_req[i, 0], s.prev_v_req[i, 1] = rqx, rqy
-    if p.estimate:
-        measure_velocity(i, p, s)
+    if est is not None:
+        measure_velocity(i, s, est)
 
 
 @_jit
-def _estimate_step(i: int, p: Params, s: State, vx: float, vy: float, ch: float,
+def _estimate_step(i: int, s: State, est: Estimate, vx: float, vy: float, ch: float,
                    sh: float) -> None:
     """After a physics step: its velocity in the command frame (rotated by −e) joins the
     velocity history, and the heading error takes its random-walk step."""
     n = s.steps[i]
-    h = n % (p.vel_delay + 1)
-    s.vel_hist[i, h, 0] = ch * vx + sh * vy
-    s.vel_hist[i, h, 1] = -sh * vx + ch * vy
-    if p.heading_walk_deg > 0.0:
-        s.heading_err_deg[i] += p.heading_walk_deg * normal(
-            s.est_key[i], ESTIMATE_DRAWS_PER_STEP * n)
+    h = n % (est.vel_delay + 1)
+    est.vel_hist[i, h, 0] = ch * vx + sh * vy
+    est.vel_hist[i, h, 1] = -sh * vx + ch * vy
+    if est.heading_walk_deg > 0.0:
+        est.heading_err_deg[i] += est.heading_walk_deg * normal(
+            est.key[i], ESTIMATE_DRAWS_PER_STEP * n)
 
 
 # Two builds of each batch loop: serial (the default: no threads competing with a learner)
@@ -635,16 +641,17 @@ def scan_worlds_parallel(idx: np.ndarray, p: Params, s: State) -> None:
 
 @_jit
 def advance(p: Params, s: State, actions: np.ndarray, reward: np.ndarray,
-            scanned: np.ndarray) -> None:
+            scanned: np.ndarray, est: Estimate | None = None) -> None:
     """``action_repeat`` physics steps of every world; ``reward`` (n,) is summed over them,
-    ``scanned`` (n,) marks worlds that took a revolution."""
+    ``scanned`` (n,) marks worlds that took a revolution; ``est``: the estimate errors, if
+    on."""
     for i in range(actions.shape[0]):
-        _advance_world(i, p, s, actions, reward, scanned)
+        _advance_world(i, p, s, actions, reward, scanned, est)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
 def advance_parallel(p: Params, s: State, actions: np.ndarray, reward: np.ndarray,
-                     scanned: np.ndarray) -> None:
+                     scanned: np.ndarray, est: Estimate | None = None) -> None:
     """:func:`advance` with the worlds spread over numba's threads."""
     for i in numba.prange(actions.shape[0]):
-        _advance_world(i, p, s, actions, reward, scanned)
+        _advance_world(i, p, s, actions, reward, scanned, est)

@@ -102,6 +102,8 @@ class BatchWorld:
         self.vel_meas = np.zeros((n, 2))  # the velocity input, m/s in the command frame
         self.vel_hist = np.zeros((n, cfg.velocity_delay_steps + 1, 2))
         self.est_key = np.zeros(n, dtype=np.uint64)
+        self._estimate = cfg.estimate.enabled
+        self._est: kernel.Estimate | None = None
         self._reward = np.zeros(n)
         self._scanned = np.zeros(n, dtype=bool)
         self.threads = threads
@@ -121,7 +123,6 @@ class BatchWorld:
 
     def _make_params(self) -> kernel.Params:
         cfg, s, d, t, g = self.cfg, self.cfg.sensor, self.cfg.drone, self.cfg.task, self.grid
-        e = cfg.estimate
         return kernel.Params(
             dt=float(d.dt_s), max_speed=float(d.max_speed_m_s), max_acc=float(d.max_acc_m_s2),
             drone_radius=float(d.drone_radius_m), px4=d.vehicle == "px4",
@@ -139,9 +140,6 @@ class BatchWorld:
             mount_yaw_deg=float(self.perception.mount_yaw_deg),
             sign=1.0 if self.perception.upside_down else -1.0,
             x0=float(g.x0), y0=float(g.y0), cell=float(g.cell), nx=int(g.nx), ny=int(g.ny),
-            estimate=cfg.estimate.enabled, vel_noise=float(e.velocity_noise_std_m_s),
-            vel_delay=int(cfg.velocity_delay_steps),
-            heading_walk_deg=float(e.heading_drift_deg_per_sqrt_s * np.sqrt(d.dt_s)),
         )
 
     # the arrays the compiled kernel reads and writes in place (State's fields, in order)
@@ -149,13 +147,15 @@ class BatchWorld:
                       "min_clearance", "path_m", "crossed_30", "t30_s", "path30_m", "tau_s",
                       "delay_steps", "near_xy", "near_r", "tree_xy", "tree_r", "mount_err_deg",
                       "noise_key", "rev_count", "_rev_angle", "_rev_dist", "_ray_cos",
-                      "_ray_sin", "heading_err_deg", "vel_bias", "vel_meas", "vel_hist",
-                      "est_key")
+                      "_ray_sin")
+    # ... and those of its Estimate (after its three scalars), when the estimate errors are on
+    _ESTIMATE_ARRAYS = ("heading_err_deg", "vel_bias", "vel_meas", "vel_hist", "est_key")
 
     def __setattr__(self, name: str, value) -> None:
         # The kernel's State holds these very arrays: rebinding one would leave it stepping
         # the old array. Assign into them instead (``world.pos[i] = ...``).
-        if name in BatchWorld._KERNEL_ARRAYS and name in self.__dict__:
+        if name in BatchWorld._KERNEL_ARRAYS + BatchWorld._ESTIMATE_ARRAYS \
+                and name in self.__dict__:
             raise AttributeError(f"BatchWorld.{name} is shared with the compiled step: assign "
                                  f"into it ({name}[...] = ...) instead of rebinding it")
         super().__setattr__(name, value)
@@ -169,6 +169,18 @@ class BatchWorld:
     def _make_state(self) -> kernel.State:
         return kernel.State(*(getattr(self, name) for name in BatchWorld._KERNEL_ARRAYS))
 
+    def _estimate_state(self) -> kernel.Estimate | None:
+        """The kernel's view of the estimate errors; ``None`` when they are off."""
+        if not self._estimate:
+            return None
+        if self._est is None:
+            e = self.cfg.estimate
+            self._est = kernel.Estimate(
+                float(e.velocity_noise_std_m_s), int(self.cfg.velocity_delay_steps),
+                float(e.heading_drift_deg_per_sqrt_s * np.sqrt(self.cfg.drone.dt_s)),
+                *(getattr(self, name) for name in BatchWorld._ESTIMATE_ARRAYS))
+        return self._est
+
     # ------------------------------------------------------------------ reset
     def reset_env(self, i: int, seed: np.random.SeedSequence | int) -> None:
         self.reset_envs([i], [seed])
@@ -180,8 +192,8 @@ class BatchWorld:
             self._reset_state(i, seed)
         if len(idx):
             self._scan(idx)
-            if self.cfg.estimate.enabled:
-                kernel.measure_velocities(idx, self._params(), self._state())
+            if self._estimate:
+                kernel.measure_velocities(idx, self._state(), self._estimate_state())
 
     def _reset_state(self, i: int, seed: np.random.SeedSequence | int) -> None:
         ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
@@ -212,7 +224,7 @@ class BatchWorld:
         self.noise_key[i] = rng.integers(0, 2**64, dtype=np.uint64)
         self.rev_count[i] = 0
         est = self.cfg.estimate
-        if est.enabled:  # from the episode's own stream, drawn whichever errors are on
+        if self._estimate:  # from the episode's own stream, drawn whichever errors are on
             erng = np.random.default_rng(ss.spawn(1)[0])
             z = erng.standard_normal(3)
             self.vel_bias[i] = est.velocity_bias_std_m_s * z[:2]
@@ -249,7 +261,7 @@ class BatchWorld:
         the flight controller's estimate of it (``vel_meas``) when ``cfg.estimate`` is on."""
         if not self.cfg.observe_velocity:
             return self.obs.copy()
-        vel = self.vel_meas if self.cfg.estimate.enabled else self.vel
+        vel = self.vel_meas if self._estimate else self.vel
         v = np.clip(vel / self.cfg.drone.max_speed_m_s, -1.0, 1.0).astype(np.float32)
         return np.concatenate([self.obs, v], axis=1)
 
@@ -282,7 +294,7 @@ class BatchWorld:
                              dc.max_speed_m_s, cfg.observe_velocity)
         # the kernel clips each action to the box, scales it and limits the speed's norm
         fn = kernel.advance_parallel if self.threads else kernel.advance
-        fn(self._params(), self._state(), a, self._reward, self._scanned)
+        fn(self._params(), self._state(), a, self._reward, self._scanned, self._estimate_state())
         due = np.flatnonzero(self._scanned)
         if len(due):
             self._perceive(due)

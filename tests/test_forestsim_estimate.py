@@ -270,7 +270,7 @@ def test_zero_errors_fly_bitwise_the_world_without_the_section(drone):
 def test_default_estimate_is_off_and_the_input_is_the_truth():
     assert not WorldConfig().estimate.enabled
     w = BatchWorld(CFG, 2)
-    assert not w._params().estimate
+    assert w._estimate_state() is None  # the compiled step runs without them
     w.reset_envs(np.arange(2), [1, 2])
     for _ in range(10):
         obs, *_ = w.step(np.array([[1.0, 0.3], [0.5, -1.0]]))
