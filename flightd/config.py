@@ -222,10 +222,11 @@ class SafetyConfig:
     offboard_stream_s: float = 1.0  # auto: stream setpoints this long before OFFBOARD (PX4)
     takeoff_settle_s: float = 2.0  # auto: take-off finished and altitude steady this long first
     settle_vertical_speed_m_s: float = 0.3  # auto: "steady" = vertical speed at most this
+    pilot_switch_after_s: float = 2.0  # pilot: an OFFBOARD this soon after standby is PX4's own
 
     def __post_init__(self) -> None:
         for name in ("fault_hover_s", "stop_s", "request_retry_s", "offboard_stream_s",
-                     "takeoff_settle_s"):
+                     "takeoff_settle_s", "pilot_switch_after_s"):
             v = getattr(self, name)
             _check(0.0 <= v <= 30.0, name, f"must be in [0, 30] s, got {v}")
         _check(self.request_retry_s > 0, "request_retry_s", "must be > 0")

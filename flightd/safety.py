@@ -24,6 +24,10 @@ Rules (issue 4 §4):
 * ``pilot`` engagement never arms or takes off. While armed and in the air it streams a
   hover setpoint so PX4 will accept OFFBOARD, and it engages only on the pilot's switch
   *into* OFFBOARD (an edge; a vehicle found already in OFFBOARD is handed back to hold).
+  An edge within ``pilot_switch_after_s`` of the hover stream's start is not the pilot's:
+  PX4 whose offboard-loss failsafe fired (daemon restarted, link restored) returns to the
+  OFFBOARD the pilot had selected by itself as soon as setpoints flow again, and flightd
+  sees that only at PX4's next 1 Hz heartbeat; it is handed back to hold, never flown.
 * ``auto`` engagement requests OFFBOARD itself once armed, in the air, healthy and with
   fresh LiDAR, after streaming for ``offboard_stream_s`` — and only once the take-off has
   *finished*: PX4 is out of AUTO.TAKEOFF and its landed state is no longer "taking off",
@@ -400,19 +404,24 @@ class Supervisor:
                      + ("" if self.auto else "; waiting for the pilot to select OFFBOARD"), ev)
             st = State.STANDBY
         if in_offboard:
-            if st == State.ENGAGING or (
-                st == State.STANDBY and not self.auto and prev_mode is not None
-                and prev_mode != OFFBOARD and not restored
-            ):
+            edge = (st == State.STANDBY and not self.auto and prev_mode is not None
+                    and prev_mode != OFFBOARD and not restored)
+            early = t - s.standby_since < self.cfg.safety.pilot_switch_after_s
+            if st == State.ENGAGING or (edge and not early):
                 return self._engage(t, ev)
             # OFFBOARD that we did not see being selected (start-up, link restored, or
-            # auto without our request): hover and hand back rather than fly.
+            # auto without our request) — or PX4 returning to OFFBOARD by itself because
+            # our hover stream just (re)started and cleared its offboard-loss failsafe:
+            # hover and hand back rather than fly.
+            why = ("vehicle entered OFFBOARD within "
+                   f"{self.cfg.safety.pilot_switch_after_s:g} s of our hover stream starting "
+                   "(PX4 returning to OFFBOARD as its failsafe clears, not a pilot's switch)"
+                   if edge else "vehicle is in OFFBOARD without an engagement we saw")
             s.stop_until = t
             s.pending = Request.HOLD
             s.pending_kind = "unexpected_offboard"
             s.last_request_t = t
-            self._go(t, State.HANDING_BACK, "unexpected_offboard",
-                     "vehicle is in OFFBOARD without an engagement we saw; hover, request hold",
+            self._go(t, State.HANDING_BACK, "unexpected_offboard", why + "; hover, request hold",
                      ev)
             return Request.HOLD
         return None

@@ -11,7 +11,8 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
-from flightd.config import defaults, with_overrides
+from flightd.config import defaults as shipped_defaults
+from flightd.config import with_overrides
 from flightd.control import (
     altitude_hold_up,
     inside_box,
@@ -36,6 +37,32 @@ from flightd.safety import (
 )
 
 ALT = 2.0  # default target altitude
+
+
+def defaults():
+    """The shipped config with the pilot-switch window at 0, so the tests below see each
+    rule alone (the window has its own tests)."""
+    return with_overrides(shipped_defaults(), safety={"pilot_switch_after_s": 0.0})
+
+
+def test_an_offboard_right_after_the_hover_stream_starts_is_pxs_own_not_the_pilots() -> None:
+    # a restarted daemon (or a restored link): its hover stream clears PX4's offboard-loss
+    # failsafe and PX4 returns to the OFFBOARD the pilot had chosen; flightd sees POSCTL,
+    # then OFFBOARD one heartbeat later. That must not engage the policy.
+    sup = Supervisor(shipped_defaults())
+    sup.handle(LidarRevolution(0.0))
+    sup.handle(fly(0.0, "POSCTL"))  # standby: the hover stream starts
+    d = sup.handle(fly(1.0, "OFFBOARD"))
+    assert d.state == State.HANDING_BACK and d.request == Request.HOLD
+    assert kinds(d) == ["unexpected_offboard"] and "failsafe" in d.events[0].reason
+    # later, a real pilot switch (after PX4 went to HOLD and standby resumed) engages
+    sup.handle(fly(1.5, "HOLD"))
+    for t in (2.0, 2.5, 3.0, 3.5):
+        sup.handle(LidarRevolution(t))
+        sup.handle(fly(t, "HOLD"))
+    assert sup.state == State.STANDBY
+    sup.handle(LidarRevolution(3.9))
+    assert sup.handle(fly(4.0, "OFFBOARD")).state == State.ENGAGED
 
 
 def fly(t: float, mode: str = "POSCTL", **kw) -> VehicleUpdate:

@@ -67,6 +67,8 @@ safety:
   takeoff_settle_s: 2.0       # auto engagement: only after PX4 left AUTO.TAKEOFF and the altitude
                               # stayed inside the fence band (less its margin) this long
   settle_vertical_speed_m_s: 0.3  # ... with a vertical speed of at most this ("steady")
+  pilot_switch_after_s: 2.0   # pilot engagement: an OFFBOARD seen this soon after the hover stream
+                              # started is PX4 returning by itself (failsafe cleared): handed back
 
 telemetry:                    # Zenoh; publish-only unless abort_enabled
   enabled: true

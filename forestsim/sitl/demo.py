@@ -141,7 +141,10 @@ class Flight:
     def __init__(self, opts: SitlOptions | None = None, plan: PilotPlan | None = None, *,
                  telemetry: bool = False, config: dict[str, dict] | None = None,
                  env: dict[str, str] | None = None, workdir: str | Path | None = None,
-                 ready_timeout_s: float = 60.0) -> None:
+                 ready_timeout_s: float = 60.0, order: str = "world_first") -> None:
+        if order not in ("world_first", "daemon_first"):
+            raise ValueError(f"order must be 'world_first' or 'daemon_first', not {order!r}")
+        self.order = order
         self.opts = opts or SitlOptions()
         self.plan = plan or PilotPlan(takeoff_alt_m=self.opts.takeoff_alt_m)
         self.telemetry = telemetry
@@ -157,11 +160,16 @@ class Flight:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> Flight:
+        """World, daemon, pilot. ``order="daemon_first"``: the daemon starts before the
+        vehicle boots, as systemd starts it at power-on."""
         try:
-            self.world.start()
+            self.world.start(vehicle=self.order == "world_first")
             self.world.write_flightd_config(self.config_path, self.plan.engagement,
                                             self.telemetry, **self.config_overrides)
             self.start_daemon()
+            if self.order == "daemon_first":
+                time.sleep(1.0)
+                self.world.start_vehicle()
             self.wait_daemon_ready()
             self.world.vehicle.run_script(self.plan.script())
         except BaseException:

@@ -200,12 +200,16 @@ class RealPX4:
         self._rc_override = False
         # the daemon's link (relay)
         self.link_up = True
+        self.drop_setpoints = False  # a fault: flightd's setpoints never reach PX4
+        self._commands: list[tuple[float, int]] = []  # COMMAND_LONG/INT ids flightd sent
+        self._px4_acks: list[tuple[float, int, int]] = []  # PX4's COMMAND_ACKs to flightd
         self._setpoints: list[Setpoint] = []
         self._counts: Counter[str] = Counter()
         self._daemon_addr: tuple[str, int] = ("127.0.0.1", self.port)
         self._mav_gcs = mavlink.MAVLink(None, srcSystem=_GCS_SYSID, srcComponent=_GCS_COMPID)
         self._mav_rx = mavlink.MAVLink(None)
         self._mav_relay = mavlink.MAVLink(None)
+        self._mav_px4 = mavlink.MAVLink(None)
         self._gcs: socket.socket | None = None
         self._relay_px4: socket.socket | None = None
         self._relay_fd: socket.socket | None = None
@@ -236,8 +240,6 @@ class RealPX4:
     def _boot(self) -> None:
         self.instance = n = self._pick_instance()
         ports = instance_ports(n)
-        if not _udp_free(self.port):
-            raise Px4SitlError(f"UDP port {self.port} (flightd's) is already in use")
         self._relay_px4 = _bound(("127.0.0.1", ports["offboard_remote"]))
         self._relay_fd = _bound(("127.0.0.1", 0))
         self._gcs = _bound(("127.0.0.1", 0))
@@ -560,7 +562,9 @@ class RealPX4:
         elif ty == "EXTENDED_SYS_STATE":
             with self._lock:
                 self._landed = _LANDED.get(m.landed_state, "UNKNOWN")
-                if self._landed in ("TAKING_OFF", "IN_AIR") and self._armed:
+                # "airborne" for the pilot script: the take-off has finished (PX4 says
+                # TAKING_OFF for the whole climb), so a pilot's OFFBOARD flip comes at height
+                if self._landed == "IN_AIR" and self._armed:
                     self.events.setdefault("airborne", now)
         elif ty == "HIL_STATE_QUATERNION":
             self._on_truth(m, now)
@@ -637,27 +641,56 @@ class RealPX4:
                     if not up:
                         continue
                     if s is px4:
+                        self._log_from_px4(data)
                         with contextlib.suppress(OSError):
                             fd.sendto(data, self._daemon_addr)
-                    else:
-                        self._log_from_daemon(data)
+                    elif self._log_from_daemon(data):
                         with contextlib.suppress(OSError):
                             px4.sendto(data, self._px4_in)
 
-    def _log_from_daemon(self, data: bytes) -> None:
+    def _log_from_daemon(self, data: bytes) -> bool:
+        """Log what flightd sent; False if this datagram is to be dropped (a fault)."""
         try:
             msgs = self._mav_relay.parse_buffer(data) or []
         except mavlink.MAVError:
-            return
+            return True
         now = self.clock()
+        forward = True
         with self._lock:
             for m in msgs:
                 ty = m.get_type()
                 self._counts[ty] += 1
                 if ty == "SET_POSITION_TARGET_LOCAL_NED":
+                    if self.drop_setpoints:
+                        forward = False
+                        continue
                     self._setpoints.append(Setpoint(now, m.coordinate_frame, m.type_mask, m.x,
                                                     m.y, m.z, m.vx, m.vy, m.vz, m.yaw,
                                                     m.yaw_rate, m.get_srcSystem()))
+                elif ty in ("COMMAND_LONG", "COMMAND_INT"):
+                    self._commands.append((now, m.command))
+        return forward
+
+    def _log_from_px4(self, data: bytes) -> None:
+        try:
+            msgs = self._mav_px4.parse_buffer(data) or []
+        except mavlink.MAVError:
+            return
+        now = self.clock()
+        with self._lock:
+            for m in msgs:
+                if m.get_type() == "COMMAND_ACK":
+                    self._px4_acks.append((now, m.command, m.result))
+
+    def daemon_commands(self) -> list[tuple[float, int]]:
+        """(time, MAV_CMD) of every command flightd sent PX4."""
+        with self._lock:
+            return list(self._commands)
+
+    def acks_to_daemon(self) -> list[tuple[float, int, int]]:
+        """(time, MAV_CMD, MAV_RESULT) of every COMMAND_ACK PX4 sent flightd."""
+        with self._lock:
+            return list(self._px4_acks)
 
 
 def _bound(addr: tuple[str, int]) -> socket.socket:

@@ -210,15 +210,19 @@ class SitlWorld:
         self._last_path_t = -1.0
         self._last_t: float | None = None
         self.started = False
+        self._vehicle_started = False
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> SitlWorld:
+    def start(self, vehicle: bool = True) -> SitlWorld:
+        """Start the LiDAR, the referee and (unless ``vehicle`` is False: see
+        :meth:`start_vehicle`) the vehicle."""
         if self.started:
             return self
         self.started = True
         try:
             self.emulator.start()
-            self.vehicle.start()
+            if vehicle:
+                self.start_vehicle()
             self.t_start = time.monotonic()
             self._thread = threading.Thread(target=self._referee, name="sitl-referee",
                                             daemon=True)
@@ -227,6 +231,12 @@ class SitlWorld:
             self.stop()
             raise
         return self
+
+    def start_vehicle(self) -> None:
+        """Boot the vehicle (later than the rest: a daemon that starts before its PX4)."""
+        if not self._vehicle_started:
+            self._vehicle_started = True
+            self.vehicle.start()
 
     def stop(self) -> None:
         """Stop the referee, the vehicle and the emulator (idempotent)."""
