@@ -77,7 +77,10 @@ def evaluate(
     episodes: int = 100,
     seed: int = 0,
     batch: int = 50,
+    per_episode: bool = False,
 ) -> dict:
+    """Fly ``episodes`` held-out forests of ``seed``; counts and rates at the goal (and 48 m).
+    ``per_episode``: also ``"outcomes"``, each episode's verdict at the goal, in order."""
     goal = cfg.task.goal_x_m
     run_cfg = replace(cfg, task=replace(cfg.task, goal_x_m=max(48.0, goal)))
     n_batch = min(batch, episodes)
@@ -126,7 +129,10 @@ def evaluate(
     succ = counts["success"]
     succ48 = sum(o == SUCCESS for o in outcomes)
     ok = [r for r in results if r["crossed30"]]
+    extra = {"outcomes": ["success" if r["crossed30"] else names[r["outcome48"]]
+                          for r in results]} if per_episode else {}
     return {
+        **extra,
         "episodes": n,
         **counts,
         "success_rate": succ / n if n else 0.0,

@@ -190,6 +190,7 @@ class RealPX4:
         self._armed = False
         self._landed = "UNKNOWN"
         self._est = (math.nan,) * 7  # n, e, d, vn, ve, vd, yaw (PX4's estimate)
+        self._est_err: list[tuple[float, float]] = []  # |velocity error|, |heading error|
         self._truth: _Truth | None = None
         self._origin: tuple[float, float, float] | None = None  # lat, lon rad, alt m
         self._modes: list[ModeChange] = []
@@ -331,6 +332,20 @@ class RealPX4:
         """PX4's own estimate (north, east, down, vn, ve, vd, yaw °) from LOCAL_POSITION_NED."""
         with self._lock:
             return self._est
+
+    def estimate_errors(self) -> dict[str, float] | None:
+        """PX4's estimate against the truth while in OFFBOARD: horizontal velocity error (m/s)
+        and heading error (°), median and p95; None before any OFFBOARD sample."""
+        with self._lock:
+            errs = list(self._est_err)
+        if not errs:
+            return None
+        import numpy as np
+
+        v, y = np.array(errs).T
+        return {"velocity_m_s_p50": float(np.median(v)), "velocity_m_s_p95":
+                float(np.percentile(v, 95)), "yaw_deg_p50": float(np.median(y)),
+                "yaw_deg_p95": float(np.percentile(y, 95)), "samples": len(v)}
 
     def snapshot(self) -> Snapshot:
         n, e, d, yaw = self.pose()
@@ -572,6 +587,10 @@ class RealPX4:
             with self._lock:
                 yaw = self._est[6]
                 self._est = (m.x, m.y, m.z, m.vx, m.vy, m.vz, yaw)
+                g = self._truth
+                if g is not None and self._mode == "OFFBOARD" and math.isfinite(yaw):
+                    dyaw = (yaw - g.yaw_deg + 180.0) % 360.0 - 180.0
+                    self._est_err.append((math.hypot(m.vx - g.vn, m.vy - g.ve), abs(dyaw)))
         elif ty == "ATTITUDE":
             with self._lock:
                 self._est = (*self._est[:6], math.degrees(m.yaw))

@@ -1,0 +1,166 @@
+"""Closed-loop success through PX4's own flight stack, beside pure simulation and the virtual
+PX4, on the same held-out forests.
+
+For each forest ``k`` of ``--seed`` (the forests ``forestsim evaluate --seed`` flies):
+
+* **real** — the real ``flightd`` process, the virtual RPLIDAR cast at PX4's *ground truth*,
+  and PX4 SITL (SIH quadrotor, ``$PX4_SITL_DIR``) with EKF2's inertial noise matched to SIH's
+  sensors (``EKF2_ACC_NOISE`` 1.0, ``EKF2_GYR_NOISE`` 0.1); collisions and the goal judged on
+  ground truth; auto engagement;
+* **stock** — the same with PX4's stock EKF2 settings (a stress row: a poor estimate);
+* **virtual** — the same daemon and LiDAR against the virtual PX4 (``forestsim.sitl.px4``);
+* **sim** — ``forestsim.evaluate`` of the same ONNX file on the same forests and goal.
+
+Each flight is appended to ``OUT/<vehicle>.jsonl`` as it ends, so an interrupted run keeps
+what it flew and ``--resume`` continues it; ``--report OUT`` prints the table from the files.
+Also reported: scan → setpoint latency at the vehicle and PX4 boot → OFFBOARD time.
+
+::
+
+    python benchmarks/bench_px4_closed_loop.py --vehicle real --n 30 --out runs/px4bench
+    python benchmarks/bench_px4_closed_loop.py --vehicle virtual --n 30 --out runs/px4bench
+    python benchmarks/bench_px4_closed_loop.py --vehicle stock --n 10 --out runs/px4bench
+    python benchmarks/bench_px4_closed_loop.py --report runs/px4bench
+
+Real time: a flight takes boot + take-off (≈ 15 s) + the flight (≈ goal / 0.8 m/s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+VEHICLES = ("real", "stock", "virtual")
+
+
+def _world(policy: str, goal: float, max_time: float):
+    from forestsim.cli import _world_for
+
+    w = _world_for(policy, [], False)
+    return replace(w, task=replace(w.task, goal_x_m=goal, max_time_s=max_time))
+
+
+def fly_one(vehicle: str, k: int, a: argparse.Namespace, world) -> dict:
+    from forestsim.sitl.demo import Flight
+    from forestsim.sitl.pilot import PilotPlan
+    from forestsim.sitl.world import SitlOptions
+
+    opts = SitlOptions(seed=a.seed, episode=k, goal_m=a.goal, world=world, max_time_s=a.max_time,
+                       px4="virtual" if vehicle == "virtual" else "real",
+                       ekf2="stock" if vehicle == "stock" else "matched", engage_timeout_s=90.0)
+    config = {"policy": {"path": str(Path(a.policy).resolve())}}
+    t0 = time.monotonic()
+    with Flight(opts, PilotPlan(engagement="auto"), config=config) as f:
+        reason = f.run_to_outcome(a.max_time + 90.0)
+        r = f.world.result()
+        lat = f.setpoint_latencies_ms()
+        first = next((m.t for m in f.world.vehicle.mode_log() if m.mode == "OFFBOARD"), None)
+        est_err = None if vehicle == "virtual" else f.world.vehicle.estimate_errors()
+        f.daemon.stop()
+    return {"episode": k, **r, "reason": reason, "latency_ms": lat,
+            "boot_to_offboard_s": None if first is None else first - t0,
+            "wall_s": time.monotonic() - t0, "estimate_error": est_err}
+
+
+def report(out: Path, a: argparse.Namespace) -> int:
+    from forestsim.evaluate import evaluate, load_policy, wilson
+
+    rows = {}
+    for v in VEHICLES:
+        p = out / f"{v}.jsonl"
+        if p.exists():
+            rows[v] = [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+    if not rows:
+        print(f"bench: no results in {out}", file=sys.stderr)
+        return 2
+    n = max(max(r["episode"] for r in fl) + 1 for fl in rows.values())
+    sim = evaluate(load_policy(a.policy), _world(a.policy, a.goal, a.max_time), episodes=n,
+                   seed=a.seed, batch=min(n, 50), per_episode=True)
+    sim_ok = {i: o == "success" for i, o in enumerate(sim["outcomes"])}
+    print(f"policy {a.policy}, seed {a.seed}, goal {a.goal:g} m\n")
+    print(f"{'vehicle':10}{'flights':>8}{'success':>9}{'rate':>8}{'95 % CI':>14}{'collision':>10}"
+          f"{'timeout':>8}{'other':>7}{'sim, same forests':>19}{'boot→OFFBOARD':>15}")
+    for v, fl in rows.items():
+        ok = sum(r["outcome"] == "success" for r in fl)
+        col = sum(r["outcome"] == "collision" for r in fl)
+        tmo = sum(r["outcome"] == "timeout" for r in fl)
+        lo, hi = wilson(ok, len(fl))
+        s_ok = sum(sim_ok[r["episode"]] for r in fl)
+        boot = [r["boot_to_offboard_s"] for r in fl if r.get("boot_to_offboard_s")]
+        print(f"{v:10}{len(fl):>8}{ok:>9}{100 * ok / len(fl):>7.1f}%"
+              f"{f'{100 * lo:.0f}–{100 * hi:.0f} %':>14}{col:>10}{tmo:>8}"
+              f"{len(fl) - ok - col - tmo:>7}{f'{s_ok}/{len(fl)}':>19}"
+              f"{f'{np.median(boot):.1f} s' if boot else '-':>15}")
+    for v, fl in rows.items():
+        lat = [x for r in fl for x in r["latency_ms"]]
+        if lat:
+            print(f"{v}: scan → setpoint at the vehicle p50 {np.percentile(lat, 50):.1f} ms, "
+                  f"p99 {np.percentile(lat, 99):.1f} ms ({len(lat)} decisions)")
+        errs = [r["estimate_error"] for r in fl if r.get("estimate_error")]
+        if errs:
+            vel = [e["velocity_m_s_p50"] for e in errs]
+            yaw = [e["yaw_deg_p50"] for e in errs]
+            print(f"{v}: PX4 estimate vs truth (per-flight medians): velocity "
+                  f"{min(vel):.2f}–{max(vel):.2f} m/s, heading {min(yaw):.1f}–{max(yaw):.1f}°")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--vehicle", choices=VEHICLES, default="real")
+    ap.add_argument("--n", type=int, default=30, help="number of forests (default 30)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--goal", type=float, default=30.0, help="success distance, m (paper: 30)")
+    ap.add_argument("--max-time", type=float, default=90.0, help="per flight, s")
+    ap.add_argument("--policy", help="ONNX policy (default: flightd's shipped one)")
+    ap.add_argument("--out", type=Path, default=Path("runs/px4bench"))
+    ap.add_argument("--resume", action="store_true", help="skip forests already in OUT")
+    ap.add_argument("--report", type=Path, metavar="OUT", help="only print the table of OUT")
+    a = ap.parse_args(argv)
+    if a.policy is None:
+        from flightd.config import SHIPPED_POLICY
+
+        a.policy = str(SHIPPED_POLICY)
+    if not Path(a.policy).exists():
+        print(f"bench: policy file not found: {a.policy}", file=sys.stderr)
+        return 2
+    if a.report:
+        return report(a.report, a)
+    if a.vehicle != "virtual":
+        from forestsim.sitl.real_px4 import Px4SitlError, find_px4
+
+        try:
+            find_px4()
+        except Px4SitlError as e:
+            print(f"bench: {e}", file=sys.stderr)
+            return 2
+    a.out.mkdir(parents=True, exist_ok=True)
+    path = a.out / f"{a.vehicle}.jsonl"
+    done = set()
+    if a.resume and path.exists():
+        done = {json.loads(x)["episode"] for x in path.read_text().splitlines() if x.strip()}
+    elif path.exists():
+        path.unlink()
+    world = _world(a.policy, a.goal, a.max_time)
+    for k in range(a.n):
+        if k in done:
+            continue
+        try:
+            r = fly_one(a.vehicle, k, a, world)
+        except (RuntimeError, TimeoutError) as e:
+            r = {"episode": k, "outcome": "error", "reason": str(e)[:500], "latency_ms": []}
+        with path.open("a") as fh:
+            fh.write(json.dumps(r) + "\n")
+        print(f"{a.vehicle} forest {k}: {r['outcome']:<13} x {r.get('distance_m', 0):5.1f} m "
+              f"({r['reason'][:90]})", flush=True)
+    return report(a.out, a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
