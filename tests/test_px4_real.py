@@ -158,6 +158,8 @@ def test_auto_engages_after_the_takeoff_when_started_before_px4_boots(make_fligh
     modes = [m.mode for m in f.world.vehicle.mode_log() if m.t <= entry.t]
     assert "TAKEOFF" in modes and modes[-2] == "HOLD", modes  # AUTO.TAKEOFF, then LOITER
     alt = -f.world.vehicle.pose()[2]
+    print(f"engaged at {alt:.2f} m (true altitude), {entry.t - f.world.t_start:.1f} s after "
+          f"the world started; modes before: {modes}")
     assert alt > 1.5, f"engaged at {alt:.2f} m"
     assert not [c for c in f.world.vehicle.daemon_commands() if c[1] in (ARM, TAKEOFF)]
     # then the geofence (4 m forward): flightd stops and asks for HOLD, and auto never
@@ -224,6 +226,9 @@ def test_pilot_engagement_and_the_fault_suite_on_one_flight(make_flight):
 
     def safe_after(t0: float, deadline_s: float, what: str, modes=("HOLD",)) -> float:
         m = _mode_change(f, t0, deadline_s + 4.0, what)
+        last = max((s.t for s in v.setpoints(t0) if _moving(s)), default=t0)
+        print(f"{what}: {m.mode} {m.t - t0:.2f} s after the fault; last moving setpoint "
+              f"{last - t0:.2f} s after it")
         assert m.mode in modes, (what, m)
         assert m.t - t0 <= deadline_s + SLACK_S, (what, m.t - t0)
         return m.t
