@@ -20,6 +20,12 @@ Random numbers of a revolution are *counter-based* (SplitMix64 of the world's no
 a per-world counter): draw ``q`` of revolution ``c`` of a world is a pure function of
 ``(key, c, q)``, so a world's noise does not depend on which other worlds are in the batch
 or on the order in which the compiled loop visits them.
+
+The flight controller's estimate errors (``WorldConfig.estimate``; :class:`Estimate`, passed
+only when on): the command is flown rotated by the heading error (the px4 model's
+``vcmd``, flightd's limiter state, stays in the command frame), and every decision ends with
+the velocity input — the command-frame velocity of ``vel_delay`` steps ago, biased and noisy
+— its draws counter-based like the revolutions'.
 """
 
 from __future__ import annotations

@@ -223,8 +223,8 @@ class BatchWorld:
         self.prev_v_req[i] = 0.0
         self.noise_key[i] = rng.integers(0, 2**64, dtype=np.uint64)
         self.rev_count[i] = 0
-        est = self.cfg.estimate
         if self._estimate:  # from the episode's own stream, drawn whichever errors are on
+            est = self.cfg.estimate
             erng = np.random.default_rng(ss.spawn(1)[0])
             z = erng.standard_normal(3)
             self.vel_bias[i] = est.velocity_bias_std_m_s * z[:2]
