@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from forestsim.sitl.pilot import PilotPlan
+from forestsim.sitl.real_px4 import die_with_parent
 from forestsim.sitl.world import SitlOptions, SitlWorld
 
 __all__ = ["DaemonProcess", "Flight", "FlightReport", "fly"]
@@ -61,7 +62,7 @@ class DaemonProcess:
         env["PYTHONUNBUFFERED"] = "1"
         with open(self.stdout_path, "wb") as out, open(self.stderr_path, "wb") as err:
             self.proc = subprocess.Popen(cmd, stdout=out, stderr=err, env=env,
-                                         stdin=subprocess.DEVNULL)
+                                         stdin=subprocess.DEVNULL, preexec_fn=die_with_parent)
         self.t_start = time.monotonic()
         return self
 

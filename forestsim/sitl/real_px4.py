@@ -66,6 +66,7 @@ __all__ = [
     "SITL_PARAMS",
     "Px4SitlError",
     "RealPX4",
+    "die_with_parent",
     "find_px4",
     "instance_ports",
 ]
@@ -710,6 +711,15 @@ class RealPX4:
         """(time, MAV_CMD, MAV_RESULT) of every COMMAND_ACK PX4 sent flightd."""
         with self._lock:
             return list(self._px4_acks)
+
+
+def die_with_parent() -> None:
+    """In the child before exec: PX4 gets SIGTERM when the process that started it dies
+    (killed without the chance to stop it), instead of flying on as an orphan."""
+    import ctypes
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
 def _bound(addr: tuple[str, int]) -> socket.socket:
