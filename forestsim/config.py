@@ -114,25 +114,40 @@ class EstimateConfig:
     LiDAR turns with the true airframe. With a heading error ``e`` (estimated − true, CCW)
     the vehicle therefore flies the command rotated by ``+e`` in the LiDAR's frame, and its
     velocity input reports the true velocity rotated by ``−e`` (the command frame), plus the
-    estimate's bias and noise, ``velocity_delay_s`` old. Physics always uses the truth.
+    estimate's bias and noise, ``velocity_delay_s`` old. With ``flown`` the vehicle flies
+    the error too, as PX4 does: its velocity controller drives the *estimate* to the
+    setpoint, so the vehicle's target is the command minus the velocity error ``b + g``
+    (bias and, when ``velocity_error_tau_s`` > 0, the correlated noise; white noise is the
+    input's alone) — a steady command ``c`` settles at truth ``c − b − g`` (command frame)
+    while the input reads ``c``. Otherwise physics flies the command, whatever the input says.
     Per-episode values come from the episode's own seed, per-step noise is counter-based:
     a world flies the same alone or in any batch. Presets: :func:`px4_estimate`."""
 
     velocity_bias_std_m_s: float = 0.0  # per-episode constant velocity error, N(0, std) per axis
-    velocity_noise_std_m_s: float = 0.0  # white noise per axis on every decision's velocity input
+    # noise per axis of the velocity error: white per decision, or (velocity_error_tau_s > 0)
+    # a first-order Gauss–Markov process with this stationary std
+    velocity_noise_std_m_s: float = 0.0
+    velocity_error_tau_s: float = 0.0  # > 0: the noise's correlation time, else white
     velocity_delay_s: float = 0.0  # the velocity input is this old (whole physics steps)
     heading_error_std_deg: float = 0.0  # per-episode constant heading error e, N(0, std)
     heading_drift_deg_per_sqrt_s: float = 0.0  # random walk of e: its std grows as this × √t
+    flown: bool = False  # the vehicle flies the velocity error (PX4 controls its estimate)
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            if f.name == "flown":
+                if not isinstance(v, bool):
+                    raise ValueError(f"estimate.flown must be true or false, not {v!r}")
+            elif isinstance(v, bool) or not isinstance(v, (int, float)) \
+                    or not math.isfinite(v) or v < 0:
                 raise ValueError(f"estimate.{f.name} must be a finite number ≥ 0, not {v!r}")
 
     @property
     def enabled(self) -> bool:
-        return any(getattr(self, f.name) != 0 for f in fields(self))
+        """Whether any error is there (``flown`` and the correlation time alone add none)."""
+        return any(getattr(self, f.name) != 0 for f in fields(self)
+                   if f.name not in ("flown", "velocity_error_tau_s"))
 
 
 @dataclass(frozen=True)
@@ -240,13 +255,18 @@ def realistic_sensor() -> SensorConfig:
 # 0.87) with stock EKF2; the heading by 0.5–3° (matched) or 1–21° (stock). Bias and noise
 # split the velocity error evenly (matched) / 5:3 (stock): per-flight medians of
 # |bias + noise| then span 0.07–0.16 m/s and 0.15–0.50 m/s (5–95 % of flights, p95 of a
-# stock flight up to 0.69). The 40 ms delay (two physics steps: the estimate's stream
-# period and link) and the drift (0) were not measured.
+# stock flight up to 0.69). The vehicle flies the velocity error (``flown``: PX4's
+# velocity controller tracks its estimate, so the truth settles at the command minus the
+# error, measured in SITL). Not measured: the 40 ms delay (two physics steps: the
+# estimate's stream period and link), the drift (0) and the noise's 2 s correlation time
+# (assumed: the error follows GPS, not white per decision).
 PX4_ESTIMATE = {
     "matched": EstimateConfig(velocity_bias_std_m_s=0.06, velocity_noise_std_m_s=0.06,
-                              velocity_delay_s=0.04, heading_error_std_deg=1.5),
+                              velocity_delay_s=0.04, heading_error_std_deg=1.5,
+                              velocity_error_tau_s=2.0, flown=True),
     "stock": EstimateConfig(velocity_bias_std_m_s=0.2, velocity_noise_std_m_s=0.12,
-                            velocity_delay_s=0.04, heading_error_std_deg=8.0),
+                            velocity_delay_s=0.04, heading_error_std_deg=8.0,
+                            velocity_error_tau_s=2.0, flown=True),
 }
 
 

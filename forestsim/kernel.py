@@ -23,9 +23,12 @@ or on the order in which the compiled loop visits them.
 
 The flight controller's estimate errors (``WorldConfig.estimate``; :class:`Estimate`, passed
 only when on): the command is flown rotated by the heading error (the px4 model's
-``vcmd``, flightd's limiter state, stays in the command frame), and every decision ends with
+``vcmd``, flightd's limiter state, stays in the command frame) — and, ``flown``, less the
+velocity error, as PX4 drives its estimate to the setpoint — and every decision ends with
 the velocity input — the command-frame velocity of ``vel_delay`` steps ago, biased and noisy
-— its draws counter-based like the revolutions'.
+— its draws counter-based like the revolutions'. Correlated noise (``markov``) is a
+Gauss–Markov process stepped exactly with every physics step, part of the estimate's
+history (so it is delayed with it); white noise is drawn per decision, for the input alone.
 """
 
 from __future__ import annotations
@@ -129,14 +132,19 @@ class Estimate(NamedTuple):
     instead and is compiled without them (``est is not None`` is decided at compile time),
     so they cost nothing — not even the call's unboxing of these arrays."""
 
-    vel_noise: float  # white noise std of the velocity input, m/s per axis
+    vel_noise: float  # noise std of the velocity error, m/s per axis
     vel_delay: int  # the velocity input's age, physics steps
     heading_walk_deg: float  # heading error random walk: std per physics step, degrees
+    flown: bool  # the vehicle's target is the command less the velocity error
+    markov: bool  # the noise is Gauss–Markov (vel_err), not white per decision
+    vel_phi: float  # its factor per physics step, exp(−dt/τ)
+    vel_innov: float  # its innovation std per physics step, vel_noise·√(1 − vel_phi²)
     heading_err_deg: np.ndarray  # (n,) estimated − true heading (CCW)
     vel_bias: np.ndarray  # (n, 2) the velocity estimate's per-episode bias
     vel_meas: np.ndarray  # (n, 2) the velocity input of the current decision (command frame)
     vel_hist: np.ndarray  # (n, vel_delay + 1, 2) recent velocities in the command frame
     key: np.ndarray  # (n,) uint64, stream key of the estimate's noise
+    vel_err: np.ndarray  # (n, 2) the Gauss–Markov noise now (command frame; 0 if white)
 
 
 def _jit(fn):
@@ -218,8 +226,24 @@ def normal(key: np.uint64, counter: int) -> float:
 
 # The estimate's draws of a world, counted by the physics step ``s`` they belong to (the
 # step's number after it, 0 at reset): the heading walk's increment after step s, then
-# the velocity input's noise (x, y) of the decision that ends there.
+# the velocity noise (x, y): white, of the decision that ends there; Gauss–Markov, its
+# innovation at step s (at s = 0 its stationary start).
 ESTIMATE_DRAWS_PER_STEP = 3
+
+
+@_jit
+def start_velocity_error(i: int, est: Estimate) -> None:
+    """World ``i`` at reset (at rest): the Gauss–Markov noise from its stationary law, and
+    the velocity history (the truth 0 plus that noise)."""
+    if est.markov:
+        est.vel_err[i, 0] = est.vel_noise * normal(est.key[i], 1)
+        est.vel_err[i, 1] = est.vel_noise * normal(est.key[i], 2)
+    else:
+        est.vel_err[i, 0] = 0.0
+        est.vel_err[i, 1] = 0.0
+    for h in range(est.vel_delay + 1):
+        est.vel_hist[i, h, 0] = est.vel_err[i, 0]
+        est.vel_hist[i, h, 1] = est.vel_err[i, 1]
 
 
 @_jit
@@ -230,7 +254,7 @@ def measure_velocity(i: int, s: State, est: Estimate) -> None:
     old = (n + 1) % (est.vel_delay + 1)  # the ring's oldest entry: step n − vel_delay
     vx = est.vel_hist[i, old, 0] + est.vel_bias[i, 0]
     vy = est.vel_hist[i, old, 1] + est.vel_bias[i, 1]
-    if est.vel_noise > 0.0:
+    if est.vel_noise > 0.0 and not est.markov:
         c = ESTIMATE_DRAWS_PER_STEP * n
         vx += est.vel_noise * normal(est.key[i], c + 1)
         vy += est.vel_noise * normal(est.key[i], c + 2)
@@ -536,6 +560,9 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
                 s.vcmd[i, 1] += dy * sc
             tx, ty = s.vcmd[i, 0], s.vcmd[i, 1]
             if est is not None:  # PX4 flies the body setpoint in its estimated heading
+                if est.flown:  # ... with its estimate, not the truth, at the setpoint
+                    tx -= est.vel_bias[i, 0] + est.vel_err[i, 0]
+                    ty -= est.vel_bias[i, 1] + est.vel_err[i, 1]
                 tx, ty = ch * tx - sh * ty, sh * tx + ch * ty
             ax = alpha * (tx - vx) / dt
             ay = alpha * (ty - vy) / dt
@@ -545,6 +572,9 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
             else:
                 tx, ty = rqx, rqy
             if est is not None:
+                if est.flown:
+                    tx -= est.vel_bias[i, 0] + est.vel_err[i, 0]
+                    ty -= est.vel_bias[i, 1] + est.vel_err[i, 1]
                 tx, ty = ch * tx - sh * ty, sh * tx + ch * ty
             s.vcmd[i, 0] = s.vcmd[i, 0] + alpha * (tx - s.vcmd[i, 0])
             s.vcmd[i, 1] = s.vcmd[i, 1] + alpha * (ty - s.vcmd[i, 1])
@@ -619,12 +649,22 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
 @_jit
 def _estimate_step(i: int, s: State, est: Estimate, vx: float, vy: float, ch: float,
                    sh: float) -> None:
-    """After a physics step: its velocity in the command frame (rotated by −e) joins the
-    velocity history, and the heading error takes its random-walk step."""
+    """After a physics step: the Gauss–Markov noise takes its step, the velocity in the
+    command frame (rotated by −e, plus that noise) joins the velocity history, and the
+    heading error takes its random-walk step."""
     n = s.steps[i]
     h = n % (est.vel_delay + 1)
-    est.vel_hist[i, h, 0] = ch * vx + sh * vy
-    est.vel_hist[i, h, 1] = -sh * vx + ch * vy
+    hx, hy = ch * vx + sh * vy, -sh * vx + ch * vy
+    if est.markov:
+        c = ESTIMATE_DRAWS_PER_STEP * n
+        ex = est.vel_phi * est.vel_err[i, 0] + est.vel_innov * normal(est.key[i], c + 1)
+        ey = est.vel_phi * est.vel_err[i, 1] + est.vel_innov * normal(est.key[i], c + 2)
+        est.vel_err[i, 0] = ex
+        est.vel_err[i, 1] = ey
+        hx += ex
+        hy += ey
+    est.vel_hist[i, h, 0] = hx
+    est.vel_hist[i, h, 1] = hy
     if est.heading_walk_deg > 0.0:
         est.heading_err_deg[i] += est.heading_walk_deg * normal(
             est.key[i], ESTIMATE_DRAWS_PER_STEP * n)

@@ -12,8 +12,9 @@ The per-world loops (physics, collisions, rewards, revolutions) are compiled:
 The drone keeps its heading along +x (the paper's drone does not yaw), so the body
 frame (REP 103 FLU) and the world frame coincide; actions are body (vx, vy). With
 ``cfg.estimate`` on, the flight controller's heading estimate is off by a per-world
-``heading_err_deg``: actions are flown rotated by it, the LiDAR stays in the true frame,
-and the velocity input is the controller's (biased, noisy, delayed) estimate.
+``heading_err_deg``: actions are flown rotated by it (with ``estimate.flown`` also less
+the velocity error, as PX4 flies its estimate), the LiDAR stays in the true frame, and
+the velocity input is the controller's (biased, noisy, delayed) estimate.
 """
 
 from __future__ import annotations
@@ -102,6 +103,7 @@ class BatchWorld:
         self.vel_meas = np.zeros((n, 2))  # the velocity input, m/s in the command frame
         self.vel_hist = np.zeros((n, cfg.velocity_delay_steps + 1, 2))
         self.est_key = np.zeros(n, dtype=np.uint64)
+        self.vel_err = np.zeros((n, 2))  # the velocity error's correlated noise, m/s
         self._estimate = cfg.estimate.enabled
         self._est: kernel.Estimate | None = None
         self._reward = np.zeros(n)
@@ -148,8 +150,9 @@ class BatchWorld:
                       "delay_steps", "near_xy", "near_r", "tree_xy", "tree_r", "mount_err_deg",
                       "noise_key", "rev_count", "_rev_angle", "_rev_dist", "_ray_cos",
                       "_ray_sin")
-    # ... and those of its Estimate (after its three scalars), when the estimate errors are on
-    _ESTIMATE_ARRAYS = ("heading_err_deg", "vel_bias", "vel_meas", "vel_hist", "est_key")
+    # ... and those of its Estimate (after its scalars), when the estimate errors are on
+    _ESTIMATE_ARRAYS = ("heading_err_deg", "vel_bias", "vel_meas", "vel_hist", "est_key",
+                        "vel_err")
 
     def __setattr__(self, name: str, value) -> None:
         # The kernel's State holds these very arrays: rebinding one would leave it stepping
@@ -174,10 +177,14 @@ class BatchWorld:
         if not self._estimate:
             return None
         if self._est is None:
-            e = self.cfg.estimate
+            e, dt = self.cfg.estimate, self.cfg.drone.dt_s
+            markov = e.velocity_error_tau_s > 0 and e.velocity_noise_std_m_s > 0
+            phi = float(np.exp(-dt / e.velocity_error_tau_s)) if markov else 0.0
             self._est = kernel.Estimate(
                 float(e.velocity_noise_std_m_s), int(self.cfg.velocity_delay_steps),
-                float(e.heading_drift_deg_per_sqrt_s * np.sqrt(self.cfg.drone.dt_s)),
+                float(e.heading_drift_deg_per_sqrt_s * np.sqrt(dt)),
+                bool(e.flown), bool(markov), phi,
+                float(e.velocity_noise_std_m_s * np.sqrt(1.0 - phi * phi)) if markov else 0.0,
                 *(getattr(self, name) for name in BatchWorld._ESTIMATE_ARRAYS))
         return self._est
 
@@ -230,7 +237,7 @@ class BatchWorld:
             self.vel_bias[i] = est.velocity_bias_std_m_s * z[:2]
             self.heading_err_deg[i] = est.heading_error_std_deg * z[2]
             self.est_key[i] = erng.integers(0, 2**64, dtype=np.uint64)
-            self.vel_hist[i] = 0.0  # at rest
+            kernel.start_velocity_error(i, self._estimate_state())  # at rest
 
     def forest_of(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         m = self.tree_r[i] > 0

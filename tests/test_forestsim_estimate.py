@@ -3,12 +3,15 @@
 Expected values are worked out by hand: a heading error ``e`` turns the flown velocity by
 ``+e`` (CCW) away from the LiDAR's x axis while the LiDAR stays put and the velocity input
 reports the command frame; a velocity bias adds to the input; a delay of ``D`` physics
-steps shows the velocity of ``D`` steps ago. With every error off — or on and exactly zero —
+steps shows the velocity of ``D`` steps ago; with ``flown`` the vehicle settles at the
+command minus the velocity error while the input reads the command; correlated noise is
+Gauss–Markov, ``exp(−Δt/τ)`` correlated. With every error off — or on and exactly zero —
 the flight is bitwise the one without the section.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections import defaultdict
 from pathlib import Path
@@ -201,10 +204,13 @@ ALL_ON = dict(velocity_bias_std_m_s=0.2, velocity_noise_std_m_s=0.12, velocity_d
 
 
 @pytest.mark.parametrize("vehicle", ["paper", "px4"])
-def test_a_worlds_flight_does_not_depend_on_its_batch(vehicle):
+@pytest.mark.parametrize("flown", [False, True])
+def test_a_worlds_flight_does_not_depend_on_its_batch(vehicle, flown):
     """Every error on, realistic sensor, delays: episode seed 3 flies the same alone or as
-    the third of five worlds (same actions) — and on numba's threads."""
-    cfg = CFG.with_(sensor=vars(realistic_sensor()), estimate=ALL_ON, action_repeat=5,
+    the third of five worlds (same actions) — and on numba's threads; also with the error
+    flown and its noise Gauss–Markov."""
+    est = {**ALL_ON, "flown": True, "velocity_error_tau_s": 1.0} if flown else ALL_ON
+    cfg = CFG.with_(sensor=vars(realistic_sensor()), estimate=est, action_repeat=5,
                     drone={"vehicle": vehicle, "velocity_tau_s": 0.3,
                            "max_action_delay_steps": 4})
     w1 = BatchWorld(cfg, 1)
@@ -227,6 +233,106 @@ def test_a_worlds_flight_does_not_depend_on_its_batch(vehicle):
         np.testing.assert_array_equal(w5.pos, w5t.pos)
     assert w1.heading_err_deg[0] == w5.heading_err_deg[2] != 0.0
     assert not np.allclose(o1[0, NB:] * VMAX, w1.vel[0])  # the input really is an estimate
+    np.testing.assert_array_equal(w1.vel_err[0], w5.vel_err[2])
+    assert (w1.vel_err[0] != 0.0).all() == flown
+
+
+# ----------------------------------------------------------------------------- flown error
+PX4_LAG = {"vehicle": "px4", "velocity_tau_s": 0.4}
+
+
+@pytest.mark.parametrize("flown", [False, True])
+def test_a_flown_bias_moves_the_truth_and_the_input_reads_the_command(flown):
+    """px4 model, lag 0.4 s, bias (0.2, 0), command 0.5 m/s forward. Flown: PX4 drives its
+    estimate (truth + 0.2) to 0.5, so the truth settles at 0.3 and the input at 0.5 / 1;
+    not flown: the truth 0.5, the input 0.7. First step: the limiter lets the setpoint grow
+    by Δv, the lag moves the truth α = 1 − exp(−Δt/τ) of the way to its target."""
+    w = world(on(velocity_bias_std_m_s=0.5, flown=flown).with_(drone=PX4_LAG))
+    w.vel_bias[0] = (0.2, 0.0)
+    alpha = 1.0 - math.exp(-DT / 0.4)
+    w.step(np.array([[0.5, 0.0]]))
+    assert w.vel[0, 0] == pytest.approx(alpha * (DV - (0.2 if flown else 0.0)), abs=1e-12)
+    for _ in range(600):  # 12 s = 30 lags
+        obs, *_ = w.step(np.array([[0.5, 0.0]]))
+    truth = 0.3 if flown else 0.5
+    assert w.vel[0, 0] == pytest.approx(truth, abs=1e-9)
+    assert w.vel[0, 1] == pytest.approx(0.0, abs=1e-12)
+    assert obs[0, NB] == pytest.approx((truth + 0.2) / VMAX, abs=1e-6)
+    assert obs[0, NB + 1] == pytest.approx(0.0, abs=1e-7)
+
+
+def test_a_flown_error_lives_in_the_command_frame():
+    """Heading error +30°, bias (0.2, 0) flown, paper model, command (0.5, 0): the command
+    frame's truth is 0.5 − 0.2 = 0.3 ahead, so in the LiDAR's frame the drone flies
+    0.3·(cos 30°, sin 30°); the input (command frame) reads (0.5, 0)."""
+    w = world(on(velocity_bias_std_m_s=0.5, heading_error_std_deg=1.0, flown=True))
+    w.vel_bias[0] = (0.2, 0.0)
+    w.heading_err_deg[0] = 30.0
+    for _ in range(200):
+        obs, *_ = w.step(np.array([[0.5, 0.0]]))
+    c, sn = math.cos(math.radians(30.0)), math.sin(math.radians(30.0))
+    np.testing.assert_allclose(w.vel[0], (0.3 * c, 0.3 * sn), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(obs[0, NB:], (0.5, 0.0), rtol=0, atol=1e-6)
+
+
+def test_correlated_noise_is_gauss_markov_with_the_set_std_and_time():
+    """τ = 0.5 s, std 0.1: over 400 worlds (2 axes each) the noise has std 0.1 at the
+    start (stationary law) and 3 s later, mean 0, correlation exp(−Δt/τ) one step
+    (0.9608) and 25 steps (e⁻¹ = 0.368) apart; the input is the truth plus it (no bias, no
+    delay); flown, with command 0, the paper model accelerates toward its negative."""
+    std, tau, n = 0.1, 0.5, 400
+    w = BatchWorld(on(velocity_noise_std_m_s=std, velocity_error_tau_s=tau, flown=True), n)
+    w.reset_envs(np.arange(n), list(range(n)))
+    w.tree_r[:] = 0.0
+    w.near_r[:] = 0.0
+    g = [w.vel_err.copy()]
+    for k in range(175):
+        obs, *_ = w.step(np.zeros((n, 2)))
+        if k == 0:  # target −g₀, the acceleration limit Δv per step on the norm
+            norm = np.linalg.norm(g[0], axis=1, keepdims=True)
+            np.testing.assert_allclose(w.vel, -g[0] * np.minimum(1.0, DV / norm), rtol=0,
+                                       atol=1e-12)
+        g.append(w.vel_err.copy())
+        np.testing.assert_allclose(obs[:, NB:], (w.vel + w.vel_err) / VMAX, rtol=0, atol=1e-7)
+    g = np.array(g)  # (steps + 1, n, 2)
+    se = 1.0 / math.sqrt(2 * n)
+    for t in (0, 150):
+        assert g[t].std() == pytest.approx(std, rel=4 * se / math.sqrt(2))
+        assert abs(g[t].mean()) < 4 * std * se
+    for lag in (1, 25):
+        rho = np.corrcoef(g[150].ravel(), g[150 + lag].ravel())[0, 1]
+        expect = math.exp(-lag * DT / tau)
+        assert rho == pytest.approx(expect, abs=4 * (1 - expect**2) * se + 1e-3)
+
+
+def test_white_noise_is_not_flown():
+    """τ = 0: the noise stays the input's own; a flown error then is the bias alone."""
+    w = world(on(velocity_noise_std_m_s=0.2, flown=True))
+    for _ in range(100):
+        obs, *_ = w.step(np.array([[0.5, 0.0]]))
+    np.testing.assert_array_equal(w.vel_err[0], 0.0)
+    assert w.vel[0, 0] == pytest.approx(0.5 - w.vel_bias[0, 0], abs=1e-12)
+    assert w.vel_bias[0, 0] == 0.0
+    assert abs(obs[0, NB] - 0.5) > 1e-4  # the input is noisy
+
+
+# Digests of a flight with every error on, not flown, white noise (the realistic sensor,
+# action repeat 5, 120 decisions of 4 worlds): recorded with the code before ``flown`` and
+# correlated noise existed — with them off the flight is bit for bit the one before.
+FLIGHT_SHA256 = {"paper": "0967ffac881a76b9", "px4": "16a3c76801002300"}
+
+
+@pytest.mark.parametrize("drone", [{}, {"vehicle": "px4", "velocity_tau_s": 0.3,
+                                        "max_action_delay_steps": 4}])
+def test_not_flown_white_noise_flies_bitwise_as_before(drone):
+    cfg = CFG.with_(sensor=vars(realistic_sensor()), estimate=ALL_ON, action_repeat=5,
+                    drone=drone)
+    assert not cfg.estimate.flown and cfg.estimate.velocity_error_tau_s == 0.0
+    h = hashlib.sha256()
+    for rec in _flight(cfg, steps=120):
+        for a in rec:
+            h.update(np.ascontiguousarray(a).tobytes())
+    assert h.hexdigest()[:16] == FLIGHT_SHA256[drone.get("vehicle", "paper")]
 
 
 # ----------------------------------------------------------------------------- defaults
@@ -247,15 +353,18 @@ def _flight(cfg: WorldConfig, zero: bool = False, steps: int = 150):
 
 @pytest.mark.parametrize("drone", [{}, {"vehicle": "px4", "velocity_tau_s": 0.3,
                                         "max_action_delay_steps": 4}])
-def test_zero_errors_fly_bitwise_the_world_without_the_section(drone):
+@pytest.mark.parametrize("flown", [False, True])
+def test_zero_errors_fly_bitwise_the_world_without_the_section(drone, flown):
     """The section absent (as in every world written before it existed) and the errors on
-    but exactly zero give the same flight, bit for bit: rotation by 0, bias 0, delay 0."""
+    but exactly zero give the same flight, bit for bit: rotation by 0, bias 0, delay 0 —
+    flown or not."""
     d = CFG.with_(sensor=vars(realistic_sensor()), action_repeat=5, drone=drone).to_dict()
     del d["estimate"]
     absent = WorldConfig.from_dict(d)
     assert absent == WorldConfig.from_dict({**d, "estimate": {}})
     assert not absent.estimate.enabled
-    zeroed = absent.with_(estimate={"heading_error_std_deg": 5.0, "velocity_bias_std_m_s": 0.3})
+    zeroed = absent.with_(estimate={"heading_error_std_deg": 5.0, "velocity_bias_std_m_s": 0.3,
+                                    "flown": flown})
     assert zeroed.estimate.enabled
     a = _flight(absent)
     b = _flight(zeroed, zero=True)
@@ -287,6 +396,9 @@ def test_estimate_round_trips_and_presets():
     assert m.enabled and s.enabled
     for f in ("velocity_bias_std_m_s", "velocity_noise_std_m_s", "heading_error_std_deg"):
         assert getattr(s, f) > getattr(m, f)  # stock EKF2 is the worse estimate
+    for p in (m, s):  # PX4 flies its estimate; the noise's correlation time is assumed
+        assert p.flown and p.velocity_error_tau_s == 2.0
+    assert not EstimateConfig(flown=True, velocity_error_tau_s=1.0).enabled  # no error alone
     got = estimate_from_dict({"preset": "px4_stock", "velocity_delay_s": 0.1})
     assert got == EstimateConfig(**{**vars(s), "velocity_delay_s": 0.1})
     assert estimate_from_dict(None) == EstimateConfig()
@@ -297,6 +409,8 @@ def test_estimate_round_trips_and_presets():
     ({"estimate": {"preset": "px4"}}, "unknown estimate.preset 'px4'"),
     ({"estimate": {"velocity_noise_std_m_s": -0.1}}, "velocity_noise_std_m_s must be"),
     ({"estimate": {"velocity_delay_s": 0.03}}, "not a whole number of physics steps"),
+    ({"estimate": {"flown": 1}}, "estimate.flown must be true or false, not 1"),
+    ({"estimate": {"velocity_error_tau_s": True}}, "velocity_error_tau_s must be a finite"),
     ({"sensor": {"noise": 0.1}}, "unknown world key sensor.noise"),
 ])
 def test_bad_estimate_values_are_refused_by_name(section, message):
