@@ -200,3 +200,63 @@ def max_abs_difference(model_path: str | Path | list, onnx_path: str | Path, n: 
         ref = actor(torch.from_numpy(obs)).numpy()
     got = sess.run(None, {"obs": obs})[0]
     return float(np.abs(ref - got).max())
+
+
+def reshield_onnx(src: str | Path, out: str | Path, shield: ShieldConfig) -> PolicyContract:
+    """An exported policy followed by one more velocity shield, as a new ONNX file.
+
+    Why: the shield is what the vehicle's response asks for (its lag, its estimate's drift),
+    so fitting it to a new vehicle must not need the training checkpoints. The new file is
+    ``src``'s graph, then ``shield`` applied to its action (a stricter shield after a
+    looser one removes what the stricter one alone would, or more); its contract and
+    metadata are ``src``'s, with the added shield under ``forestsim.shield_outer``.
+    """
+    import onnx
+    import onnx.compose
+    import torch
+
+    from flightd.contract import PolicyContract as Contract
+
+    m1 = onnx.load(str(src))
+    meta = {p.key: p.value for p in m1.metadata_props}
+    contract = Contract.from_metadata(meta)
+    world = WorldConfig.from_dict(json.loads(meta["forestsim.world"]))
+    n_obs = contract.n_beams + (2 if contract.obs_extra == "body_velocity_xy" else 0)
+    inner_out = contract.action_output
+    # the source graph also hands its observation on, under a name of its own
+    m1.graph.node.append(onnx.helper.make_node("Identity", [contract.obs_input], ["obs_pass"]))
+    m1.graph.output.append(onnx.helper.make_tensor_value_info(
+        "obs_pass", onnx.TensorProto.FLOAT, ["batch", n_obs]))
+    module = shield_module(None, shield, contract.n_beams, world.sensor.range_max_m / 2,
+                           world.drone.max_speed_m_s, world.observe_velocity)
+    tmp = Path(out).with_suffix(".shield.onnx")
+    torch.onnx.export(
+        module, (torch.zeros(1, n_obs), torch.zeros(1, 2)), str(tmp),
+        input_names=["obs_in", "action_in"], output_names=["action_out"],
+        dynamic_axes={"obs_in": {0: "batch"}, "action_in": {0: "batch"},
+                      "action_out": {0: "batch"}}, opset_version=17, dynamo=False)
+    m2 = onnx.load(str(tmp))
+    tmp.unlink()
+    m2.ir_version = m1.ir_version
+    merged = onnx.compose.merge_models(
+        m1, m2, io_map=[("obs_pass", "obs_in"), (inner_out, "action_in")],
+        prefix2="outer/", outputs=["outer/action_out"])
+    # the contract's output name for the outer shield's action
+    for node in merged.graph.node:
+        node.output[:] = [inner_out + "_inner" if o == inner_out else o for o in node.output]
+        node.input[:] = [inner_out + "_inner" if i == inner_out else i for i in node.input]
+    merged.graph.node.append(onnx.helper.make_node("Identity", ["outer/action_out"],
+                                                   [inner_out]))
+    del merged.graph.output[:]
+    merged.graph.output.append(onnx.helper.make_tensor_value_info(
+        inner_out, onnx.TensorProto.FLOAT, ["batch", 2]))
+    meta["forestsim.shield_outer"] = json.dumps(shield.to_dict())
+    meta["forestsim.reshielded_from"] = Path(src).name
+    del merged.metadata_props[:]
+    for k, v in meta.items():
+        entry = merged.metadata_props.add()
+        entry.key, entry.value = k, v
+    merged.producer_name = "forestsim"
+    onnx.checker.check_model(merged)
+    onnx.save(merged, str(out))
+    return contract

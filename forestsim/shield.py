@@ -24,6 +24,14 @@ velocity (m/s)::
 
 and ``iterations`` times the worst beam's excess is removed along u_j. Removing
 ``e ≤ v·u_j`` along u_j never lengthens v, so the result stays inside the action box.
+
+``repel_gain_per_s`` > 0 (off by default) makes the allowance negative inside the standoff,
+``allow_j = −repel·(standoff − r_j)``: there the shield *backs away* from the bark instead of
+only refusing to approach. Why: a real autopilot flies its *estimated* velocity to the
+setpoint, so an estimate off by 0.1 m/s is a 0.1 m/s drift that no command shows — measured
+on PX4 SITL, it carried the drone into trunks the policy had stopped approaching. The range
+is measured, so the repulsion corrects what the estimate cannot see. The result is clipped
+to the action box.
 """
 
 from __future__ import annotations
@@ -45,6 +53,7 @@ class ShieldConfig:
     reaction_s: float = 0.6
     reach_m: float = 5.0  # beams farther than this are ignored
     iterations: int = 4
+    repel_gain_per_s: float = 0.0  # inside the standoff: back away at gain × depth (m/s)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -67,18 +76,23 @@ def shield_numpy(obs: np.ndarray, action: np.ndarray, cfg: ShieldConfig, n_beams
     react = np.maximum(0.0, w @ U.T) * cfg.reaction_s
     allow = np.sqrt(2.0 * cfg.decel_m_s2 * np.maximum(0.0, r - cfg.standoff_m - react)
                     + _EPS * _EPS) - _EPS
+    if cfg.repel_gain_per_s > 0:
+        allow = np.where(r < cfg.standoff_m, -cfg.repel_gain_per_s * (cfg.standoff_m - r), allow)
     allow = np.where(r < cfg.reach_m, allow, 1e6)
     rows = np.arange(len(v))
     for _ in range(cfg.iterations):
         excess = np.maximum(0.0, v @ U.T - allow)
         j = np.argmax(excess, axis=1)
         v = v - excess[rows, j][:, None] * U[j]
+    if cfg.repel_gain_per_s > 0:
+        return np.clip(v / scale_m_s, -1.0, 1.0)
     return v / scale_m_s
 
 
 def shield_module(actor, cfg: ShieldConfig, n_beams: int, half_range_m: float,
                   scale_m_s: float, has_velocity: bool):
-    """``actor`` (obs → action in [−1, 1]) followed by the shield, as one torch module."""
+    """``actor`` (obs → action in [−1, 1]) followed by the shield, as one torch module.
+    ``actor`` None: the module takes ``(obs, action)`` and shields that action."""
     import torch
 
     class Shielded(torch.nn.Module):
@@ -89,8 +103,9 @@ def shield_module(actor, cfg: ShieldConfig, n_beams: int, half_range_m: float,
             # between torch and onnxruntime would otherwise pick different beams at near ties
             self.register_buffer("U", torch.tensor(beam_units(n_beams), dtype=torch.float64))
 
-        def forward(self, obs: torch.Tensor) -> torch.Tensor:
-            a = self.actor(obs).double()
+        def forward(self, obs: torch.Tensor, action: torch.Tensor | None = None
+                    ) -> torch.Tensor:
+            a = (self.actor(obs) if self.actor is not None else action).double()
             obs = obs.double()
             r = obs[:, :n_beams] * half_range_m + half_range_m
             v = a * scale_m_s
@@ -101,6 +116,9 @@ def shield_module(actor, cfg: ShieldConfig, n_beams: int, half_range_m: float,
                 react = torch.zeros_like(r)
             allow = torch.sqrt(2.0 * cfg.decel_m_s2 * torch.relu(r - cfg.standoff_m - react)
                                + _EPS * _EPS) - _EPS
+            if cfg.repel_gain_per_s > 0:
+                allow = torch.where(r < cfg.standoff_m,
+                                    -cfg.repel_gain_per_s * (cfg.standoff_m - r), allow)
             allow = torch.where(r < cfg.reach_m, allow, torch.full_like(allow, 1e6))
             for _ in range(cfg.iterations):
                 excess = torch.relu(v @ self.U.T - allow)

@@ -82,6 +82,12 @@ SITL_PARAMS: dict[str, float] = {
     "COM_RC_OVERRIDE": 3,  # sticks take over from auto modes and from OFFBOARD
     "COM_OF_LOSS_T": 1.0,  # offboard setpoint loss timeout, s
     "COM_OBL_RC_ACT": 0,  # after offboard loss: Position mode
+    # The SIH airframe's linear drag (SIH_KDV 1 /s) against PX4's stock velocity gains
+    # (P 1.8, I 0.4) leaves a third of a velocity step to a 7 s integral: measured, the
+    # first-order fit is a 1.1 s lag. P 3.0 / I 1.5 track it as a 0.4 s lag, 1-3 % overshoot
+    # (tools/fit_px4_response.py) — the velocity loop tuning a builder does for an airframe.
+    "MPC_XY_VEL_P_ACC": 3.0,
+    "MPC_XY_VEL_I_ACC": 1.5,
 }
 #: EKF2's inertial-sensor noise matched to SIH's simulated IMU.
 EKF2_MATCHED: dict[str, float] = {"EKF2_ACC_NOISE": 1.0, "EKF2_GYR_NOISE": 0.1}
