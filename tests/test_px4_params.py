@@ -44,7 +44,8 @@ INT32, REAL32 = 6, 9
 #: Generated per board from its serial ports (Tools/serial in PX4): a SITL build has none.
 BOARD_ONLY = re.compile(r"^(MAV_\d_CONFIG|SER_[A-Z0-9]+_BAUD)$")
 #: The only rows the SITL file may carry: SIH's EKF2 noise and the no-radio relaxations.
-SITL_ONLY = {"EKF2_ACC_NOISE", "EKF2_GYR_NOISE", "COM_RC_IN_MODE", "NAV_DLL_ACT", "COM_RCL_EXCEPT"}
+SITL_ONLY = {"EKF2_ACC_NOISE", "EKF2_GYR_NOISE", "COM_RC_IN_MODE", "NAV_DLL_ACT", "COM_RCL_EXCEPT",
+             "MPC_XY_VEL_P_ACC", "MPC_XY_VEL_I_ACC"}
 
 
 # ------------------------------------------------------------------------ the loader
@@ -267,6 +268,17 @@ def test_the_field_file_carries_none_of_the_sitl_relaxations(field, sitl):
     assert value(field, "COM_RC_IN_MODE") == 0  # the radio, not a ground-station joystick
     for name in set(field) & set(sitl):
         assert value(field, name) != value(sitl, name), f"{name}: no point in overriding"
+
+
+def test_the_sitl_flights_fly_what_the_files_say(field, sitl):
+    # forestsim's real-PX4 backend sets its parameters itself (PX4_PARAM_*): each one is the
+    # SITL file's value, or else the field file's
+    from forestsim.sitl.real_px4 import EKF2_MATCHED, SITL_PARAMS
+
+    for name, v in {**SITL_PARAMS, **EKF2_MATCHED}.items():
+        source = sitl if name in sitl else field
+        assert name in source, f"{name} is set for SITL flights but in neither file"
+        assert float(value(source, name)) == pytest.approx(float(v)), name
 
 
 # ------------------------------------------------------------------------ a real PX4 build
