@@ -2,7 +2,7 @@
 
 Why a wrapper at all: the rest of flightd (safety supervisor, control loop) must not know MAVSDK's
 object model, its FRD body frame, or which of its calls are one-shot getters and which are
-streams (they changed between 3.x and 4.x — see ``/work/shared/reference/mavsdk.md``). This
+streams (they changed between 3.x and 4.x — see the MAVSDK-Python 4.x migration notes). This
 module turns MAVSDK into three things:
 
 * :meth:`Vehicle.states` — an async iterator of immutable :class:`VehicleState` snapshots
