@@ -188,3 +188,40 @@ def test_exporting_a_shielded_training_run_moves_the_shield_into_the_graph(tmp_p
     meta = ort.InferenceSession(str(tmp_path / "s.onnx")).get_modelmeta().custom_metadata_map
     assert json.loads(meta["forestsim.shield"]) == ShieldConfig().to_dict()
     assert json.loads(meta["forestsim.world"])["shield"] is None  # not applied twice
+
+
+def test_repulsion_backs_away_inside_the_standoff_at_gain_times_depth():
+    cfg = ShieldConfig(repel_gain_per_s=4.0)
+    o = obs_with({0: 0.25})  # a trunk dead ahead, 0.05 m inside the 0.3 m standoff
+    out = shield(o, [0.0, 0.3], cfg)  # hovering forward, sliding left
+    assert out[0] == pytest.approx(-4.0 * 0.05, abs=1e-6)  # backs away at 0.2 m/s
+    assert out[1] == pytest.approx(0.3, abs=1e-6)  # across the trunk: untouched
+    # off (the default): only the approach is refused, nothing backs away
+    assert shield(o, [0.0, 0.3])[0] == pytest.approx(0.0, abs=1e-6)
+    # outside the standoff the repulsion changes nothing
+    far = obs_with({0: 0.8})
+    assert shield(far, [1.0, 0.0], cfg)[0] == pytest.approx(allow(0.8, cfg=cfg), abs=1e-6)
+
+
+def test_a_reshielded_onnx_policy_is_the_old_one_then_the_new_shield(tmp_path):
+    import onnxruntime as ort
+
+    from flightd.policy import Policy
+    from forestsim.export import reshield_onnx
+
+    src = "policies/forest_v2.onnx"
+    cfg = ShieldConfig(standoff_m=0.4, repel_gain_per_s=2.0)
+    out = tmp_path / "reshielded.onnx"
+    reshield_onnx(src, out, cfg)
+    inner = ort.InferenceSession(src)
+    outer = ort.InferenceSession(str(out))
+    rng = np.random.default_rng(3)
+    obs = rng.uniform(-1, 1, (128, 362)).astype(np.float32)
+    obs[:, :360] = np.maximum(obs[:, :360], (0.6 - H) / H)  # away from near-tied beams
+    obs[:8, :20] = (0.3 - H) / H  # some inside the new standoff
+    want = shield_numpy(obs, inner.run(None, {"obs": obs})[0], cfg, 360, H, 1.0, True)
+    got = outer.run(None, {"obs": obs})[0]
+    assert np.abs(got - want).max() < 1e-5
+    meta = outer.get_modelmeta().custom_metadata_map
+    assert "forestsim.shield_outer" in meta and "flightd.n_beams" in meta
+    Policy(out)  # the daemon loads it: same contract, same input and output names
