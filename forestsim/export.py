@@ -158,13 +158,7 @@ def export_onnx(model_path: str | Path | list, out_path: str | Path, world: Worl
         meta["forestsim.ensemble"] = json.dumps([str(p) for p in _as_list(model_path)])
     if shield is not None:
         meta["forestsim.shield"] = json.dumps(shield.to_dict())
-    del proto.metadata_props[:]
-    for k, v in meta.items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = k, v
-    proto.producer_name = "forestsim"
-    onnx.checker.check_model(proto)
-    onnx.save(proto, str(out))
+    _save(proto, meta, out)
     return contract
 
 
@@ -252,11 +246,18 @@ def reshield_onnx(src: str | Path, out: str | Path, shield: ShieldConfig) -> Pol
         inner_out, onnx.TensorProto.FLOAT, ["batch", 2]))
     meta["forestsim.shield_outer"] = json.dumps(shield.to_dict())
     meta["forestsim.reshielded_from"] = Path(src).name
-    del merged.metadata_props[:]
-    for k, v in meta.items():
-        entry = merged.metadata_props.add()
-        entry.key, entry.value = k, v
-    merged.producer_name = "forestsim"
-    onnx.checker.check_model(merged)
-    onnx.save(merged, str(out))
+    _save(merged, meta, out)
     return contract
+
+
+def _save(proto: Any, meta: dict[str, str], out: str | Path) -> None:
+    """Write ``proto`` with exactly ``meta`` as its metadata, after the checker."""
+    import onnx
+
+    del proto.metadata_props[:]
+    for k, v in meta.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = k, v
+    proto.producer_name = "forestsim"
+    onnx.checker.check_model(proto)
+    onnx.save(proto, str(out))

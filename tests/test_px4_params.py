@@ -22,7 +22,6 @@ import math
 import os
 import re
 import signal
-import socket
 import struct
 import subprocess
 import time
@@ -33,6 +32,7 @@ import pytest
 
 from flightd.app import TICK_S
 from flightd.config import EXAMPLE_CONFIG, GeofenceConfig, VehicleConfig
+from forestsim.sitl.real_px4 import instance_ports, udp_free
 
 ROOT = Path(__file__).resolve().parents[1]
 FIELD = ROOT / "px4" / "flightd.params"
@@ -319,21 +319,6 @@ def test_every_parameter_fits_the_builds_own_metadata(field, sitl):
     assert "MAV_1_MODE" in meta and "MAV_1_RATE" in meta
 
 
-def _udp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("0.0.0.0", port))
-        except OSError:
-            return False
-    return True
-
-
-def _instance_ports(n: int) -> list[int]:
-    # px4-rc.mavlink: GCS, onboard API (local/remote), payload, gimbal, SIH display links
-    return [18570 + n, 14580 + n, 14540 + n, 14280 + n, 14030 + n, 13030 + n, 13280 + n,
-            19450 + n, 19410 + n]
-
-
 def _stop(proc: subprocess.Popen) -> None:
     if proc.poll() is None:
         with contextlib.suppress(ProcessLookupError):
@@ -357,7 +342,8 @@ def test_a_booted_px4_holds_every_parameter_as_loaded(field, sitl, tmp_path):
     for p in wanted.values():
         if not BOARD_ONLY.match(p.name):
             env[f"PX4_PARAM_{p.name}"] = str(p.value)
-    free = [n for n in range(9, 0, -1) if all(_udp_free(port) for port in _instance_ports(n))]
+    free = [n for n in range(9, 0, -1)
+            if all(udp_free(port) for port in instance_ports(n).values())]
     if not free:
         pytest.skip("no PX4 instance 1-9 has all its UDP ports free")
     n = free[0]

@@ -69,6 +69,7 @@ __all__ = [
     "die_with_parent",
     "find_px4",
     "instance_ports",
+    "udp_free",
 ]
 
 #: Environment variable naming a PX4 SITL build: a directory holding ``bin/px4`` and ``etc/``.
@@ -131,10 +132,11 @@ def instance_ports(n: int) -> dict[str, int]:
     """The UDP ports PX4 instance ``n`` uses (its ``px4-rc.mavlink``)."""
     return {"offboard_remote": 14540 + n, "offboard_local": 14580 + n, "gcs": 18570 + n,
             "sih_remote": 19410 + n, "sih_local": 19450 + n, "payload": 14280 + n,
-            "gimbal": 13030 + n}
+            "payload_remote": 14030 + n, "gimbal": 13030 + n, "gimbal_remote": 13280 + n}
 
 
-def _udp_free(port: int) -> bool:
+def udp_free(port: int) -> bool:
+    """Nobody has bound UDP ``port`` (a bind without address reuse succeeds)."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         try:
             s.bind(("0.0.0.0", port))
@@ -144,7 +146,7 @@ def _udp_free(port: int) -> bool:
 
 
 def _busy_ports(n: int) -> list[int]:
-    return [p for p in instance_ports(n).values() if not _udp_free(p)]
+    return [p for p in instance_ports(n).values() if not udp_free(p)]
 
 
 @dataclass
