@@ -63,9 +63,10 @@ def fly_one(vehicle: str, k: int, a: argparse.Namespace, world) -> dict:
         first = next((m.t for m in f.world.vehicle.mode_log() if m.mode == "OFFBOARD"), None)
         est_err = None if vehicle == "virtual" else f.world.vehicle.estimate_errors()
         f.daemon.stop()
+        events = [f"{e['kind']}: {e['reason']}" for e in f.daemon.events()]
     return {"episode": k, **r, "reason": reason, "latency_ms": lat,
             "boot_to_offboard_s": None if first is None else first - t0,
-            "wall_s": time.monotonic() - t0, "estimate_error": est_err}
+            "wall_s": time.monotonic() - t0, "estimate_error": est_err, "daemon_events": events}
 
 
 def report(out: Path, a: argparse.Namespace) -> int:
