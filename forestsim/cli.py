@@ -131,6 +131,8 @@ def cmd_export(a: argparse.Namespace) -> int:
     for c in ckpts:
         if not c.exists():
             raise UserError(f"checkpoint not found: {c}")
+    if any(c.suffix == ".onnx" for c in ckpts):
+        return _reshield(a, ckpts)
     ckpt = ckpts[0]
     meta = _run_meta(ckpt)
     train_cfg: dict = meta.get("train", {})
@@ -146,6 +148,19 @@ def cmd_export(a: argparse.Namespace) -> int:
     print(f"exported {a.out}: {contract.n_beams} beams, {contract.decision_rate_hz:g} Hz, "
           f"max |torch - onnx| = {diff:.2e}")
     return 0 if diff <= 1e-5 else 1
+
+
+def _reshield(a: argparse.Namespace, files: list[Path]) -> int:
+    """``forestsim export POLICY.onnx --out NEW.onnx --shield-set ...``: one more shield."""
+    from forestsim.export import reshield_onnx
+    from forestsim.shield import ShieldConfig
+
+    if len(files) != 1:
+        raise UserError("an exported .onnx policy is re-shielded alone (one file, no .zip)")
+    shield = _overridden(ShieldConfig(), a.shield_set, "shield")
+    reshield_onnx(files[0], a.out, shield)
+    print(f"exported {a.out}: {files[0].name} followed by the shield {shield.to_dict()}")
+    return 0
 
 
 def cmd_render(a: argparse.Namespace) -> int:
@@ -217,7 +232,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     x = sub.add_parser("export", help="SB3 checkpoint(s) -> ONNX with the policy contract")
     x.add_argument("checkpoint", nargs="+",
-                   help="SB3 .zip; several = an ensemble (mean of their actions)")
+                   help="SB3 .zip; several = an ensemble (mean of their actions); or one "
+                        "exported .onnx policy, to append one more shield (--shield-set)")
     x.add_argument("--out", required=True)
     x.add_argument("--shield", action="store_true",
                    help="append the velocity shield (forestsim.shield) to the exported graph")

@@ -225,3 +225,18 @@ def test_a_reshielded_onnx_policy_is_the_old_one_then_the_new_shield(tmp_path):
     meta = outer.get_modelmeta().custom_metadata_map
     assert "forestsim.shield_outer" in meta and "flightd.n_beams" in meta
     Policy(out)  # the daemon loads it: same contract, same input and output names
+
+
+def test_export_of_an_onnx_policy_appends_the_shield_and_bad_keys_are_one_line(tmp_path, capsys):
+    from forestsim.cli import main
+
+    out = tmp_path / "r.onnx"
+    assert main(["export", "policies/forest_v2.onnx", "--out", str(out),
+                 "--shield-set", "repel_gain_per_s=4.0"]) == 0
+    import onnxruntime as ort
+
+    meta = ort.InferenceSession(str(out)).get_modelmeta().custom_metadata_map
+    assert '"repel_gain_per_s": 4.0' in meta["forestsim.shield_outer"]
+    assert main(["export", "policies/forest_v2.onnx", "--out", str(out),
+                 "--shield-set", "repel=4"]) == 2
+    assert "unknown shield parameter 'repel=4'" in capsys.readouterr().err
