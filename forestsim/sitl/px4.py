@@ -68,6 +68,8 @@ from pymavlink.dialects.v20 import common as mavlink
 __all__ = [
     "DEFAULT_PARAMS",
     "MODES",
+    "PX4_SIH_RESPONSE",
+    "PX4_SIH_STOCK_RESPONSE",
     "ModeChange",
     "PilotStep",
     "Px4Control",
@@ -315,6 +317,35 @@ def _clip_xy(vn: float, ve: float, lim: float) -> tuple[float, float]:
 
 
 # --- the vehicle model: pure logic with an explicit clock ---------------------------------------
+#: PX4's horizontal velocity response to flightd's body-velocity commands, fitted by
+#: ``tools/fit_px4_response.py`` against PX4 SITL SIH (quadrotor, EKF2 matched to SIH, the
+#: velocity-loop gains of ``px4/sitl_sih.params``: ``forestsim.sitl.real_px4.SITL_PARAMS``),
+#: flown through flightd's own vehicle adapter and command limiter: a first-order lag of
+#: 0.36 s seen 0.15 s late (the mean of the forward and left fits of two runs). No
+#: acceleration limit showed: a raw 1.5 m/s step peaks at ~2.5 m/s², what the lag gives.
+#: The virtual vehicle adds no delay of its own (measured by the same tool). Pass it to
+#: :class:`Px4Model`, :class:`VirtualPX4` or :class:`Px4Process` (``**PX4_SIH_RESPONSE``);
+#: their own defaults are the plain 0.3 s lag the rest of the SITL was built and measured with.
+PX4_SIH_RESPONSE: dict[str, float] = {
+    "tau_s": 0.36,
+    "delay_s": 0.15,
+    "max_acc_m_s2": 0.0,
+    "slow_tau_s": 0.0,
+    "slow_frac": 0.0,
+}
+#: The same fit with PX4's stock velocity-loop gains (``MPC_XY_VEL_P_ACC`` 1.8,
+#: ``MPC_XY_VEL_I_ACC`` 0.4) against SIH's linear drag: 0.24 s late, 64 % of it a lag of
+#: 0.25 s and 36 % a lag of 7.6 s (a PI loop against drag; ~80 % of a command after 3 s).
+#: Two runs agreed to 0.013 m/s RMS.
+PX4_SIH_STOCK_RESPONSE: dict[str, float] = {
+    "tau_s": 0.25,
+    "delay_s": 0.24,
+    "max_acc_m_s2": 0.0,
+    "slow_tau_s": 7.6,
+    "slow_frac": 0.36,
+}
+
+
 class Px4Model:
     """PX4-like mode logic and kinematics, driven by explicit times (no sockets, no threads).
 
@@ -333,6 +364,10 @@ class Px4Model:
         ned: tuple[float, float, float] = (0.0, 0.0, 0.0),
         params: dict[str, float] | None = None,
         tau_s: float = 0.3,
+        delay_s: float = 0.0,
+        max_acc_m_s2: float = 0.0,
+        slow_tau_s: float = 0.0,
+        slow_frac: float = 0.0,
         offboard_min_stream_s: float = 1.0,
         home: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
         heartbeat_on_change: bool = True,
@@ -343,7 +378,25 @@ class Px4Model:
             if k not in self.params:
                 raise ValueError(f"unknown parameter {k!r} (known: {', '.join(self.params)})")
             self.params[k] = float(v)
+        for name, v in (
+            ("tau_s", tau_s),
+            ("delay_s", delay_s),
+            ("max_acc_m_s2", max_acc_m_s2),
+            ("slow_tau_s", slow_tau_s),
+            ("slow_frac", slow_frac),
+        ):
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if slow_frac > 1:
+            raise ValueError(f"slow_frac must be in [0, 1], got {slow_frac!r}")
         self.tau_s = float(tau_s)
+        self.delay_s = float(delay_s)
+        self.max_acc_m_s2 = float(max_acc_m_s2)
+        self.slow_tau_s = float(slow_tau_s)
+        self.slow_frac = float(slow_frac) if slow_tau_s > 0 else 0.0
+        self._targets: deque[tuple[float, tuple[float, float, float, float]]] = deque()
+        # the horizontal velocity's fast and slow parts (north, east); vn/ve are their blend
+        self._v_fast = self._v_slow = self._v_out = (0.0, 0.0)
         self.offboard_min_stream_s = float(offboard_min_stream_s)
         self.home = home
         self.heartbeat_on_change = heartbeat_on_change
@@ -614,12 +667,14 @@ class Px4Model:
             elif self.rtl_phase == "return" and math.hypot(self.n, self.e) < 0.5:
                 self.rtl_phase = "land"
         # kinematics
-        vn_t, ve_t, vd_t, yr_t = self._target()
+        if (self.vn, self.ve) != self._v_out:  # set from outside (a reset, a crash)
+            self._v_fast = self._v_slow = self._v_out = (self.vn, self.ve)
+            self._targets.clear()  # the response starts afresh
+        vn_t, ve_t, vd_t, yr_t = self._delayed(now, self._target())
         vn_t, ve_t = _clip_xy(vn_t, ve_t, p["MPC_XY_VEL_MAX"])
         vd_t = max(-p["MPC_Z_VEL_MAX_UP"], min(p["MPC_Z_VEL_MAX_DN"], vd_t))
         a = 1.0 - math.exp(-dt / self.tau_s) if self.tau_s > 0 else 1.0
-        self.vn += a * (vn_t - self.vn)
-        self.ve += a * (ve_t - self.ve)
+        self._horizontal(vn_t, ve_t, a, dt)
         self.vd += a * (vd_t - self.vd)
         self.yaw_rate += (1.0 - math.exp(-dt / 0.15)) * (yr_t - self.yaw_rate)
         self.n += self.vn * dt
@@ -647,6 +702,53 @@ class Px4Model:
             and now - self.ground_since >= p["COM_DISARM_LAND"]
         ):
             self.set_armed(False, "auto disarm after landing")
+
+    def _horizontal(self, vn_t: float, ve_t: float, a: float, dt: float) -> None:
+        """One step of the horizontal velocity: ``1 − slow_frac`` of it lags the target with
+        ``tau_s``, ``slow_frac`` with ``slow_tau_s``; the change is limited to
+        ``max_acc_m_s2``."""
+        f = self.slow_frac
+        fn, fe = self._v_fast
+        fn, fe = fn + a * (vn_t - fn), fe + a * (ve_t - fe)
+        sn, se = self._v_slow
+        if f > 0:
+            b = 1.0 - math.exp(-dt / self.slow_tau_s)
+            sn, se = sn + b * (vn_t - sn), se + b * (ve_t - se)
+        dvn, dve = (1 - f) * fn + f * sn - self.vn, (1 - f) * fe + f * se - self.ve
+        if self.max_acc_m_s2 > 0:
+            lim = self.max_acc_m_s2 * dt
+            k = math.hypot(dvn, dve)
+            if k > lim:  # scale both parts' changes alike
+                k = lim / k
+                fn, fe = (
+                    self._v_fast[0] + k * (fn - self._v_fast[0]),
+                    self._v_fast[1] + k * (fe - self._v_fast[1]),
+                )
+                sn, se = (
+                    self._v_slow[0] + k * (sn - self._v_slow[0]),
+                    self._v_slow[1] + k * (se - self._v_slow[1]),
+                )
+                dvn, dve = dvn * k, dve * k
+        self._v_fast, self._v_slow = (fn, fe), (sn, se)
+        self.vn += dvn
+        self.ve += dve
+        self._v_out = (self.vn, self.ve)
+
+    def _delayed(self, now: float, target: tuple[float, float, float, float]):
+        """The target as it was ``delay_s`` ago (linear between physics steps)."""
+        if self.delay_s <= 0:
+            return target
+        hist = self._targets
+        hist.append((now, target))
+        t_q = now - self.delay_s
+        while len(hist) >= 2 and hist[1][0] <= t_q:
+            hist.popleft()
+        t_a, a = hist[0]
+        if t_q <= t_a or len(hist) < 2:
+            return a
+        t_b, b = hist[1]
+        w = (t_q - t_a) / (t_b - t_a) if t_b > t_a else 1.0
+        return tuple(x + w * (y - x) for x, y in zip(a, b))
 
     def _check_geofence(self) -> None:
         p = self.params
@@ -992,6 +1094,10 @@ class VirtualPX4:
         ned: tuple[float, float, float] = (0.0, 0.0, 0.0),
         params: dict[str, float] | None = None,
         tau_s: float = 0.3,
+        delay_s: float = 0.0,
+        max_acc_m_s2: float = 0.0,
+        slow_tau_s: float = 0.0,
+        slow_frac: float = 0.0,
         offboard_min_stream_s: float = 1.0,
         physics_hz: float = 50.0,
         sysid: int = 1,
@@ -1011,6 +1117,10 @@ class VirtualPX4:
             ned=ned,
             params=params,
             tau_s=tau_s,
+            delay_s=delay_s,
+            max_acc_m_s2=max_acc_m_s2,
+            slow_tau_s=slow_tau_s,
+            slow_frac=slow_frac,
             offboard_min_stream_s=offboard_min_stream_s,
         )
         self._mav_out = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
@@ -1273,6 +1383,10 @@ class Px4Process:
         params: dict[str, float] | None = None,
         yaw_deg: float = 0.0,
         tau_s: float = 0.3,
+        delay_s: float = 0.0,
+        max_acc_m_s2: float = 0.0,
+        slow_tau_s: float = 0.0,
+        slow_frac: float = 0.0,
         startup_timeout_s: float = 15.0,
         python: str = sys.executable,
     ) -> None:
@@ -1290,6 +1404,14 @@ class Px4Process:
             repr(float(yaw_deg)),
             "--tau",
             repr(float(tau_s)),
+            "--delay",
+            repr(float(delay_s)),
+            "--max-acc",
+            repr(float(max_acc_m_s2)),
+            "--slow-tau",
+            repr(float(slow_tau_s)),
+            "--slow-frac",
+            repr(float(slow_frac)),
         ]
         if script:
             cmd += ["--script", script]
@@ -1419,6 +1541,23 @@ def main(argv: list[str] | None = None) -> int:
         help="set a PX4 parameter (repeatable)",
     )
     ap.add_argument("--tau", type=float, default=0.3, help="velocity lag time constant, s")
+    ap.add_argument("--delay", type=float, default=0.0, help="velocity response delay, s")
+    ap.add_argument(
+        "--max-acc", type=float, default=0.0, help="horizontal acceleration limit, m/s² (0: none)"
+    )
+    ap.add_argument(
+        "--slow-tau", type=float, default=0.0, help="slow part of the horizontal lag, s (0: none)"
+    )
+    ap.add_argument(
+        "--slow-frac", type=float, default=0.0, help="fraction of the response that is slow"
+    )
+    ap.add_argument(
+        "--response",
+        choices=("sih", "sih-stock"),
+        default=None,
+        help="PX4 SITL SIH's fitted response (PX4_SIH_RESPONSE / PX4_SIH_STOCK_RESPONSE) "
+        "instead of the above",
+    )
     ap.add_argument("--duration", type=float, default=0.0, help="exit after this many s (0 = run)")
     args = ap.parse_args(argv)
     params: dict[str, float] = {}
@@ -1438,7 +1577,17 @@ def main(argv: list[str] | None = None) -> int:
             script=args.script,
             yaw_deg=args.yaw_deg,
             params=params,
-            tau_s=args.tau,
+            **(
+                {"sih": PX4_SIH_RESPONSE, "sih-stock": PX4_SIH_STOCK_RESPONSE}[args.response]
+                if args.response
+                else {
+                    "tau_s": args.tau,
+                    "delay_s": args.delay,
+                    "max_acc_m_s2": args.max_acc,
+                    "slow_tau_s": args.slow_tau,
+                    "slow_frac": args.slow_frac,
+                }
+            ),
         )
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
