@@ -166,11 +166,11 @@ def _step_response(m: Px4Model, t: float, speed: float, seconds: float) -> F.Seg
 
 
 def _fit_as_fitted(seg: F.Segment, response: dict) -> dict:
-    """The model PX4's fit chose: lag + delay, or two lags with the slow one as fitted."""
+    """The model PX4's fit chose: lag + delay (+ limit), or two lags, the slow one as fitted."""
     if response["slow_frac"] > 0:
         slow = (response["slow_tau_s"], response["slow_frac"])
         return F.fit_models([seg], ("2lag+delay",), slow=slow)["2lag+delay"]
-    return F.fit_models([seg], ("lag+delay",))["lag+delay"]
+    return F.fit_models([seg], ("lag+delay+acc",))["lag+delay+acc"]
 
 
 @pytest.mark.parametrize("response", [PX4_SIH_RESPONSE, PX4_SIH_STOCK_RESPONSE],
@@ -181,6 +181,8 @@ def test_the_model_with_a_fitted_response_has_its_delay_and_lag(response):
     fit = _fit_as_fitted(seg, response)
     assert fit["delay_s"] == pytest.approx(response["delay_s"], abs=0.015)
     assert fit["tau_s"] == pytest.approx(response["tau_s"], rel=0.1)
+    assert fit["max_acc_m_s2"] == (pytest.approx(response["max_acc_m_s2"], rel=0.05)
+                                   if response["max_acc_m_s2"] else None)
     assert fit["rms_m_s"] < 0.01
     # nothing moves before the delay; after 3 s the slow part (if any) still holds back
     t_rel = seg.t - seg.t[0]
@@ -239,6 +241,7 @@ def test_virtual_px4_flown_by_flightd_responds_with_the_fitted_delay_and_lag():
     fit = _fit_as_fitted(seg, PX4_SIH_RESPONSE)
     assert fit["delay_s"] == pytest.approx(PX4_SIH_RESPONSE["delay_s"], abs=0.03)
     assert fit["tau_s"] == pytest.approx(PX4_SIH_RESPONSE["tau_s"], rel=0.2)
+    assert fit["max_acc_m_s2"] == pytest.approx(PX4_SIH_RESPONSE["max_acc_m_s2"], rel=0.15)
     assert fit["rms_m_s"] < 0.02
     cmds = [r for r in rec.rows if r[1] == "command"]
     assert max(r[2] for r in cmds) == pytest.approx(1.0) and all(r[3] == 0.0 for r in cmds)

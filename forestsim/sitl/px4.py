@@ -321,15 +321,16 @@ def _clip_xy(vn: float, ve: float, lim: float) -> tuple[float, float]:
 #: ``tools/fit_px4_response.py`` against PX4 SITL SIH (quadrotor, EKF2 matched to SIH, the
 #: velocity-loop gains of ``px4/sitl_sih.params``: ``forestsim.sitl.real_px4.SITL_PARAMS``),
 #: flown through flightd's own vehicle adapter and command limiter: a first-order lag of
-#: 0.36 s seen 0.15 s late (the mean of the forward and left fits of two runs). No
-#: acceleration limit showed: a raw 1.5 m/s step peaks at ~2.5 m/s², what the lag gives.
-#: The virtual vehicle adds no delay of its own (measured by the same tool). Pass it to
+#: 0.35 s seen 0.17 s late, its change limited to 2.1 m/s² (the means of the forward and left
+#: fits of three runs; spread ±0.06 s in the delay, ±0.09 s in the lag). The limit only acts
+#: on steps far above flightd's own 0.6 m/s² (raw steps peaked at 1.9–2.6 m/s²). The virtual
+#: vehicle adds no delay of its own (measured by the same tool). Pass it to
 #: :class:`Px4Model`, :class:`VirtualPX4` or :class:`Px4Process` (``**PX4_SIH_RESPONSE``);
 #: their own defaults are the plain 0.3 s lag the rest of the SITL was built and measured with.
 PX4_SIH_RESPONSE: dict[str, float] = {
-    "tau_s": 0.36,
-    "delay_s": 0.15,
-    "max_acc_m_s2": 0.0,
+    "tau_s": 0.35,
+    "delay_s": 0.17,
+    "max_acc_m_s2": 2.1,
     "slow_tau_s": 0.0,
     "slow_frac": 0.0,
 }
