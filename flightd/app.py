@@ -186,15 +186,18 @@ class DryRunVehicle:
     """A simulated, already flying drone. Never talks to anything.
 
     Its pilot selects OFFBOARD once setpoints have streamed for ``pilot_engage_after_s``
-    (PX4's rule), once; mode requests are obeyed at once; commanded velocities are integrated
-    (first-order, like a velocity-controlled multicopter) while in OFFBOARD.
+    (default: half a second past the supervisor's ``safety.pilot_switch_after_s``, before
+    which an OFFBOARD is taken for PX4's own), once; mode requests are obeyed at once;
+    commanded velocities are integrated (first-order, like a velocity-controlled
+    multicopter) while in OFFBOARD.
     """
 
-    def __init__(self, cfg: Config, *, pilot_engage_after_s: float = 1.0,
+    def __init__(self, cfg: Config, *, pilot_engage_after_s: float | None = None,
                  rate_hz: float = 20.0, clock: Callable[[], float] = time.monotonic) -> None:
         self.clock = clock
         self.rate_hz = rate_hz
-        self.engage_after = pilot_engage_after_s
+        self.engage_after = (cfg.safety.pilot_switch_after_s + 0.5
+                             if pilot_engage_after_s is None else pilot_engage_after_s)
         self.auto = cfg.vehicle.engagement == "auto"
         self.s = SimState(down_m=-cfg.vehicle.target_altitude_m, t=clock())
         self.cmd = (0.0, 0.0, 0.0, 0.0)

@@ -80,7 +80,8 @@ def test_sink_sends_setpoints_and_requests_but_nothing_for_none() -> None:
 
 def test_dry_run_vehicle_pilot_engages_after_stream_and_integrates() -> None:
     clock = [0.0]
-    veh = DryRunVehicle(defaults(), clock=lambda: clock[0])
+    assert DryRunVehicle(defaults()).engage_after == defaults().safety.pilot_switch_after_s + 0.5
+    veh = DryRunVehicle(defaults(), pilot_engage_after_s=1.0, clock=lambda: clock[0])
     assert veh._advance().flight_mode == "POSCTL"
     asyncio.run(veh.set_velocity_body_flu(1.0, 0.0, 0.0, 0.0))
     clock[0] = 0.5

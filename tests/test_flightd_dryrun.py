@@ -43,10 +43,11 @@ def test_shipped_recording_through_shipped_policy() -> None:
 
 
 def test_real_time_pace_runs_the_task_group() -> None:
-    r = flightd("--dry-run", "--max-revolutions", "22", "--json")
+    r = flightd("--dry-run", "--max-revolutions", "35", "--json")
     s = summary(r)
-    assert s["revolutions"] == 22 and s["wall_s"] >= 1.5  # paced at 10 Hz
-    assert s["policy_commands"] > 0  # the simulated pilot engaged after 1 s of hover stream
+    assert s["revolutions"] == 35 and s["wall_s"] >= 2.8  # paced at 10 Hz
+    # the simulated pilot engaged after 2.5 s of hover stream (pilot_switch_after_s + 0.5)
+    assert s["policy_commands"] > 0
 
 
 def write_forest_bag(path: Path, n: int = 40) -> Path:

@@ -236,7 +236,8 @@ def test_pilot_engagement_and_the_fault_suite_on_one_flight(make_flight):
     # 1. RC override by the sticks (COM_RC_OVERRIDE bit 1)
     t0 = time.monotonic()
     v.pilot("sticks", "2")
-    t_m = safe_after(t0, 1.0, "stick override", ("POSCTL",))
+    # PX4's own reaction (RC processing, its 1 Hz heartbeat) is not flightd's: 3 s
+    t_m = safe_after(t0, 3.0, "stick override", ("POSCTL",))
     time.sleep(2.5)
     assert not _offboard_entries(f, t_m)
     assert not [s for s in v.setpoints(t_m + 1.0 + SLACK_S) if _moving(s)]
