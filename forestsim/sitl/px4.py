@@ -5,7 +5,7 @@ mavsdk library — not a mock of mavsdk — and the forest SITL needs a vehicle 
 the daemon's velocity setpoints with a PX4-like lag. Real PX4 SITL needs Gazebo and a build tree;
 this needs pymavlink and a few milliseconds of CPU per second.
 
-What it does (see ``/work/shared/reference/mavsdk.md`` §5-6 for the PX4 facts it mimics):
+What it does (the PX4 behaviour it mimics is that of PX4 v1.14+ offboard control):
 
 * Like PX4 SITL it *sends* to ``host:port`` (default ``127.0.0.1:14540``) from its own socket;
   the client listens with ``udpin://0.0.0.0:<port>`` and replies to the vehicle's source port.
