@@ -15,13 +15,11 @@ overrides, reading every parameter back over its ground-station link.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import lzma
 import math
 import os
 import re
-import signal
 import struct
 import subprocess
 import time
@@ -32,7 +30,7 @@ import pytest
 
 from flightd.app import TICK_S
 from flightd.config import EXAMPLE_CONFIG, GeofenceConfig, VehicleConfig
-from forestsim.sitl.real_px4 import instance_ports, udp_free
+from forestsim.sitl.real_px4 import instance_ports, stop_process_group, udp_free
 
 ROOT = Path(__file__).resolve().parents[1]
 FIELD = ROOT / "px4" / "flightd.params"
@@ -320,15 +318,7 @@ def test_every_parameter_fits_the_builds_own_metadata(field, sitl):
 
 
 def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(3.0)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(3.0)
+    stop_process_group(proc, 3.0)
 
 
 def test_a_booted_px4_holds_every_parameter_as_loaded(field, sitl, tmp_path):

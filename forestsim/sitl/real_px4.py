@@ -69,6 +69,7 @@ __all__ = [
     "die_with_parent",
     "find_px4",
     "instance_ports",
+    "stop_process_group",
     "udp_free",
 ]
 
@@ -295,16 +296,8 @@ class RealPX4:
         """Stop PX4 (SIGTERM, then SIGKILL, to its process group), the threads, the sockets;
         delete the working directory. Idempotent."""
         self._stop.set()
-        p = self.proc
-        if p is not None and p.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGTERM)
-            try:
-                p.wait(5.0)
-            except subprocess.TimeoutExpired:
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(p.pid, signal.SIGKILL)
-                p.wait(5.0)
+        if self.proc is not None:
+            stop_process_group(self.proc)
         for th in self._threads:
             th.join(timeout=2.0)
         self._threads = []
@@ -719,6 +712,21 @@ class RealPX4:
         """(time, MAV_CMD, MAV_RESULT) of every COMMAND_ACK PX4 sent flightd."""
         with self._lock:
             return list(self._px4_acks)
+
+
+def stop_process_group(proc: subprocess.Popen, timeout_s: float = 5.0) -> None:
+    """SIGTERM to the child's process group, SIGKILL if it is still there after
+    ``timeout_s``; reaped either way (PX4 runs its modules as threads of its own group)."""
+    if proc.poll() is not None:
+        return
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGTERM)
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout_s)
 
 
 def die_with_parent() -> None:
