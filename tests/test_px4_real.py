@@ -224,13 +224,18 @@ def test_pilot_engagement_and_the_fault_suite_on_one_flight(make_flight):
     time.sleep(1.5)
     stale, hover = 0.3, 1.0  # flightd's lidar.stale_timeout_s and safety.fault_hover_s
 
-    def safe_after(t0: float, deadline_s: float, what: str, modes=("HOLD",)) -> float:
+    def safe_after(t0: float, deadline_s: float, what: str, modes=("HOLD",),
+                   moving_s: float | None = None) -> float:
+        """PX4 in a safe mode within ``deadline_s`` (+ slack); with ``moving_s``, flightd's
+        last moving setpoint within that (+ slack)."""
         m = _mode_change(f, t0, deadline_s + 4.0, what)
         last = max((s.t for s in v.setpoints(t0) if _moving(s)), default=t0)
         print(f"{what}: {m.mode} {m.t - t0:.2f} s after the fault; last moving setpoint "
               f"{last - t0:.2f} s after it")
         assert m.mode in modes, (what, m)
         assert m.t - t0 <= deadline_s + SLACK_S, (what, m.t - t0)
+        if moving_s is not None:
+            assert last - t0 <= moving_s + SLACK_S, (what, "moving setpoint", last - t0)
         return m.t
 
     # 1. RC override by the sticks (COM_RC_OVERRIDE bit 1)
@@ -250,7 +255,9 @@ def test_pilot_engagement_and_the_fault_suite_on_one_flight(make_flight):
         _flip_and_fly(f)
         t0 = time.monotonic()
         fault()
-        t_m = safe_after(t0, stale + hover + 0.5, "LiDAR fault")
+        # flightd: hover within stale + one revolution; PX4: HOLD after flightd's hover
+        # time and request, seen at PX4's next 1 Hz heartbeat
+        t_m = safe_after(t0, stale + hover + 1.0 + 0.5, "LiDAR fault", moving_s=stale + 0.3)
         time.sleep(1.0)
         clear()
         time.sleep(2.5)
