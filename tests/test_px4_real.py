@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 
 import pytest
 
@@ -73,23 +72,6 @@ def _flip_and_fly(flight: Flight, seconds: float = 1.5) -> float:
     assert any(_moving(s) for s in flight.world.vehicle.setpoints(m.t)), \
         "the policy never commanded a velocity"
     return m.t
-
-
-@pytest.fixture
-def make_flight(tmp_path: Path):
-    flights: list[Flight] = []
-
-    def make(opts: SitlOptions, plan: PilotPlan | None = None, **kw) -> Flight:
-        f = Flight(opts, plan, workdir=tmp_path / f"flight{len(flights)}", **kw)
-        f.workdir.mkdir(parents=True, exist_ok=True)
-        flights.append(f)
-        return f.start()
-
-    try:
-        yield make
-    finally:
-        for f in flights:
-            f.stop()
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -173,7 +155,7 @@ def test_auto_engages_after_the_takeoff_when_started_before_px4_boots(make_fligh
 
 
 @needs_px4
-def test_auto_engages_a_px4_already_flying_and_survives_an_offboard_refusal(make_flight):
+def test_auto_engages_a_px4_already_flying_and_survives_an_offboard_refusal():
     # PX4 is hovering before flightd starts (a daemon restart in the air). First every
     # setpoint is lost on the way, so PX4 refuses OFFBOARD; flightd keeps hovering and
     # retrying and PX4 holds. Then the link heals and flightd engages; the pilot's mode

@@ -54,23 +54,6 @@ def _engage_and_fly(flight: Flight, seconds: float = 2.0) -> float:
     return t_engaged
 
 
-@pytest.fixture
-def make_flight(tmp_path: Path):
-    flights: list[Flight] = []
-
-    def make(opts: SitlOptions, plan: PilotPlan | None = None, **kw) -> Flight:
-        f = Flight(opts, plan, workdir=tmp_path / f"flight{len(flights)}", **kw)
-        f.workdir.mkdir(parents=True, exist_ok=True)
-        flights.append(f)
-        return f.start()
-
-    try:
-        yield make
-    finally:
-        for f in flights:
-            f.stop()
-
-
 def test_forest_flight_reaches_the_goal(make_flight):
     # telemetry on, Zenoh in peer mode with nobody to talk to (the field without a laptop)
     f = make_flight(_opts(goal=10.0), PilotPlan(engagement="pilot"), telemetry=True)
