@@ -252,7 +252,8 @@ def test_pilot_engagement_and_the_fault_suite_on_one_flight(make_flight):
     engaged_before = [e["kind"] for e in f.daemon.events()].count("engaged")
     t0 = time.monotonic()
     f.world.set_link(False)
-    t_m = safe_after(t0, 1.0 + 0.5, "offboard-loss failsafe", ("POSCTL",))
+    # COM_OF_LOSS_T, then the mode seen at PX4's next 1 Hz heartbeat
+    t_m = safe_after(t0, 1.0 + 1.0, "offboard-loss failsafe", ("POSCTL",))
     time.sleep(3.0 - (time.monotonic() - t0))
     t_up = time.monotonic()
     f.world.set_link(True)
@@ -268,7 +269,7 @@ def test_pilot_engagement_and_the_fault_suite_on_one_flight(make_flight):
     _flip_and_fly(f)
     t0 = time.monotonic()
     f.daemon.kill()
-    safe_after(t0, 1.0 + 0.5, "failsafe after the daemon died", ("POSCTL",))
+    safe_after(t0, 1.0 + 1.0, "failsafe after the daemon died", ("POSCTL",))
     f.start_daemon()
     f.wait_daemon_ready()
     t_new = time.monotonic()
