@@ -37,6 +37,13 @@ class Velocity:
 ZERO = Velocity()
 
 
+def lag_alpha(dt: float, tau_s: float) -> float:
+    """The per-step gain of a first-order lag, ``v += lag_alpha(dt, tau) * (target - v)``;
+    exact for a target held over the step (``tau_s <= 0``: no lag). The one lag of the
+    dry-run vehicle, the virtual PX4 and the simulator's kernel (which compiles it)."""
+    return 1.0 - math.exp(-dt / tau_s) if tau_s > 0 else 1.0
+
+
 def limit_speed(forward: float, left: float, max_speed: float) -> tuple[float, float]:
     """Scale a horizontal vector down (keeping its direction) to at most ``max_speed``."""
     speed = math.hypot(forward, left)
