@@ -43,6 +43,7 @@ try:
 except ImportError as exc:  # pragma: no cover - numba is in the sim extra
     raise ImportError("forestsim needs numba (pip install -e '.[sim]')") from exc
 
+from flightd.control import lag_alpha
 from forestsim.raycast import _cast_world
 
 RUNNING, SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3, 4
@@ -149,6 +150,9 @@ class Estimate(NamedTuple):
 
 def _jit(fn):
     return numba.njit(cache=True, nogil=True)(fn)
+
+
+_lag_alpha = _jit(lag_alpha)  # the daemon's first-order lag, compiled
 
 
 @_jit
@@ -540,7 +544,7 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
         rqx *= p.max_speed / nrm
         rqy *= p.max_speed / nrm
     tau = s.tau_s[i]
-    alpha = 1.0 - math.exp(-dt / max(tau, 1e-9)) if tau > 0 else 1.0
+    alpha = _lag_alpha(dt, tau)
     ch, sh = 1.0, 0.0  # the heading error's rotation: command frame → true body frame
     for k in range(p.action_repeat):
         if s.outcome[i] != RUNNING:
