@@ -1,4 +1,5 @@
-"""tools/fit_px4_response.py and the virtual PX4's fitted response.
+"""The response fit (forestsim.sitl.response_fit, tools/fit_px4_response.py) and the virtual
+PX4's fitted response.
 
 The fit must recover a known delay, lag and acceleration limit (and the two-lag shape) from
 synthetic traces made the way the tool flies them — flightd's limiter at 10 Hz with send
@@ -11,8 +12,8 @@ vehicle adapter (MAVSDK) and the tool's own flight loop.
 from __future__ import annotations
 
 import asyncio
-import importlib.util
 import math
+import subprocess
 import sys
 from pathlib import Path
 
@@ -22,13 +23,11 @@ from pymavlink.dialects.v20 import common as mavlink
 from vehicle_helpers import free_udp_port, wait_state
 
 from flightd.control import limit_acceleration
+from forestsim.sitl import response_fit as F
 from forestsim.sitl.px4 import PX4_SIH_RESPONSE, PX4_SIH_STOCK_RESPONSE, Px4Model, VirtualPX4
+from forestsim.sitl.response_flight import fly
 
-_PATH = Path(__file__).resolve().parents[1] / "tools" / "fit_px4_response.py"
-_spec = importlib.util.spec_from_file_location("fit_px4_response", _PATH)
-F = importlib.util.module_from_spec(_spec)
-sys.modules["fit_px4_response"] = F
-_spec.loader.exec_module(F)
+_TOOL = Path(__file__).resolve().parents[1] / "tools" / "fit_px4_response.py"
 
 
 
@@ -231,7 +230,7 @@ def test_virtual_px4_flown_by_flightd_responds_with_the_fitted_delay_and_lag():
                 await v.start_offboard()
                 await wait_state(v, lambda s: s.flight_mode == "OFFBOARD", 3.0)
                 exp = F.Experiment("forward", "raw", 1.0, hold_s=2.5, settle_s=0.3)
-                return await F.fly(v, px4, [exp], max_speed=1.5, max_acc=0.6, say=lambda _: 0)
+                return await fly(v, px4, [exp], max_speed=1.5, max_acc=0.6, say=lambda _: 0)
             finally:
                 await v.close()
 
@@ -245,3 +244,15 @@ def test_virtual_px4_flown_by_flightd_responds_with_the_fitted_delay_and_lag():
     assert fit["rms_m_s"] < 0.02
     cmds = [r for r in rec.rows if r[1] == "command"]
     assert max(r[2] for r in cmds) == pytest.approx(1.0) and all(r[3] == 0.0 for r in cmds)
+
+
+def test_the_tool_refuses_a_missing_earlier_run_in_one_line(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, str(_TOOL), "--out", str(tmp_path / "out"),
+         "--from-traces", str(tmp_path / "missing")],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == [
+        f"fit_px4_response: error: --from-traces {tmp_path / 'missing'}: no traces.csv there"
+    ]
