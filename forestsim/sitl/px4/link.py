@@ -9,6 +9,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterable
+from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -21,9 +22,10 @@ class VirtualPX4:
     """A :class:`Px4Model` on a UDP socket, run by a background thread at ``physics_hz``.
 
     ``port``/``host`` is where the client listens (PX4 SITL convention: the vehicle sends to
-    127.0.0.1:14540). ``response`` (``tau_s``, ``delay_s``, ``max_acc_m_s2``, ``slow_tau_s``,
-    ``slow_frac``) is the velocity response, passed to :class:`Px4Model` (e.g.
-    ``**PX4_SIH_RESPONSE``). Accessors return consistent snapshots; they are safe from any thread.
+    127.0.0.1:14540). The other keywords go to :class:`Px4Model`: the start (``yaw_deg``,
+    ``ned``), ``params``, ``offboard_min_stream_s`` and the velocity response (``tau_s``,
+    ``delay_s``, ``max_acc_m_s2``, ``slow_tau_s``, ``slow_frac``; e.g. ``**PX4_SIH_RESPONSE``).
+    Accessors return consistent snapshots; they are safe from any thread.
     """
 
     def __init__(
@@ -32,15 +34,11 @@ class VirtualPX4:
         host: str = "127.0.0.1",
         *,
         script: str | Iterable[PilotStep] = (),
-        yaw_deg: float = 0.0,
-        ned: tuple[float, float, float] = (0.0, 0.0, 0.0),
-        params: dict[str, float] | None = None,
-        offboard_min_stream_s: float = 1.0,
         physics_hz: float = 50.0,
         sysid: int = 1,
         compid: int = 1,
         clock: Callable[[], float] = time.monotonic,
-        **response: float,
+        **model: Any,
     ) -> None:
         if not 0 < int(port) < 65536:
             raise ValueError(f"port must be 1..65535, got {port}")
@@ -48,15 +46,7 @@ class VirtualPX4:
         self.target = (host, int(port))
         self.clock = clock
         self.physics_hz = float(physics_hz)
-        self.model = Px4Model(
-            now=clock(),
-            script=steps,
-            yaw_deg=yaw_deg,
-            ned=ned,
-            params=params,
-            offboard_min_stream_s=offboard_min_stream_s,
-            **response,
-        )
+        self.model = Px4Model(now=clock(), script=steps, **model)
         self._mav_out = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self._mav_in = mavlink.MAVLink(None)
         self._mav_in.robust_parsing = True
