@@ -1,12 +1,10 @@
 """The scripted pilot of a SITL flight: what a safety pilot does with the RC transmitter.
 
-Why a separate module: every SITL flight starts the same way (arm, take off, hand over to
-the daemon) and the fault tests differ only in what the pilot does later (deflect the
-sticks, flip the mode switch). :class:`PilotPlan` says that in words and turns it into the
-virtual PX4's script language (``forestsim.sitl.px4.parse_script``: ``ACTION[:ARG]@WHEN``,
-WHEN in seconds after start or after an event — ``armed``, ``airborne``, ``offboard``).
+Every SITL flight starts the same way (arm, take off, hand over to the daemon) and the fault
+tests differ only in what the pilot does later, so :class:`PilotPlan` says that in words and
+turns it into the virtual PX4's script language (``forestsim.sitl.px4.parse_script``).
 
-Engagement, as on the real drone (``flightd`` issue 4 §4):
+Engagement, as on the real drone:
 
 * ``pilot`` (flightd's default): the pilot arms, takes off and, ``offboard_after_s`` after
   lift-off, flips the mode switch to OFFBOARD. The daemon streams hover setpoints from
