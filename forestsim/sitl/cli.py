@@ -5,7 +5,7 @@
     forestsim sitl demo                       # fly the shipped policy through forest 0/0
     forestsim sitl demo --seed 3 --json       # last stdout line: the verdict as JSON
     forestsim sitl demo --render flight.png   # and a picture of the path
-    forestsim sitl world --seed 3             # only the world: run flightd yourself
+    forestsim sitl world --engagement auto --write-config f.yaml   # then: flightd -c f.yaml
     forestsim sitl demo --px4 real            # PX4 SITL itself ($PX4_SITL_DIR or --px4-dir)
 
 ``forestsim.cli`` calls :func:`add_sitl_parser` to add these subcommands.
@@ -161,7 +161,9 @@ def add_sitl_parser(sub: argparse._SubParsersAction) -> None:
     w = ss.add_parser("world", help="run the world only (virtual PX4 + RPLIDAR); prints a "
                                     "ready line with the pty, the UDP port and a control port")
     _common(w)
-    w.add_argument("--engagement", choices=["pilot", "auto"], default="pilot")
+    w.add_argument("--engagement", choices=["pilot", "auto"], default="pilot",
+                   help="pilot: the scripted pilot flips to OFFBOARD soon after lift-off, "
+                        "accepted only if flightd streams by then; auto: flightd requests it")
     w.add_argument("--script", help="pilot script instead of the standard one, e.g. "
                                     "'arm@0.5,takeoff:2.5@1,offboard@airborne+3'")
     w.add_argument("--no-pilot", action="store_true", help="no scripted pilot at all")
