@@ -4,7 +4,7 @@ Usage::
 
     proto = LidarProtocol()
     port.write(proto.send(protocol.get_info()))
-    proto.receive_data(port.read(64))
+    proto.receive_data(port.read(64), time.time())
     for event in proto.events():
         ...  # DeviceInfo, Health, ScanStarted, Revolution, ...
 
@@ -18,7 +18,6 @@ revolution assembler. A transport only moves bytes and calls :meth:`LidarProtoco
 
 from __future__ import annotations
 
-import time
 from collections import deque
 from dataclasses import dataclass
 
@@ -159,12 +158,10 @@ class LidarProtocol:
         self._enter_stream(P.Descriptor(P.PACKET_LEN[answer_type], 1, answer_type), mode)
 
     # -- device → host --------------------------------------------------------------------------
-    def receive_data(self, data: bytes, t: float | None = None) -> None:
-        """Feed bytes read from the device at host time ``t`` (default: now)."""
+    def receive_data(self, data: bytes, t: float) -> None:
+        """Feed bytes read from the device at host time ``t`` (``time.time()`` seconds)."""
         if not data:
             return
-        if t is None:
-            t = time.time()
         if self.state == STREAM:
             self._stream(data, t)
             return

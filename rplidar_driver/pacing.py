@@ -11,7 +11,6 @@ complete yet (the motor slowed, the OS buffered), they poll every ``poll_s``.
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterable
 
 from . import protocol as P
@@ -35,13 +34,12 @@ class RevolutionPacer:
             self._end = sc.timestamp
         self._missed = False
 
-    def next_wait(self, mode: P.ScanMode | None, now: float | None = None) -> float:
-        """Seconds to sleep before the next read-and-decode."""
+    def next_wait(self, mode: P.ScanMode | None, now: float) -> float:
+        """Seconds to sleep before the next read-and-decode, at host time ``now``."""
         if self._end is None or self.period_s is None or mode is None or self._missed:
             return self.poll_s
         self._missed = True  # if this wake-up finds no revolution, poll after it
         spp = P.SAMPLES_PER_PACKET.get(mode.answer_type, 1)
         packet_s = spp * mode.us_per_sample * 1e-6
-        now = time.time() if now is None else now
         due = self._end + self.period_s + 1.5 * packet_s + 0.002 - now
         return min(max(due, self.poll_s), 2.0 * self.period_s)

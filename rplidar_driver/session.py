@@ -2,11 +2,10 @@
 
 A script is a generator that yields *operations* (:class:`Write`, :class:`Sleep`,
 :class:`Drain`, :class:`Expect`, :class:`SetBaud`, :class:`SetDTR`) and receives each
-operation's result; the blocking and the asyncio transports each implement the six
-operations (a few lines each) and run the same scripts, so the two transports cannot
-drift apart in the subtle parts (baud probing, flushing, mode fallback).
+operation's result; :class:`~rplidar_driver.link.LidarLink` turns them into port I/O for
+both transports, so the subtle parts (baud probing, flushing, mode fallback) exist once.
 
-Connect sequence (what real A2 units need, see the reference notes §7):
+Connect sequence (what real A2 units need):
     for each baud (the given one, else 115200 then 256000): clear DTR (the adapter's DTR
     line stops the motor), STOP, wait 100 ms, drain until the line is quiet (a previous
     session may have left it streaming), GET_INFO. No answer anywhere → RESET at each
@@ -73,7 +72,23 @@ class SetDTR:
     value: bool
 
 
-Op = Write | Sleep | Drain | Expect | SetBaud | SetDTR
+@dataclass(frozen=True)
+class Open:
+    """Open the port at ``baud`` (a transport operation, not used by the scripts here)."""
+
+    baud: int
+
+
+@dataclass(frozen=True)
+class Read:
+    """The bytes that arrived, waiting up to about ``timeout`` for the first; ``paced``
+    while streaming, when the caller already slept until a revolution is due."""
+
+    timeout: float
+    paced: bool = False
+
+
+Op = Write | Sleep | Drain | Expect | SetBaud | SetDTR | Open | Read
 Script = Generator[Op, Any, Any]
 
 
@@ -118,7 +133,7 @@ class DeviceState:
         return modes[0]
 
 
-def _request(proto: LidarProtocol, req: P.Request, types: tuple[type, ...],
+def request_script(proto: LidarProtocol, req: P.Request, types: tuple[type, ...],
              timeout: float, retries: int = 1) -> Script:
     """Send a request and wait for its reply event (retrying once on silence)."""
     for _ in range(retries + 1):
@@ -146,7 +161,7 @@ def probe_script(proto: LidarProtocol, bauds: tuple[int, ...], timeout: float = 
             yield Write(proto.send(P.stop()))
             yield Sleep(0.1)
             yield Drain(0.05, 1.0)
-            info = yield from _request(proto, P.get_info(), (P.DeviceInfo,), timeout, 0)
+            info = yield from request_script(proto, P.get_info(), (P.DeviceInfo,), timeout, 0)
             if info is not None:
                 return baud, info, banner
     tried = ", ".join(str(b) for b in bauds)
@@ -160,7 +175,7 @@ def connect_script(proto: LidarProtocol, baud: int | None = None,
     st = DeviceState()
     bauds = (baud,) if baud else BAUD_CANDIDATES
     st.baud, st.info, st.banner = yield from probe_script(proto, bauds, timeout)
-    health = yield from _request(proto, P.get_health(), (P.Health,), timeout)
+    health = yield from request_script(proto, P.get_health(), (P.Health,), timeout)
     if health is None:
         raise LidarTimeout("the device answered GET_INFO but not GET_HEALTH")
     if health.status == 2:
@@ -168,17 +183,17 @@ def connect_script(proto: LidarProtocol, baud: int | None = None,
         yield Write(proto.send(P.reset()))
         yield Sleep(1.0)
         yield Drain(0.1, 2.0)
-        health = yield from _request(proto, P.get_health(), (P.Health,), timeout)
+        health = yield from request_script(proto, P.get_health(), (P.Health,), timeout)
         if health is None or health.status == 2:
             code = health.error_code if health else 0
             raise LidarHealthError(f"device in Protection Stop (health Error, code 0x{code:04X})"
                                    " even after RESET", 2, code)
     st.health = health
-    flag = yield from _request(proto, P.get_acc_board_flag(), (AccBoardFlag,), timeout, 0)
+    flag = yield from request_script(proto, P.get_acc_board_flag(), (AccBoardFlag,), timeout, 0)
     st.pwm_supported = True if flag is None else flag.motor_pwm_supported
     if st.info.supports_conf:
         st.modes, st.typical_mode_id = (yield from enumerate_modes(proto, timeout))
-        rot = yield from _request(proto, P.get_lidar_conf(P.CONF_DESIRED_ROT_FREQ),
+        rot = yield from request_script(proto, P.get_lidar_conf(P.CONF_DESIRED_ROT_FREQ),
                                   (P.LidarConf,), timeout, 0)
         if rot is not None and len(rot.value) >= 4:
             st.pwm_ref = int.from_bytes(rot.value[2:4], "little") or None
@@ -192,8 +207,7 @@ def enumerate_modes(proto: LidarProtocol, timeout: float) -> Script:
     Returns ([], None) if anything fails, so the caller falls back to the legacy modes."""
 
     def conf(ct: int, mode_id: int | None = None) -> Script:
-        ev = yield from _request(proto, P.get_lidar_conf(ct, mode_id), (P.LidarConf,), timeout)
-        return ev
+        return request_script(proto, P.get_lidar_conf(ct, mode_id), (P.LidarConf,), timeout)
 
     count = yield from conf(P.CONF_SCAN_MODE_COUNT)
     if count is None:
@@ -261,27 +275,3 @@ def restart_script(proto: LidarProtocol, state: DeviceState, mode: P.ScanMode,
     yield Drain(0.05, 1.0)
     return (yield from start_scan_script(proto, state, mode, motor_pwm))
 
-
-class DeviceView:
-    """Read-only views that both transports (:class:`~rplidar_driver.Lidar`,
-    :class:`~rplidar_driver.AsyncLidar`) expose over their ``proto`` and ``device``."""
-
-    proto: LidarProtocol
-    device: DeviceState
-
-    @property
-    def stats(self):
-        """Counters: bytes skipped, checksum failures, resyncs, samples, revolutions, ..."""
-        return self.proto.stats
-
-    @property
-    def info(self) -> P.DeviceInfo | None:
-        return self.device.info
-
-    @property
-    def health(self) -> P.Health | None:
-        return self.device.health
-
-    @property
-    def modes(self) -> list[P.ScanMode]:
-        return self.device.modes

@@ -12,12 +12,13 @@ away, unless ``reconnect=True``, in which case it calls :meth:`Lidar.reconnect` 
 backoff) and carries on. A watchdog restarts the scan (RESET + start) when no valid sample
 arrived for ``watchdog_s`` seconds. Leaving the ``with`` block (or a SIGINT/SIGTERM that
 ends the program) sends STOP and turns the motor off.
+
+The session logic is :class:`~rplidar_driver.link.LidarLink`'s; this module only moves bytes.
 """
 
 from __future__ import annotations
 
 import contextlib
-import logging
 import time
 from collections.abc import Iterator
 
@@ -25,56 +26,26 @@ import serial
 
 from . import protocol as P
 from .capture import CaptureWriter
-from .core import LidarProtocol, Revolution
-from .errors import LidarDisconnected, PortError, RPLidarError
-from .pacing import RevolutionPacer
+from .errors import LidarDisconnected, PortError
+from .link import LidarLink, Steps
 from .scan import Scan
-from .session import (
-    DeviceState,
-    DeviceView,
-    Drain,
-    Expect,
-    Script,
-    SetBaud,
-    SetDTR,
-    Sleep,
-    Write,
-    connect_script,
-    motor_script,
-    restart_script,
-    start_scan_script,
-    stop_script,
-)
-
-log = logging.getLogger("rplidar_driver")
+from .session import DeviceState, Open, Read, Script, Sleep, Write
 
 #: While streaming, poll this often when a revolution is late (see :mod:`.pacing`).
 READ_POLL_S = 0.01
 
 
-class Lidar(DeviceView):
+class Lidar(LidarLink):
     """A blocking RPLIDAR session. Opening the port and the connect sequence happen in
     :meth:`connect` (called by ``__enter__``), never in ``__init__``."""
 
     def __init__(self, port: str, baud: int | None = None, mode: str | int = "typical",
                  motor_pwm: int | None = None, *, timeout: float = 0.5,
                  watchdog_s: float = 2.0, capture: CaptureWriter | None = None) -> None:
-        self.port = port
-        self.baud = baud
-        self.mode_request = mode
-        self.motor_pwm = motor_pwm
-        self.timeout = timeout
-        self.watchdog_s = watchdog_s
-        self.capture = capture
-        self.proto = LidarProtocol()
-        self.device = DeviceState()
-        self.mode: P.ScanMode | None = None
+        super().__init__(port, baud, mode, motor_pwm, timeout, watchdog_s, READ_POLL_S,
+                         capture)
         self._ser: serial.Serial | None = None
-        self._pending: list[Scan] = []
-        self._pacer = RevolutionPacer(READ_POLL_S)
-        self._rx_t = 0.0
 
-    # -- public API -----------------------------------------------------------------------------
     def __enter__(self) -> Lidar:
         self.connect()
         return self
@@ -84,69 +55,33 @@ class Lidar(DeviceView):
 
     def connect(self) -> DeviceState:
         """Open the port and run the connect sequence (baud probe, info, health, modes)."""
-        self._open(self.baud or 115200)
-        try:
-            self.device = self._run(connect_script(self.proto, self.baud, self.timeout))
-        except BaseException:
-            self._close_port()
-            raise
-        self.mode = self.device.find_mode(self.mode_request)
-        return self.device
+        return self._run(self._connect())
 
     def get_health(self) -> P.Health:
-        from .session import _request
-
-        h = self._run(_request(self.proto, P.get_health(), (P.Health,), self.timeout))
-        if h is None:
-            from .errors import LidarTimeout
-
-            raise LidarTimeout("no reply to GET_HEALTH")
-        self.device.health = h
-        return h
+        return self._run(self._get_health())
 
     def start_motor(self, pwm: int | None = None) -> None:
-        self._run(motor_script(self.proto, self.device,
-                               pwm or self.motor_pwm or self.device.pwm_ref or P.DEFAULT_MOTOR_PWM))
+        self._run(self._start_motor(pwm))
 
     def stop_motor(self) -> None:
-        self._run(motor_script(self.proto, self.device, 0))
+        self._run(self._motor(0))
 
     def start_scan(self, mode: str | int | None = None) -> None:
-        if mode is not None:
-            self.mode = self.device.find_mode(mode)
-        assert self.mode is not None, "connect() first"
-        if self.capture is not None:
-            self.capture.write_meta({"mode": self.mode.to_dict()})
-        self._run(start_scan_script(self.proto, self.device, self.mode, self.motor_pwm))
-        self._last_ok = time.monotonic()
+        self._run(self._start_scan(mode))
 
     def stop(self) -> None:
         """STOP the scan (motor keeps spinning)."""
-        if self._ser is not None:
-            self._run(stop_script(self.proto, self.device, motor_off=False))
+        self._run(self._stop())
 
     def iter_scans(self, max_count: int | None = None, *, reconnect: bool = False,
                    reconnect_timeout: float | None = 30.0) -> Iterator[Scan]:
         """Yield one :class:`Scan` per revolution, starting the scan if needed."""
-        if self._ser is None:
-            self.connect()
-        if not self.proto.streaming:
-            self.start_scan()
-        count = 0
-        while max_count is None or count < max_count:
-            try:
-                scans = self._read_scans()
-            except LidarDisconnected:
-                if not reconnect:
-                    raise
-                self.reconnect(timeout=reconnect_timeout)
-                self.start_scan()
-                continue
-            for s in scans:
-                yield s
-                count += 1
-                if max_count is not None and count >= max_count:
-                    return
+        self._run(self._begin_scans())
+        left = max_count
+        while left is None or left > 0:
+            batch = self._run(self._next_scans(left, reconnect, reconnect_timeout))
+            left = None if left is None else left - len(batch)
+            yield from batch
 
     def reconnect(self, timeout: float | None = 30.0, backoff: float = 0.2,
                   max_backoff: float = 5.0) -> DeviceState:
@@ -154,37 +89,33 @@ class Lidar(DeviceView):
 
         Raises :class:`LidarDisconnected` if the device did not come back in ``timeout``.
         """
-        self._close_port()
-        deadline = None if timeout is None else time.monotonic() + timeout
-        delay = backoff
-        last: Exception | None = None
-        while deadline is None or time.monotonic() < deadline:
-            try:
-                self.proto = self._fresh_proto()
-                self.connect()
-                self.stats.reconnects += 1
-                log.info("reconnected to %s", self.port)
-                return self.device
-            except RPLidarError as e:
-                last = e
-                time.sleep(delay)
-                delay = min(delay * 2, max_backoff)
-        raise LidarDisconnected(f"{self.port}: device did not come back within {timeout} s "
-                                f"(last error: {last})")
+        return self._run(self._reconnect(timeout, backoff, max_backoff))
 
     def close(self) -> None:
         """STOP, motor off, close the port. Safe to call twice; never raises on a dead port."""
-        if self._ser is None:
-            return
-        with contextlib.suppress(RPLidarError, OSError, serial.SerialException):
-            self._run(stop_script(self.proto, self.device, motor_off=True))
-        self._close_port()
+        self._run(self._close())
 
-    # -- internals ------------------------------------------------------------------------------
-    def _fresh_proto(self) -> LidarProtocol:
-        p = LidarProtocol()
-        p.stats = self.proto.stats
-        return p
+    # -- the port -------------------------------------------------------------------------------
+    def _run(self, script: Script):
+        steps = Steps(script)
+        for op in steps:
+            with steps.outcome():
+                steps.value = self._do(op)
+        return steps.result
+
+    def _do(self, op):
+        if isinstance(op, Read):
+            return self._read()
+        if isinstance(op, Write):
+            return self._write(op.data)
+        if isinstance(op, Sleep):
+            return time.sleep(op.seconds)
+        if isinstance(op, Open):
+            return self._open(op.baud)
+        raise TypeError(f"not a port operation: {op!r}")
+
+    def _is_open(self) -> bool:
+        return self._ser is not None
 
     def _open(self, baud: int) -> None:
         try:
@@ -203,117 +134,39 @@ class Lidar(DeviceView):
         self._close_port()
         return LidarDisconnected(f"{self.port}: device disconnected ({e})")
 
-    def _read(self) -> bytes:
-        ser = self._ser
-        if ser is None:
+    def _port(self) -> serial.Serial:
+        if self._ser is None:
             raise LidarDisconnected(f"{self.port}: port is closed")
+        return self._ser
+
+    def _read(self) -> bytes:
+        """What arrived, waiting at most the port's 50 ms read timeout for the first byte."""
+        ser = self._port()
         try:
-            data = ser.read(ser.in_waiting or 1)
+            return ser.read(ser.in_waiting or 1)
         except (serial.SerialException, OSError) as e:
             raise self._io_error(e) from None
-        self._rx_t = time.time()
-        if data and self.capture is not None:
-            self.capture.write_rx(data, self._rx_t)
-        return data
 
     def _write(self, data: bytes) -> None:
-        ser = self._ser
-        if ser is None:
-            raise LidarDisconnected(f"{self.port}: port is closed")
+        ser = self._port()
         try:
             ser.write(data)
             ser.flush()
         except (serial.SerialException, OSError) as e:
             raise self._io_error(e) from None
-        if self.capture is not None:
-            self.capture.write_tx(data)
 
-    def _run(self, script: Script):
-        """Execute a session script's operations on the serial port."""
-        result = None
+    def _flush_input(self) -> None:
+        with contextlib.suppress(Exception):
+            self._port().reset_input_buffer()
+
+    def _set_baud(self, baud: int) -> None:
+        ser = self._port()
         try:
-            op = next(script)
-            while True:
-                result = self._do(op)
-                op = script.send(result)
-        except StopIteration as stop:
-            return stop.value
+            ser.baudrate = baud
+            ser.reset_input_buffer()
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise self._io_error(e) from None
 
-    def _do(self, op):
-        if isinstance(op, Write):
-            self._write(op.data)
-        elif isinstance(op, Sleep):
-            time.sleep(op.seconds)
-        elif isinstance(op, Drain):
-            end = time.monotonic() + op.max_s
-            quiet_since = time.monotonic()
-            while time.monotonic() < end:
-                data = self._read()
-                now = time.monotonic()
-                if data:
-                    self.proto.receive_data(data, self._rx_t)
-                    self.proto.events()
-                    quiet_since = now
-                elif now - quiet_since >= op.quiet_s:
-                    break
-            with contextlib.suppress(Exception):
-                self._ser.reset_input_buffer()  # type: ignore[union-attr]
-        elif isinstance(op, Expect):
-            end = time.monotonic() + op.timeout
-            while True:
-                ev = self._take_event(op.types)
-                if ev is not None:
-                    return ev
-                if time.monotonic() >= end:
-                    return None
-                data = self._read()
-                if data:
-                    self.proto.receive_data(data, self._rx_t)
-        elif isinstance(op, SetBaud):
-            try:
-                self._ser.baudrate = op.baud  # type: ignore[union-attr]
-                self._ser.reset_input_buffer()  # type: ignore[union-attr]
-            except (serial.SerialException, OSError, ValueError) as e:
-                raise self._io_error(e) from None
-        elif isinstance(op, SetDTR):
-            with contextlib.suppress(OSError, serial.SerialException):
-                self._ser.dtr = op.value  # type: ignore[union-attr]  # a pty has no DTR
-        return None
-
-    def _take_event(self, types: tuple[type, ...]):
-        while True:
-            ev = self.proto.next_event()
-            if ev is None:
-                return None
-            if isinstance(ev, Revolution):
-                self._pending.append(ev.scan)
-            if isinstance(ev, types):
-                return ev
-
-    def _read_scans(self) -> list[Scan]:
-        """Block until at least one revolution is complete (running the watchdog)."""
-        while True:
-            out = self._pending
-            self._pending = []
-            for ev in self.proto.events():
-                if isinstance(ev, Revolution):
-                    out.append(ev.scan)
-            if out:
-                self._pacer.delivered(out)
-                return out
-            # sleep until the next revolution should be complete, then decode all that
-            # arrived in one call (one wake-up per revolution, not per USB packet)
-            time.sleep(self._pacer.next_wait(self.mode))
-            data = self._read()
-            now = time.monotonic()
-            if data:
-                self.proto.receive_data(data, self._rx_t)
-            last = self.proto.last_valid_sample_time
-            if last is not None and time.time() - last < self.watchdog_s:
-                self._last_ok = now
-            elif now - getattr(self, "_last_ok", now) > self.watchdog_s:
-                log.warning("no valid sample for %.1f s: restarting the scan", self.watchdog_s)
-                self.stats.watchdog_restarts += 1
-                assert self.mode is not None
-                self._run(restart_script(self.proto, self.device, self.mode, self.motor_pwm))
-                self._last_ok = time.monotonic()
+    def _set_dtr(self, value: bool) -> None:
+        with contextlib.suppress(OSError, serial.SerialException, AttributeError):
+            self._ser.dtr = value  # type: ignore[union-attr]  # a pty has no DTR
