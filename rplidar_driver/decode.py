@@ -152,9 +152,12 @@ class _StreamDecoder:
     """Shared buffering + walking; subclasses supply ``_valid``/``_decode``."""
 
     answer_type: int = 0
-    packet_len: int = 1
     #: Samples of a packet that are decoded only when the next packet arrives.
     lag_samples: int = 0
+
+    @property
+    def packet_len(self) -> int:
+        return PACKET_LEN[self.answer_type]
 
     def __init__(self, stats: DecoderStats | None = None) -> None:
         self.stats = stats if stats is not None else DecoderStats()
@@ -220,7 +223,6 @@ class StandardDecoder(_StreamDecoder):
     ArduPilot-style sanity check angle < 360° so garbage aligns less often."""
 
     answer_type = ANS_MEASUREMENT
-    packet_len = PACKET_LEN[ANS_MEASUREMENT]
 
     def _valid(self, buf: np.ndarray, m: int) -> np.ndarray:
         b0 = buf[:m]
@@ -242,6 +244,11 @@ class StandardDecoder(_StreamDecoder):
 # --- capsule family (0x82, 0x84, 0x85) ---------------------------------------------------------
 class _CapsuleDecoder(_StreamDecoder):
     samples_per_packet = 32
+
+    @property
+    def lag_samples(self) -> int:  # type: ignore[override]
+        """A capsule's samples need the next capsule's start angle."""
+        return self.samples_per_packet
 
     def _valid(self, buf: np.ndarray, m: int) -> np.ndarray:
         plen = self.packet_len
@@ -308,9 +315,7 @@ class ExpressDecoder(_CapsuleDecoder):
     """0x82 legacy express capsule: 16 cabins × 2 samples, unsigned q3 dθ, k = 0..31."""
 
     answer_type = ANS_CAPSULED
-    packet_len = PACKET_LEN[ANS_CAPSULED]
     samples_per_packet = 32
-    lag_samples = 32
 
     def _decode_pairs(self, prev: np.ndarray, cur: np.ndarray) -> NodeBatch:
         prev_q8, diff = self._angle_base(prev, cur)
@@ -361,9 +366,7 @@ class UltraDecoder(_CapsuleDecoder):
     """0x84 ultra capsule (A2 Boost/Sensitivity): 32 cabins × 3 samples, VBS ranges."""
 
     answer_type = ANS_ULTRA_CAPSULED
-    packet_len = PACKET_LEN[ANS_ULTRA_CAPSULED]
     samples_per_packet = 96
-    lag_samples = 96
 
     def _decode_pairs(self, prev: np.ndarray, cur: np.ndarray) -> NodeBatch:
         prev_q8, diff = self._angle_base(prev, cur)
@@ -399,9 +402,7 @@ class DenseDecoder(_CapsuleDecoder):
     """
 
     answer_type = ANS_DENSE_CAPSULED
-    packet_len = PACKET_LEN[ANS_DENSE_CAPSULED]
     samples_per_packet = 40
-    lag_samples = 40
     max_diff_q8 = 45 << 8
 
     def _decode_pairs(self, prev: np.ndarray, cur: np.ndarray) -> NodeBatch:
@@ -432,7 +433,6 @@ class HQDecoder(_StreamDecoder):
     """0x83 HQ capsule: 0xA5, u64 timestamp, 96 HQ nodes, CRC32 (781 bytes)."""
 
     answer_type = ANS_HQ
-    packet_len = PACKET_LEN[ANS_HQ]
 
     def _valid(self, buf: np.ndarray, m: int) -> np.ndarray:
         valid = np.zeros(m, dtype=bool)
