@@ -4,7 +4,7 @@ samples/s stream (A2M12 Sensitivity from the emulator, running in another proces
 
 Run: ``python benchmarks/bench_rplidar_decode.py [--samples N] [--live-seconds S]``.
 The peers are optional (``pip install -e .[bench]``); missing ones are reported, not fatal.
-Targets (issue 2): >= 2 M samples/s for every format, >= 5x the fastest peer, live < 2 %.
+Targets: >= 2 M samples/s for every format, >= 5x the fastest peer, live < 2 %.
 """
 
 from __future__ import annotations

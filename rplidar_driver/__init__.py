@@ -9,7 +9,8 @@ Layers (each usable alone):
 * :mod:`~rplidar_driver.core` — :class:`LidarProtocol`, the h11-style state machine
   (bytes in, events out, no I/O).
 * :mod:`~rplidar_driver.sync` / :mod:`~rplidar_driver.aio` — :class:`Lidar` (pyserial) and
-  :class:`AsyncLidar` (pyserial-asyncio-fast), sharing :mod:`~rplidar_driver.session`.
+  :class:`AsyncLidar` (pyserial-asyncio-fast), thin port I/O under the one session logic of
+  :mod:`~rplidar_driver.link` and the sequences of :mod:`~rplidar_driver.session`.
 * :mod:`~rplidar_driver.emulator` — a fake A2 on a pty; :mod:`~rplidar_driver.capture` —
   raw-byte capture files and replay.
 

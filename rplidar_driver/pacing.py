@@ -1,12 +1,9 @@
 """When to look at the serial port again: :class:`RevolutionPacer`.
 
-Why: on a host that does nothing else, the cost of a LiDAR stream is the number of times
-the process wakes up to read and decode, not the decoding itself (a 25 ms wake-up costs
-about as much CPU as decoding a whole revolution in one call). The consumer only needs a
-*revolution*, and revolutions arrive at a steady 5–15 Hz, so both transports sleep until
-the next one should be complete — the end of the last one plus the measured period plus
-the packet that closes it — and decode everything that accumulated at once. If it is not
-complete yet (the motor slowed, the OS buffered), they poll every ``poll_s``.
+Waking up to read costs more CPU than decoding, so a transport sleeps until the next
+revolution should be complete (the last one's end plus the measured period plus the packet
+that closes it) and decodes all that arrived in one call; a late one is polled every
+``poll_s``.
 """
 
 from __future__ import annotations

@@ -69,7 +69,8 @@ def test_real_capture_byte_by_byte_and_through_core(name, decoder, plen) -> None
     np.testing.assert_array_equal(nodes[0].batch.dist_q2, _expected(name)["dist_mm_q2"])
 
 
-def test_worked_examples_from_reference() -> None:
+def test_worked_examples_from_captures() -> None:
+    """Cabin 0 of the first express capsule: 607 mm at 324.281° − 5.75° = 318.53°."""
     raw = (DATA / "pyrplidar_express_legacy_0x82_5capsules.bin").read_bytes()
     b = ExpressDecoder().feed(raw)
     assert b.distance_mm[:2].tolist() == [607.0, 604.0]

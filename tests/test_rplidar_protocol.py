@@ -1,5 +1,5 @@
-"""Request bytes and checksums against the reference's worked examples; descriptors and
-reply bodies; the sans-IO core's state machine."""
+"""Request bytes and checksums against the examples of Slamtec's protocol document (LR001);
+descriptors and reply bodies; the sans-IO core's state machine."""
 
 from __future__ import annotations
 
