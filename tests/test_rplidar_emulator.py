@@ -212,3 +212,23 @@ def test_range_function_swapped_at_runtime_and_bad_arguments() -> None:
         Emulator(wall, personality="A2M16")
     assert issubclass(EmulatorError, RPLidarError)
     assert set(DECODERS) >= {0x81, 0x82, 0x83, 0x84, 0x85}
+
+
+def test_watchdog_and_transparent_reconnect_asyncio() -> None:
+    async def main() -> None:
+        with Emulator(wall, personality="A2M12") as emu:
+            async with AsyncLidar(emu.path, baud=256000, mode="Express",
+                                  watchdog_s=0.4) as lidar:
+                agen = lidar.scans(max_count=6, reconnect=True)
+                await agen.__anext__()
+                emu.stall(1.0)
+                t0 = time.monotonic()
+                await agen.__anext__()
+                assert lidar.stats.watchdog_restarts >= 1
+                assert time.monotonic() - t0 >= 0.9
+                emu.disconnect(seconds=0.3)
+                got = [s async for s in agen]
+                assert len(got) == 4 and lidar.stats.reconnects == 1
+                _check_scan(got[-1], "Express", 8000)
+
+    asyncio.run(main())
