@@ -25,7 +25,16 @@ import serial_asyncio_fast
 from . import protocol as P
 from .capture import CaptureWriter
 from .errors import LidarDisconnected, PortError
-from .link import LidarLink, Steps
+from .link import (
+    RECONNECT_BACKOFF_S,
+    RECONNECT_MAX_BACKOFF_S,
+    RECONNECT_TIMEOUT_S,
+    REPLY_TIMEOUT_S,
+    WATCHDOG_S,
+    LidarLink,
+    Steps,
+)
+from .pacing import POLL_S
 from .scan import Scan
 from .session import DeviceState, Open, Read, Script, Sleep, Write
 
@@ -59,8 +68,8 @@ class AsyncLidar(LidarLink):
     """An asyncio RPLIDAR session; see the module docstring."""
 
     def __init__(self, port: str, baud: int | None = None, mode: str | int = "typical",
-                 motor_pwm: int | None = None, *, timeout: float = 0.5,
-                 watchdog_s: float = 2.0, coalesce_s: float = 0.01,
+                 motor_pwm: int | None = None, *, timeout: float = REPLY_TIMEOUT_S,
+                 watchdog_s: float = WATCHDOG_S, coalesce_s: float = POLL_S,
                  capture: CaptureWriter | None = None) -> None:
         super().__init__(port, baud, mode, motor_pwm, timeout, watchdog_s, coalesce_s,
                          capture)
@@ -98,7 +107,7 @@ class AsyncLidar(LidarLink):
         await self._run(self._stop())
 
     async def scans(self, max_count: int | None = None, *, reconnect: bool = False,
-                    reconnect_timeout: float | None = 30.0) -> AsyncIterator[Scan]:
+                    reconnect_timeout: float | None = RECONNECT_TIMEOUT_S) -> AsyncIterator[Scan]:
         """Yield one :class:`Scan` per revolution; raises :class:`LidarDisconnected` on
         unplug unless ``reconnect=True`` (then reconnects with backoff and carries on)."""
         await self._run(self._begin_scans())
@@ -109,8 +118,9 @@ class AsyncLidar(LidarLink):
             for s in batch:
                 yield s
 
-    async def reconnect(self, timeout: float | None = 30.0, backoff: float = 0.2,
-                        max_backoff: float = 5.0) -> DeviceState:
+    async def reconnect(self, timeout: float | None = RECONNECT_TIMEOUT_S,
+                        backoff: float = RECONNECT_BACKOFF_S,
+                        max_backoff: float = RECONNECT_MAX_BACKOFF_S) -> DeviceState:
         """Re-open and re-run the connect sequence with exponential backoff."""
         return await self._run(self._reconnect(timeout, backoff, max_backoff))
 

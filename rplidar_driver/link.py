@@ -24,6 +24,7 @@ from .errors import LidarDisconnected, LidarTimeout, RPLidarError
 from .pacing import RevolutionPacer
 from .scan import Scan
 from .session import (
+    BAUD_CANDIDATES,
     DeviceState,
     Drain,
     Expect,
@@ -46,6 +47,12 @@ log = logging.getLogger("rplidar_driver")
 
 #: How long a streaming read waits for bytes when the line is quiet (the watchdog runs after it).
 STREAM_READ_S = 0.1
+#: Defaults of both transports: reply timeout, watchdog, and the reconnect's patience and backoff.
+REPLY_TIMEOUT_S = 0.5
+WATCHDOG_S = 2.0
+RECONNECT_TIMEOUT_S = 30.0
+RECONNECT_BACKOFF_S = 0.2
+RECONNECT_MAX_BACKOFF_S = 5.0
 
 
 class Steps:
@@ -136,7 +143,7 @@ class LidarLink:
 
     # -- the public operations as scripts ---------------------------------------------------
     def _connect(self) -> Script:
-        yield Open(self.baud or 115200)
+        yield Open(self.baud or BAUD_CANDIDATES[0])
         try:
             self.device = yield from self._session(
                 connect_script(self.proto, self.baud, self.timeout))
@@ -189,7 +196,8 @@ class LidarLink:
             except LidarDisconnected:
                 if not reconnect:
                     raise
-            yield from self._reconnect(reconnect_timeout, 0.2, 5.0)
+            yield from self._reconnect(reconnect_timeout, RECONNECT_BACKOFF_S,
+                                        RECONNECT_MAX_BACKOFF_S)
             yield from self._start_scan()
 
     def _reconnect(self, timeout: float | None, backoff: float, max_backoff: float) -> Script:

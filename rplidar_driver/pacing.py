@@ -13,9 +13,12 @@ from collections.abc import Iterable
 from . import protocol as P
 from .scan import Scan
 
+#: While streaming, poll this often when a revolution is late.
+POLL_S = 0.01
+
 
 class RevolutionPacer:
-    def __init__(self, poll_s: float = 0.01) -> None:
+    def __init__(self, poll_s: float = POLL_S) -> None:
         self.poll_s = poll_s
         self._end: float | None = None  # host time of the last delivered revolution's end
         self.period_s: float | None = None  # smoothed revolution period
