@@ -22,18 +22,11 @@ from collections.abc import AsyncIterator
 import serial
 import serial_asyncio_fast
 
+from . import link
 from . import protocol as P
 from .capture import CaptureWriter
 from .errors import LidarDisconnected, PortError
-from .link import (
-    RECONNECT_BACKOFF_S,
-    RECONNECT_MAX_BACKOFF_S,
-    RECONNECT_TIMEOUT_S,
-    REPLY_TIMEOUT_S,
-    WATCHDOG_S,
-    LidarLink,
-    Steps,
-)
+from .link import LidarLink, Steps
 from .pacing import POLL_S
 from .scan import Scan
 from .session import DeviceState, Open, Read, Script, Sleep, Write
@@ -68,8 +61,8 @@ class AsyncLidar(LidarLink):
     """An asyncio RPLIDAR session; see the module docstring."""
 
     def __init__(self, port: str, baud: int | None = None, mode: str | int = "typical",
-                 motor_pwm: int | None = None, *, timeout: float = REPLY_TIMEOUT_S,
-                 watchdog_s: float = WATCHDOG_S, coalesce_s: float = POLL_S,
+                 motor_pwm: int | None = None, *, timeout: float = link.REPLY_TIMEOUT_S,
+                 watchdog_s: float = link.WATCHDOG_S, coalesce_s: float = POLL_S,
                  capture: CaptureWriter | None = None) -> None:
         super().__init__(port, baud, mode, motor_pwm, timeout, watchdog_s, coalesce_s,
                          capture)
@@ -107,7 +100,8 @@ class AsyncLidar(LidarLink):
         await self._run(self._stop())
 
     async def scans(self, max_count: int | None = None, *, reconnect: bool = False,
-                    reconnect_timeout: float | None = RECONNECT_TIMEOUT_S) -> AsyncIterator[Scan]:
+                    reconnect_timeout: float | None = link.RECONNECT_TIMEOUT_S
+                    ) -> AsyncIterator[Scan]:
         """Yield one :class:`Scan` per revolution; raises :class:`LidarDisconnected` on
         unplug unless ``reconnect=True`` (then reconnects with backoff and carries on)."""
         await self._run(self._begin_scans())
@@ -118,9 +112,9 @@ class AsyncLidar(LidarLink):
             for s in batch:
                 yield s
 
-    async def reconnect(self, timeout: float | None = RECONNECT_TIMEOUT_S,
-                        backoff: float = RECONNECT_BACKOFF_S,
-                        max_backoff: float = RECONNECT_MAX_BACKOFF_S) -> DeviceState:
+    async def reconnect(self, timeout: float | None = link.RECONNECT_TIMEOUT_S,
+                        backoff: float = link.RECONNECT_BACKOFF_S,
+                        max_backoff: float = link.RECONNECT_MAX_BACKOFF_S) -> DeviceState:
         """Re-open and re-run the connect sequence with exponential backoff."""
         return await self._run(self._reconnect(timeout, backoff, max_backoff))
 

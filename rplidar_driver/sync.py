@@ -24,18 +24,11 @@ from collections.abc import Iterator
 
 import serial
 
+from . import link
 from . import protocol as P
 from .capture import CaptureWriter
 from .errors import LidarDisconnected, PortError
-from .link import (
-    RECONNECT_BACKOFF_S,
-    RECONNECT_MAX_BACKOFF_S,
-    RECONNECT_TIMEOUT_S,
-    REPLY_TIMEOUT_S,
-    WATCHDOG_S,
-    LidarLink,
-    Steps,
-)
+from .link import LidarLink, Steps
 from .pacing import POLL_S
 from .scan import Scan
 from .session import DeviceState, Open, Read, Script, Sleep, Write
@@ -46,8 +39,8 @@ class Lidar(LidarLink):
     :meth:`connect` (called by ``__enter__``), never in ``__init__``."""
 
     def __init__(self, port: str, baud: int | None = None, mode: str | int = "typical",
-                 motor_pwm: int | None = None, *, timeout: float = REPLY_TIMEOUT_S,
-                 watchdog_s: float = WATCHDOG_S, capture: CaptureWriter | None = None) -> None:
+                 motor_pwm: int | None = None, *, timeout: float = link.REPLY_TIMEOUT_S,
+                 watchdog_s: float = link.WATCHDOG_S, capture: CaptureWriter | None = None) -> None:
         super().__init__(port, baud, mode, motor_pwm, timeout, watchdog_s, POLL_S,
                          capture)
         self._ser: serial.Serial | None = None
@@ -80,7 +73,7 @@ class Lidar(LidarLink):
         self._run(self._stop())
 
     def iter_scans(self, max_count: int | None = None, *, reconnect: bool = False,
-                   reconnect_timeout: float | None = RECONNECT_TIMEOUT_S) -> Iterator[Scan]:
+                   reconnect_timeout: float | None = link.RECONNECT_TIMEOUT_S) -> Iterator[Scan]:
         """Yield one :class:`Scan` per revolution, starting the scan if needed."""
         self._run(self._begin_scans())
         left = max_count
@@ -89,9 +82,9 @@ class Lidar(LidarLink):
             left = None if left is None else left - len(batch)
             yield from batch
 
-    def reconnect(self, timeout: float | None = RECONNECT_TIMEOUT_S,
-                  backoff: float = RECONNECT_BACKOFF_S,
-                  max_backoff: float = RECONNECT_MAX_BACKOFF_S) -> DeviceState:
+    def reconnect(self, timeout: float | None = link.RECONNECT_TIMEOUT_S,
+                  backoff: float = link.RECONNECT_BACKOFF_S,
+                  max_backoff: float = link.RECONNECT_MAX_BACKOFF_S) -> DeviceState:
         """Re-open the port and redo the connect sequence, with exponential backoff.
 
         Raises :class:`LidarDisconnected` if the device did not come back in ``timeout``.
