@@ -216,7 +216,7 @@ class LidarLink:
                 return self.device
             except RPLidarError as e:
                 last = e
-            yield from self._sleep(delay)
+            yield Sleep(delay)
             delay = min(delay * 2, max_backoff)
         raise LidarDisconnected(f"{self.port}: device did not come back within {timeout} s "
                                 f"(last error: {last})")
@@ -229,10 +229,6 @@ class LidarLink:
         self._close_port()
 
     # -- internals ----------------------------------------------------------------------------
-    @staticmethod
-    def _sleep(seconds: float) -> Script:
-        yield Sleep(seconds)
-
     def _session(self, script: Script) -> Script:
         """Run a :mod:`.session` script: its Drain/Expect/SetBaud/SetDTR become port work."""
         value = None
@@ -313,7 +309,7 @@ class LidarLink:
                 self._pacer.delivered(out)
                 return out
             # one wake-up per revolution, not per USB packet (see .pacing)
-            yield from self._sleep(self._pacer.next_wait(self.mode, time.time()))
+            yield Sleep(self._pacer.next_wait(self.mode, time.time()))
             yield from self._receive(STREAM_READ_S, paced=True)
             now = time.monotonic()
             last = self.proto.last_valid_sample_time
