@@ -2,9 +2,9 @@
 
 The connect, scan, watchdog and reconnect logic are generator scripts over four port
 operations (:class:`~.session.Open`, :class:`~.session.Read`, :class:`~.session.Write`,
-:class:`~.session.Sleep`) and four immediate port calls (``_close_port``, ``_flush_input``,
-``_set_baud``, ``_set_dtr``). A transport subclasses :class:`LidarLink`, implements those,
-and runs each script with a few-line loop over :class:`Steps`; the blocking
+:class:`~.session.Sleep`) and five immediate port calls (``_is_open``, ``_close_port``,
+``_flush_input``, ``_set_baud``, ``_set_dtr``). A transport subclasses :class:`LidarLink`,
+implements those, and runs each script with a few-line loop over :class:`Steps`; the blocking
 :class:`~rplidar_driver.Lidar` and the asyncio :class:`~rplidar_driver.AsyncLidar` differ
 only in how they touch the port.
 """
