@@ -1,25 +1,24 @@
 """When to look at the serial port again: :class:`RevolutionPacer`.
 
-Why: on a host that does nothing else, the cost of a LiDAR stream is the number of times
-the process wakes up to read and decode, not the decoding itself (a 25 ms wake-up costs
-about as much CPU as decoding a whole revolution in one call). The consumer only needs a
-*revolution*, and revolutions arrive at a steady 5–15 Hz, so both transports sleep until
-the next one should be complete — the end of the last one plus the measured period plus
-the packet that closes it — and decode everything that accumulated at once. If it is not
-complete yet (the motor slowed, the OS buffered), they poll every ``poll_s``.
+Waking up to read costs more CPU than decoding, so a transport sleeps until the next
+revolution should be complete (the last one's end plus the measured period plus the packet
+that closes it) and decodes all that arrived in one call; a late one is polled every
+``poll_s``.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterable
 
 from . import protocol as P
 from .scan import Scan
 
+#: While streaming, poll this often when a revolution is late.
+POLL_S = 0.01
+
 
 class RevolutionPacer:
-    def __init__(self, poll_s: float = 0.01) -> None:
+    def __init__(self, poll_s: float = POLL_S) -> None:
         self.poll_s = poll_s
         self._end: float | None = None  # host time of the last delivered revolution's end
         self.period_s: float | None = None  # smoothed revolution period
@@ -35,13 +34,12 @@ class RevolutionPacer:
             self._end = sc.timestamp
         self._missed = False
 
-    def next_wait(self, mode: P.ScanMode | None, now: float | None = None) -> float:
-        """Seconds to sleep before the next read-and-decode."""
+    def next_wait(self, mode: P.ScanMode | None, now: float) -> float:
+        """Seconds to sleep before the next read-and-decode, at host time ``now``."""
         if self._end is None or self.period_s is None or mode is None or self._missed:
             return self.poll_s
         self._missed = True  # if this wake-up finds no revolution, poll after it
         spp = P.SAMPLES_PER_PACKET.get(mode.answer_type, 1)
         packet_s = spp * mode.us_per_sample * 1e-6
-        now = time.time() if now is None else now
         due = self._end + self.period_s + 1.5 * packet_s + 0.002 - now
         return min(max(due, self.poll_s), 2.0 * self.period_s)
