@@ -19,7 +19,6 @@ the local NED frame, whose origin is normally the take-off point).
 from __future__ import annotations
 
 import math
-import re
 import types
 import typing
 from collections.abc import Mapping
@@ -31,11 +30,22 @@ from typing import Any, Literal
 import yaml
 
 from flightd.perception import PerceptionConfig
+from flightd.telemetry import TelemetryConfig
 
 #: Where the shipped policy and sample recording live.
 DATA_DIR = Path(str(resources.files("flightd") / "data"))
 SHIPPED_POLICY = DATA_DIR / "policy.onnx"
 EXAMPLE_CONFIG = DATA_DIR / "flightd.example.yaml"
+
+#: Connection URL schemes MAVSDK 4.x accepts (bare udp:// and tcp:// are deprecated upstream).
+URL_SCHEMES = (
+    "udpin://",
+    "udpout://",
+    "tcpin://",
+    "tcpout://",
+    "serial://",
+    "serial_flowcontrol://",
+)
 
 
 class ConfigError(ValueError):
@@ -76,10 +86,11 @@ class LidarConfig:
     port: str = "/dev/ttyUSB0"
     baud: int | Literal["auto"] = "auto"  # "auto": the driver probes 115200 / 256000
     mode: str = "auto"  # scan mode name from the device ("auto": the device's typical mode)
-    mount_yaw_deg: float = 0.0  # body CCW angle of the sensor's 0° mark
-    upside_down: bool = False
+    # mounting: perception applies it, so its defaults are perception's
+    mount_yaw_deg: float = PerceptionConfig.mount_yaw_deg  # body CCW angle of the 0° mark
+    upside_down: bool = PerceptionConfig.upside_down
     # Body CCW sectors (start, end) in degrees to ignore: the drone's own arms and legs.
-    blanked_sectors_deg: tuple[tuple[float, float], ...] = ()
+    blanked_sectors_deg: tuple[tuple[float, float], ...] = PerceptionConfig.blanked_sectors_deg
     stale_timeout_s: float = 0.3  # no revolution for longer → hover, then hold
 
     def __post_init__(self) -> None:
@@ -90,24 +101,6 @@ class LidarConfig:
         for s in self.blanked_sectors_deg:
             _check(all(0.0 <= a <= 360.0 for a in s), "blanked_sectors_deg",
                    f"sector angles must be in [0, 360] degrees, got {list(s)}")
-
-
-@dataclass(frozen=True)
-class PerceptionSection:
-    """Revolution → observation (must match the policy's contract; checked at start-up)."""
-
-    n_beams: int = 360
-    range_min_m: float = 0.15
-    range_max_m: float = 16.0
-    max_fill_gap_beams: int = 2
-
-    def __post_init__(self) -> None:
-        _check(self.n_beams >= 4, "n_beams", f"must be >= 4, got {self.n_beams}")
-        _check(self.range_min_m >= 0, "range_min_m", f"must be >= 0, got {self.range_min_m}")
-        _check(self.range_max_m > self.range_min_m, "range_max_m",
-               f"must be > range_min_m ({self.range_min_m}), got {self.range_max_m}")
-        _check(self.max_fill_gap_beams >= 0, "max_fill_gap_beams",
-               f"must be >= 0, got {self.max_fill_gap_beams}")
 
 
 @dataclass(frozen=True)
@@ -138,9 +131,7 @@ class VehicleConfig:
     link_timeout_s: float = 1.0  # no vehicle state for longer = link lost
 
     def __post_init__(self) -> None:
-        _check(self.url.split("://")[0] in {"udpin", "udpout", "tcpin", "tcpout", "serial",
-                                            "serial_flowcontrol", "udp", "tcp"}
-               and "://" in self.url, "url",
+        _check(self.url.startswith(URL_SCHEMES), "url",
                f"must be a MAVSDK URL such as udpin://0.0.0.0:14540 or "
                f"serial:///dev/ttyTHS1:921600, got {self.url!r}")
         _check(0.3 <= self.target_altitude_m <= 120.0, "target_altitude_m",
@@ -234,49 +225,31 @@ class SafetyConfig:
         _check(0.0 < v <= 5.0, "settle_vertical_speed_m_s", f"must be in (0, 5] m/s, got {v}")
 
 
-_ZENOH_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+")
-
-
-@dataclass(frozen=True)
-class TelemetryConfig:
-    """Zenoh telemetry (publish-only unless ``abort_enabled``). Field names match
-    :class:`flightd.telemetry.TelemetryConfig`; :meth:`Config.telemetry_config` builds it."""
-
-    enabled: bool = True
-    mode: Literal["peer", "client"] = "peer"
-    listen: tuple[str, ...] = ()  # Zenoh endpoints to listen on, e.g. tcp/0.0.0.0:7447
-    connect: tuple[str, ...] = ()  # Zenoh endpoints to connect to, e.g. tcp/192.168.1.10:7447
-    scouting: bool = False
-    abort_enabled: bool = False  # if true, a message on flightd/<id>/abort can stop the drone
-    queue_size: int = 256  # publish queue; the oldest sample is dropped when it is full
-    config_file: str | None = None  # full zenoh JSON5 config (TLS, access control), optional
-    scan_every: int = 1  # publish every n-th scan (1 = all)
-
-    def __post_init__(self) -> None:
-        for name in ("listen", "connect"):
-            for ep in getattr(self, name):
-                _check(bool(_ZENOH_ENDPOINT.match(ep)), name,
-                       f"endpoint {ep!r} is not a zenoh endpoint such as tcp/192.168.1.10:7447")
-        _check(self.mode != "client" or bool(self.connect), "connect",
-               "mode 'client' needs at least one connect endpoint")
-        _check(1 <= self.queue_size <= 100_000, "queue_size",
-               f"must be in [1, 100000], got {self.queue_size}")
-        _check(self.scan_every >= 1, "scan_every", f"must be >= 1, got {self.scan_every}")
-
-
 @dataclass(frozen=True)
 class Config:
-    """The whole configuration. Build it with :func:`load_config`."""
+    """The whole configuration. Build it with :func:`load_config`.
 
-    vehicle_id: str = "drone1"
+    ``perception`` and ``telemetry`` are the modules' own dataclasses; the fields named in
+    :attr:`DERIVED` are not keys of their YAML section but copied from elsewhere in the file.
+    """
+
+    vehicle_id: str = TelemetryConfig.vehicle_id
     lidar: LidarConfig = field(default_factory=LidarConfig)
-    perception: PerceptionSection = field(default_factory=PerceptionSection)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     policy: PolicySection = field(default_factory=PolicySection)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     geofence: GeofenceConfig = field(default_factory=GeofenceConfig)
     goal: GoalConfig = field(default_factory=GoalConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
+
+    #: section → {field: where its value comes from}
+    DERIVED: typing.ClassVar[dict[str, dict[str, str]]] = {
+        "perception": {"mount_yaw_deg": "lidar.mount_yaw_deg",
+                       "upside_down": "lidar.upside_down",
+                       "blanked_sectors_deg": "lidar.blanked_sectors_deg"},
+        "telemetry": {"vehicle_id": "vehicle_id"},
+    }
 
     def __post_init__(self) -> None:
         _check(bool(self.vehicle_id) and all(c.isalnum() or c in "-_" for c in self.vehicle_id),
@@ -287,28 +260,23 @@ class Config:
                <= g.max_altitude_m - g.margin_m, "vehicle.target_altitude_m",
                f"{self.vehicle.target_altitude_m} m is outside the geofence altitude band "
                f"[{g.min_altitude_m}, {g.max_altitude_m}] m shrunk by its margin {g.margin_m} m")
+        for section, sources in self.DERIVED.items():
+            values = {name: self._get(src) for name, src in sources.items()}
+            object.__setattr__(self, section, replace(getattr(self, section), **values))
 
-    def telemetry_config(self) -> Any:
-        """The :class:`flightd.telemetry.TelemetryConfig` for this config (lazy import)."""
-        from flightd.telemetry import TelemetryConfig as ZenohTelemetryConfig
+    def _get(self, dotted: str) -> Any:
+        obj: Any = self
+        for part in dotted.split("."):
+            obj = getattr(obj, part)
+        return obj
 
-        t = self.telemetry
-        return ZenohTelemetryConfig(
-            vehicle_id=self.vehicle_id, enabled=t.enabled, mode=t.mode, listen=t.listen,
-            connect=t.connect, scouting=t.scouting, abort_enabled=t.abort_enabled,
-            queue_size=t.queue_size, config_file=t.config_file)
+    def telemetry_config(self) -> TelemetryConfig:
+        """The :class:`flightd.telemetry.TelemetryConfig` of this config."""
+        return self.telemetry
 
     def perception_config(self) -> PerceptionConfig:
-        """The :class:`flightd.perception.PerceptionConfig` this config describes."""
-        return PerceptionConfig(
-            n_beams=self.perception.n_beams,
-            range_min_m=self.perception.range_min_m,
-            range_max_m=self.perception.range_max_m,
-            mount_yaw_deg=self.lidar.mount_yaw_deg,
-            upside_down=self.lidar.upside_down,
-            blanked_sectors_deg=self.lidar.blanked_sectors_deg,
-            max_fill_gap_beams=self.perception.max_fill_gap_beams,
-        )
+        """The :class:`flightd.perception.PerceptionConfig` of this config."""
+        return self.perception
 
 
 # ---------------------------------------------------------------------------- loading
@@ -425,10 +393,14 @@ def _build(cls: type, loc: _Located, prefix: str, source: str) -> Any:
         raise ConfigError(f"must be a mapping of keys, got {_plain(loc)!r}",
                           key=prefix or None, line=loc.line, source=source)
     hints = typing.get_type_hints(cls)
-    names = {f.name for f in fields(cls)}
+    derived = Config.DERIVED.get(prefix, {})
+    names = {f.name for f in fields(cls)} - set(derived)
     kwargs: dict[str, Any] = {}
     for key, (key_line, val) in loc.value.items():
         full = f"{prefix}.{key}" if prefix else key
+        if key in derived:
+            raise ConfigError(f"is not set here but as {derived[key]}", key=full,
+                              line=key_line, source=source)
         if key not in names:
             known = ", ".join(sorted(names))
             raise ConfigError(f"unknown key (known keys here: {known})", key=full,
@@ -436,12 +408,18 @@ def _build(cls: type, loc: _Located, prefix: str, source: str) -> Any:
         kwargs[key] = _convert(val, hints[key], full, source)
     try:
         return cls(**kwargs)
-    except _FieldError as e:
-        full = f"{prefix}.{e.field_name}" if prefix else e.field_name
-        raise ConfigError(str(e), key=full, line=_line_of(loc, e.field_name),
-                          source=source) from None
-    except ValueError as e:  # e.g. PerceptionError from a nested check
-        raise ConfigError(str(e), key=prefix or None, line=loc.line, source=source) from None
+    except ValueError as e:  # a section's own check; ``field_name`` names the field, if known
+        name = getattr(e, "field_name", None)
+        if not name:
+            raise ConfigError(str(e), key=prefix or None, line=loc.line,
+                              source=source) from None
+        full = f"{prefix}.{name}" if prefix else name
+        message = str(e)
+        for lead in (full + " ", name + " "):  # the module's own message may name it too
+            if message.startswith(lead):
+                message = message[len(lead):]
+                break
+        raise ConfigError(message, key=full, line=_line_of(loc, name), source=source) from None
 
 
 def _line_of(loc: _Located, dotted: str) -> int | None:
@@ -548,15 +526,14 @@ def with_overrides(cfg: Config, **sections: Mapping[str, Any]) -> Config:
 __all__ = [
     "EXAMPLE_CONFIG",
     "SHIPPED_POLICY",
+    "URL_SCHEMES",
     "Config",
     "ConfigError",
     "GeofenceConfig",
     "GoalConfig",
     "LidarConfig",
-    "PerceptionSection",
     "PolicySection",
     "SafetyConfig",
-    "TelemetryConfig",
     "VehicleConfig",
     "defaults",
     "load_config",

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -41,7 +41,12 @@ from flightd.frames import _mod360, lidar_cw_to_body_ccw_deg
 
 
 class PerceptionError(ValueError):
-    """A scan or a perception setting that cannot be turned into an observation."""
+    """A scan or a perception setting that cannot be turned into an observation;
+    ``field_name`` names the setting, where one is at fault."""
+
+    def __init__(self, message: str, field_name: str | None = None) -> None:
+        super().__init__(message)
+        self.field_name = field_name
 
 
 @dataclass(frozen=True)
@@ -54,21 +59,25 @@ class PerceptionConfig:
     mount_yaw_deg: float = 0.0
     upside_down: bool = False
     # (start, end) body CCW degrees, inclusive, may wrap through 0 (e.g. (350, 10)).
-    blanked_sectors_deg: tuple[tuple[float, float], ...] = field(default_factory=tuple)
+    blanked_sectors_deg: tuple[tuple[float, float], ...] = ()
     max_fill_gap_beams: int = 2
 
     def __post_init__(self) -> None:
         if self.n_beams < 4:
-            raise PerceptionError(f"n_beams must be >= 4, got {self.n_beams}")
-        if not (0.0 <= self.range_min_m < self.range_max_m):
-            raise PerceptionError(
-                f"need 0 <= range_min_m < range_max_m, got {self.range_min_m}, {self.range_max_m}"
-            )
+            raise PerceptionError(f"n_beams must be >= 4, got {self.n_beams}", "n_beams")
+        if self.range_min_m < 0:
+            raise PerceptionError(f"range_min_m must be >= 0, got {self.range_min_m}",
+                                  "range_min_m")
+        if not self.range_min_m < self.range_max_m:
+            raise PerceptionError(f"need range_min_m < range_max_m, got {self.range_min_m}, "
+                                  f"{self.range_max_m}", "range_max_m")
         if self.max_fill_gap_beams < 0:
-            raise PerceptionError("max_fill_gap_beams must be >= 0")
+            raise PerceptionError(f"max_fill_gap_beams must be >= 0, got "
+                                  f"{self.max_fill_gap_beams}", "max_fill_gap_beams")
         for sector in self.blanked_sectors_deg:
             if len(sector) != 2:
-                raise PerceptionError(f"blanked sector {sector!r} must be (start_deg, end_deg)")
+                raise PerceptionError(f"blanked sector {sector!r} must be (start_deg, end_deg)",
+                                      "blanked_sectors_deg")
 
     @property
     def beam_width_deg(self) -> float:

@@ -43,7 +43,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 log = logging.getLogger("flightd.telemetry")
 
@@ -51,6 +51,7 @@ __all__ = [
     "KINDS",
     "Telemetry",
     "TelemetryConfig",
+    "TelemetryConfigError",
     "decode_sample",
     "encode_sample",
     "key_for",
@@ -64,6 +65,14 @@ _ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+")
 
 
+class TelemetryConfigError(ValueError):
+    """A bad telemetry setting; ``field_name`` names it."""
+
+    def __init__(self, message: str, field_name: str) -> None:
+        super().__init__(message)
+        self.field_name = field_name
+
+
 @dataclass(frozen=True)
 class TelemetryConfig:
     """Zenoh telemetry settings (the ``telemetry:`` section of flightd.yaml).
@@ -75,37 +84,43 @@ class TelemetryConfig:
 
     vehicle_id: str = "drone1"
     enabled: bool = True
-    mode: str = "peer"
-    listen: tuple[str, ...] = ()
-    connect: tuple[str, ...] = ()
+    mode: Literal["peer", "client"] = "peer"
+    listen: tuple[str, ...] = ()  # Zenoh endpoints to listen on, e.g. tcp/0.0.0.0:7447
+    connect: tuple[str, ...] = ()  # Zenoh endpoints to connect to, e.g. tcp/192.168.1.10:7447
     scouting: bool = False
-    abort_enabled: bool = False
-    queue_size: int = 256
-    config_file: str | None = None
+    abort_enabled: bool = False  # if true, a message on flightd/<id>/abort can stop the drone
+    queue_size: int = 256  # publish queue; the oldest sample is dropped when it is full
+    config_file: str | None = None  # full zenoh JSON5 config (TLS, access control), optional
+    scan_every: int = 1  # publish every n-th scan (1 = all)
 
     def __post_init__(self) -> None:
-        # normalise lists from YAML to tuples so the dataclass stays hashable and frozen
+        # lists from YAML become tuples so the dataclass stays hashable and frozen
         object.__setattr__(self, "listen", tuple(self.listen))
         object.__setattr__(self, "connect", tuple(self.connect))
         if not _ID_RE.match(str(self.vehicle_id)):
-            raise ValueError(
+            raise TelemetryConfigError(
                 f"telemetry.vehicle_id {self.vehicle_id!r}: use 1-64 letters, digits, '_' or '-' "
-                "(it becomes one zenoh key chunk)"
-            )
+                "(it becomes one zenoh key chunk)", "vehicle_id")
         if self.mode not in ("peer", "client"):
-            raise ValueError(f"telemetry.mode {self.mode!r}: expected 'peer' or 'client'")
+            raise TelemetryConfigError(
+                f"telemetry.mode {self.mode!r}: expected 'peer' or 'client'", "mode")
         for name in ("listen", "connect"):
             for ep in getattr(self, name):
                 if not isinstance(ep, str) or not _ENDPOINT_RE.match(ep):
-                    raise ValueError(
-                        f"telemetry.{name} endpoint {ep!r}: expected e.g. 'tcp/192.168.1.10:7447'"
-                    )
+                    raise TelemetryConfigError(
+                        f"telemetry.{name} endpoint {ep!r} is not a zenoh endpoint such as "
+                        "tcp/192.168.1.10:7447", name)
         if self.mode == "client" and not self.connect:
-            raise ValueError(
-                "telemetry.mode 'client' needs at least one telemetry.connect endpoint"
-            )
+            raise TelemetryConfigError(
+                "telemetry.mode 'client' needs at least one telemetry.connect endpoint",
+                "connect")
         if not isinstance(self.queue_size, int) or not 1 <= self.queue_size <= 100_000:
-            raise ValueError(f"telemetry.queue_size {self.queue_size!r}: expected 1..100000")
+            raise TelemetryConfigError(
+                f"telemetry.queue_size {self.queue_size!r}: expected 1..100000", "queue_size")
+        if not isinstance(self.scan_every, int) or self.scan_every < 1:
+            raise TelemetryConfigError(
+                f"telemetry.scan_every {self.scan_every!r}: expected an integer >= 1",
+                "scan_every")
 
 
 def key_for(vehicle_id: str, kind: str) -> str:

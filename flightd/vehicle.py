@@ -38,6 +38,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
+from flightd.config import URL_SCHEMES
 from flightd.frames import flu_to_frd
 
 log = logging.getLogger("flightd.vehicle")
@@ -52,17 +53,6 @@ __all__ = [
     "VehicleState",
     "check_udpin_free",
 ]
-
-#: Connection URL schemes MAVSDK 4.x accepts (bare udp:// and tcp:// are deprecated upstream).
-URL_SCHEMES = (
-    "udpin://",
-    "udpout://",
-    "tcpin://",
-    "tcpout://",
-    "serial://",
-    "serial_flowcontrol://",
-)
-
 
 class VehicleError(Exception):
     """Base class of everything this module raises; the message names the problem."""

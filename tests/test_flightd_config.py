@@ -34,12 +34,15 @@ def test_every_default_is_documented_in_the_example() -> None:
 
     import yaml
 
+    from flightd.config import Config
+
     doc = yaml.safe_load(EXAMPLE.read_text())
     cfg = defaults()
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
         if dataclasses.is_dataclass(value):
-            assert set(doc[f.name]) == {g.name for g in dataclasses.fields(value)}, f.name
+            keys = {g.name for g in dataclasses.fields(value)} - set(Config.DERIVED.get(f.name, ()))
+            assert set(doc[f.name]) == keys, f.name
         else:
             assert f.name in doc
 
@@ -88,6 +91,15 @@ def err(text: str) -> ConfigError:
         ("perception:\n  n_beams: 360.5\n", "perception.n_beams", 2, "integer"),
         ("vehicle:\n  max_speed_m_s: 1\n  max_speed_m_s: 2\n", "vehicle.max_speed_m_s", 3,
          "duplicate"),
+        ("vehicle:\n  url: udp://:14540\n", "vehicle.url", 2, "MAVSDK URL"),
+        ("vehicle:\n  url: tcp://1.2.3.4:5760\n", "vehicle.url", 2, "MAVSDK URL"),
+        ("perception:\n  n_beams: 2\n", "perception.n_beams", 2, ">= 4"),
+        ("perception:\n\n  range_max_m: 0.1\n", "perception.range_max_m", 3, "range_min_m <"),
+        ("perception:\n  mount_yaw_deg: 90\n", "perception.mount_yaw_deg", 2,
+         "lidar.mount_yaw_deg"),
+        ("telemetry:\n  scan_every: 0\n", "telemetry.scan_every", 2, ">= 1"),
+        ("telemetry:\n  mode: client\n", "telemetry.connect", 2, "needs at least one"),
+        ("telemetry:\n  vehicle_id: x\n", "telemetry.vehicle_id", 2, "as vehicle_id"),
     ],
 )
 def test_errors_name_key_and_line(text: str, key: str, line: int, words: str) -> None:
@@ -140,3 +152,30 @@ def test_cli_bad_override_exits_2(tmp_path: Path) -> None:
                         "vehicle.engagement=yolo"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "vehicle.engagement" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_sections_are_the_modules_own_dataclasses() -> None:
+    from flightd.perception import PerceptionConfig
+    from flightd.telemetry import TelemetryConfig
+
+    cfg = parse_config("vehicle_id: d7\nlidar:\n  mount_yaw_deg: 90\n  upside_down: true\n"
+                       "perception:\n  n_beams: 180\ntelemetry:\n  scan_every: 3\n")
+    assert type(cfg.perception) is PerceptionConfig and type(cfg.telemetry) is TelemetryConfig
+    assert cfg.perception == PerceptionConfig(n_beams=180, mount_yaw_deg=90.0, upside_down=True)
+    assert cfg.telemetry == TelemetryConfig(vehicle_id="d7", scan_every=3)
+
+
+def test_vehicle_url_schemes_are_the_ones_the_vehicle_link_accepts() -> None:
+    """A URL the config accepts is one ``Vehicle.connect`` accepts (one list, both use it)."""
+    import asyncio
+
+    from flightd import config, vehicle
+
+    assert vehicle.URL_SCHEMES is config.URL_SCHEMES
+    for url in ("udp://:14540", "tcp://127.0.0.1:5760"):
+        with pytest.raises(ConfigError, match="MAVSDK URL"):
+            parse_config(f"vehicle:\n  url: {url}\n")
+        with pytest.raises(vehicle.VehicleConnectError, match="not a MAVSDK connection URL"):
+            asyncio.run(vehicle.Vehicle().connect(url))
+    for scheme in config.URL_SCHEMES:
+        assert parse_config(f"vehicle:\n  url: {scheme}x:1\n").vehicle.url == f"{scheme}x:1"

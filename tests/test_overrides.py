@@ -33,7 +33,8 @@ def test_malformed_items_name_themselves(item):
 def test_a_dataclass_override_names_unknown_keys_and_lists_the_known_ones():
     cfg = apply_to_dataclass(_Cfg(), ["lr=0.01", "world.task.goal_x_m=48"], nested=["world"])
     assert cfg == _Cfg(lr=0.01, world={"task": {"goal_x_m": 48}})
-    with pytest.raises(OverrideError, match="--set nonsense: unknown parameter; known: lr, name, world"):
+    with pytest.raises(OverrideError,
+                       match="--set nonsense: unknown parameter; known: lr, name, world"):
         apply_to_dataclass(_Cfg(), ["nonsense=1"])
     with pytest.raises(OverrideError, match="'name' takes no dotted keys"):
         apply_to_dataclass(_Cfg(), ["name.x=1"])
