@@ -65,18 +65,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _overrides(args: argparse.Namespace) -> dict[str, str]:
     from flightd.config import ConfigError
+    from flightd.overrides import OverrideError, parse
 
-    out: dict[str, str] = {}
-    for item in args.overrides:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. vehicle.max_speed_m_s=0.5",
-                              source="command line")
-        out[key.strip()] = value
+    try:
+        out = parse(args.overrides)
+    except OverrideError as e:
+        raise ConfigError(str(e), source="command line") from None
     for key, value in (("vehicle.url", args.url), ("vehicle.engagement", args.engagement),
-                       ("policy.path", args.policy), ("lidar.port", args.lidar_port)):
+                       ("policy.path", args.policy), ("lidar.port", args.lidar_port),
+                       ("telemetry.enabled", args.telemetry)):
         if value is not None:
-            out[key] = json.dumps(value)  # a JSON string is a YAML string: no re-typing
+            out[key] = json.dumps(value)  # JSON is YAML: strings stay strings, true stays true
     return out
 
 

@@ -29,6 +29,7 @@ from typing import Any, Literal
 
 import yaml
 
+from flightd import overrides
 from flightd.perception import PerceptionConfig
 from flightd.telemetry import TelemetryConfig
 
@@ -451,38 +452,31 @@ def _compose(text: str, source: str) -> _Located:
 
 
 def _apply_override(root: _Located, dotted: str, raw: str) -> None:
-    """``section.key=value`` from the command line; the value is parsed as YAML."""
-    parts = dotted.split(".")
-    if not all(parts):
-        raise ConfigError(f"bad override {dotted!r}: expected section.key=value",
-                          source="command line")
+    """``section.key=value`` from the command line, parsed by :mod:`flightd.overrides`."""
+    try:
+        key, raw = overrides.split(f"{dotted}={raw}")
+    except overrides.OverrideError as e:
+        raise ConfigError(str(e), source="command line") from None
+    parts = key.split(".")
     node = root
     for p in parts[:-1]:
         if not isinstance(node.value, dict):
-            raise ConfigError("is not a section", key=dotted, source="command line")
+            raise ConfigError("is not a section", key=key, line=_CLI_LINE)
         if p not in node.value or node.value[p][1].value is None:
-            node.value[p] = (0, _Located({}, None))
+            node.value[p] = (_CLI_LINE, _Located({}, _CLI_LINE))
         node = node.value[p][1]
     if not isinstance(node.value, dict):
-        raise ConfigError("is not a section", key=dotted, source="command line")
-    try:
-        value_node = yaml.compose(raw, Loader=yaml.SafeLoader)
-        value = (_from_node(value_node, yaml.constructor.SafeConstructor())
-                 if value_node is not None else _Located(None, None))
-    except (yaml.YAMLError, ConfigError):
-        value = _Located(raw, None)
-    _strip_lines(value)
-    node.value[parts[-1]] = (0, value)
+        raise ConfigError("is not a section", key=key, line=_CLI_LINE)
+    node.value[parts[-1]] = (_CLI_LINE, _located(overrides.parse_value(raw)))
 
 
-def _strip_lines(loc: _Located) -> None:
-    loc.line = _CLI_LINE
-    if isinstance(loc.value, dict):
-        for _, v in loc.value.values():
-            _strip_lines(v)
-    elif isinstance(loc.value, list):
-        for v in loc.value:
-            _strip_lines(v)
+def _located(value: Any) -> _Located:
+    """A command-line value as the loader's tree (every node marked as from the command line)."""
+    if isinstance(value, dict):
+        return _Located({k: (_CLI_LINE, _located(v)) for k, v in value.items()}, _CLI_LINE)
+    if isinstance(value, list):
+        return _Located([_located(v) for v in value], _CLI_LINE)
+    return _Located(value, _CLI_LINE)
 
 
 def parse_config(text: str, *, source: str = "config",
