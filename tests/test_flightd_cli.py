@@ -28,7 +28,8 @@ def test_telemetry_flag_wins_over_the_file(tmp_path: Path) -> None:
 
 def test_set_values_are_yaml_and_shorthands_stay_strings() -> None:
     cfg = _load(["--set", "vehicle.max_speed_m_s=0.5",
-                 "--set", "lidar.blanked_sectors_deg=[[1, 2]]", "--lidar-port", "123", "--set", "lidar.port=ignored"])
+                 "--set", "lidar.blanked_sectors_deg=[[1, 2]]", "--lidar-port", "123",
+                 "--set", "lidar.port=ignored"])
     assert cfg.vehicle.max_speed_m_s == 0.5 and cfg.lidar.blanked_sectors_deg == ((1.0, 2.0),)
     assert cfg.lidar.port == "123"
 
