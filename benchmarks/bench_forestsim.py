@@ -31,10 +31,10 @@ import platform
 import statistics
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
 
+from flightd.config import SHIPPED_POLICY
 from forestsim.config import WorldConfig, realistic_sensor
 from forestsim.env import ForestVecEnv
 from forestsim.world import BatchWorld
@@ -42,7 +42,6 @@ from forestsim.world import BatchWorld
 ORIGINAL_STEPS_PER_S = 1796.0  # original_sim.md, random actions, quiet, median of 3 × 20 s
 ORIGINAL_RESET_S = 0.13  # original_sim.md, median over seeds 0–29, quiet
 ORIGINAL_WITH_POLICY = 993.0  # original_sim.md, whole loop with SB3 predict, quiet
-SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "policies" / "forest_v2.onnx"
 
 
 def with_policy(episodes: int) -> tuple[float, float, float]:

@@ -56,9 +56,9 @@ def main(argv: list[str] | None = None) -> int:
         print("bench: --n must be >= 1 and --goal > 0", file=sys.stderr)
         return 2
     if a.policy is None:
-        from flightd.config import DATA_DIR
+        from flightd.config import SHIPPED_POLICY
 
-        a.policy = str(Path(DATA_DIR) / "policy.onnx")
+        a.policy = str(SHIPPED_POLICY)
     if not Path(a.policy).exists():
         print(f"bench: policy file not found: {a.policy}", file=sys.stderr)
         return 2

@@ -151,3 +151,11 @@ def test_placeholder_tool_writes_a_loadable_reflex_policy(tmp_path: Path) -> Non
     assert f > 0.5
     shipped = Policy(SHIPPED_POLICY, PerceptionConfig())
     assert shipped.contract.created_by == "forestsim"  # the drone flies the trained one
+
+
+def test_the_shipped_policy_is_one_file_in_the_source_tree() -> None:
+    """flightd/data/policy.onnx links policies/forest_v2.onnx (the wheel copies its bytes)."""
+    repo = Path(__file__).resolve().parents[1]
+    link = repo / "flightd" / "data" / "policy.onnx"
+    assert SHIPPED_POLICY == link and link.is_symlink()
+    assert link.resolve() == (repo / "policies" / "forest_v2.onnx").resolve()

@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Write a *placeholder* policy with a valid flightd contract: ``flightd/data/policy.onnx``.
+"""Write a *placeholder* policy with a valid flightd contract to ``OUT.onnx``.
 
 Why: the daemon, its dry-run and its tests need a policy file before the trained PPO policy
 exists. This one is a hand-written linear reflex (``action = tanh(obs · W + b)``), not a
@@ -66,7 +66,7 @@ def build_model(contract: PolicyContract, w: np.ndarray | None = None,
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("out", nargs="?", default=str(REPO / "flightd" / "data" / "policy.onnx"))
+    ap.add_argument("out")  # never flightd/data/policy.onnx: it links the shipped policy
     ap.add_argument("--beams", type=int, default=360)
     args = ap.parse_args(argv)
     contract = PolicyContract(n_beams=args.beams, created_by="placeholder",

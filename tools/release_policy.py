@@ -1,4 +1,4 @@
-"""Ship a trained policy: export → policies/NAME.onnx → flightd/data/policy.onnx → card.
+"""Ship a trained policy: export → policies/NAME.onnx (flightd/data/policy.onnx links it) → card.
 
     python tools/release_policy.py A/best.zip [B/best.zip ...] --name forest_v2 --shield \
         [--episodes 1000]
@@ -13,7 +13,6 @@ evaluation of the exported ONNX file, never by hand.
 from __future__ import annotations
 
 import argparse
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -32,7 +31,8 @@ def main() -> int:
     py = sys.executable
     subprocess.run([py, "-m", "forestsim.cli", "export", *a.checkpoint, "--out", str(out),
                     *(["--shield"] if a.shield else [])], check=True)
-    shutil.copyfile(out, REPO / "flightd" / "data" / "policy.onnx")
+    (link := REPO / "flightd" / "data" / "policy.onnx").unlink(missing_ok=True)
+    link.symlink_to(Path("..", "..", "policies", out.name))  # the wheel copies its bytes
     subprocess.run([py, "-m", "forestsim.modelcard", str(out), "--episodes", str(a.episodes)],
                    check=True)
     return 0

@@ -33,9 +33,9 @@ def _options(a: argparse.Namespace):
 
 
 def _shipped_policy() -> Path:
-    from flightd.config import DATA_DIR
+    from flightd.config import SHIPPED_POLICY
 
-    return Path(DATA_DIR) / "policy.onnx"
+    return SHIPPED_POLICY
 
 
 def _world_config(policy: str):
