@@ -16,6 +16,8 @@ import json
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+from flightd.perception import PerceptionConfig
+
 PREFIX = "flightd."
 SCHEMA = "flightd.policy/1"
 # keys added after schema 1 was first written; older files without them get the default
@@ -32,14 +34,14 @@ class PolicyContract:
     schema: str = SCHEMA
     # observation
     obs_input: str = "obs"
-    n_beams: int = 360
+    n_beams: int = PerceptionConfig.n_beams
     beam_angle_convention: str = "body_ccw_from_forward"
     beam0_deg: float = 0.0
     binning: str = "min_per_bin"
-    range_min_m: float = 0.15
-    range_max_m: float = 16.0
-    obs_offset_m: float = 8.0  # obs = (r - offset) / scale
-    obs_scale_m: float = 8.0
+    range_min_m: float = PerceptionConfig.range_min_m
+    range_max_m: float = PerceptionConfig.range_max_m
+    obs_offset_m: float = PerceptionConfig.range_max_m / 2  # obs = (r - offset) / scale
+    obs_scale_m: float = PerceptionConfig.range_max_m / 2
     invalid_fill: str = "neighbour_then_max"
     # inputs after the beams: "none", or "body_velocity_xy" = the measured body FLU
     # velocity (forward, left) / action_scale_m_s, clipped to [-1, 1]

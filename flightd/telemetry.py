@@ -45,6 +45,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from flightd.perception import PerceptionConfig
+
 log = logging.getLogger("flightd.telemetry")
 
 __all__ = [
@@ -199,8 +201,8 @@ def scan_payload(
     angle_min_rad: float,
     angle_increment_rad: float,
     *,
-    range_min_m: float = 0.15,
-    range_max_m: float = 16.0,
+    range_min_m: float = PerceptionConfig.range_min_m,
+    range_max_m: float = PerceptionConfig.range_max_m,
     t: float | None = None,
     frame_id: str = "laser",
 ) -> dict:

@@ -37,6 +37,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from flightd.perception import PerceptionConfig
 from forestsim.shield import ShieldConfig
 
 
@@ -55,8 +56,8 @@ class SensorConfig:
     """A simulated RPLIDAR A2 revolution. Realism knobs are off when 0/False."""
 
     samples_per_rev: int = 360
-    range_min_m: float = 0.15
-    range_max_m: float = 16.0
+    range_min_m: float = PerceptionConfig.range_min_m
+    range_max_m: float = PerceptionConfig.range_max_m
     scan_period_s: float = 0.1
     noise_std_m: float = 0.0  # Gaussian range noise
     dropout_prob: float = 0.0  # a sample reports 0 (invalid) at random

@@ -16,6 +16,7 @@ import numpy as np
 from matplotlib.collections import LineCollection, PatchCollection
 from matplotlib.patches import Circle
 
+from flightd.perception import PerceptionConfig
 from forestsim.world import OUTCOMES, BatchWorld
 
 OUTCOME_COLOURS = {"success": "tab:green", "collision": "tab:red", "out_of_bounds": "tab:orange",
@@ -77,7 +78,7 @@ def save_flight_png(path_out: str | Path, trees_xy: np.ndarray, trees_r: np.ndar
     """A still picture of a whole flight (used by ``forestsim render`` and the SITL demo)."""
     fig, ax = plt.subplots(figsize=(12, 4.2), dpi=110)
     pos = path[-1] if len(path) else np.zeros(2)
-    _draw(ax, trees_xy, trees_r, path, pos, rays, goal_x, 16.0,
+    _draw(ax, trees_xy, trees_r, path, pos, rays, goal_x, PerceptionConfig.range_max_m,
           title or f"outcome: {outcome}", outcome, radius)
     fig.tight_layout()
     out = Path(path_out)

@@ -157,5 +157,5 @@ def test_the_shipped_policy_is_one_file_in_the_source_tree() -> None:
     """flightd/data/policy.onnx links policies/forest_v2.onnx (the wheel copies its bytes)."""
     repo = Path(__file__).resolve().parents[1]
     link = repo / "flightd" / "data" / "policy.onnx"
-    assert SHIPPED_POLICY == link and link.is_symlink()
+    assert link == SHIPPED_POLICY and link.is_symlink()
     assert link.resolve() == (repo / "policies" / "forest_v2.onnx").resolve()
