@@ -21,6 +21,7 @@ lidar:
   upside_down: false          # sensor mounted upside-down (flips its handedness)
   blanked_sectors_deg: []     # body CCW [start, end] sectors to ignore, e.g. [[40, 50], [130, 140]]
   stale_timeout_s: 0.3        # no revolution for longer than this → hover, then hold
+  scan_rate_hz: 10.0          # revolutions per second (the A2's motor default; checked against the policy)
 
 perception:                   # must match the policy's contract (checked at start-up)
   n_beams: 360

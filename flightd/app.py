@@ -476,7 +476,9 @@ class Daemon:
         self.clock: Callable[[], float] = VirtualClock() if self.virtual else time.monotonic
         self.stop = asyncio.Event()
         self.policy = Policy(cfg.policy.resolved_path, cfg.perception_config(),
-                             max_speed_m_s=cfg.vehicle.max_speed_m_s)
+                             max_speed_m_s=cfg.vehicle.max_speed_m_s,
+                             max_acc_m_s2=cfg.vehicle.max_acc_m_s2,
+                             scan_rate_hz=cfg.lidar.scan_rate_hz)
         self.pipeline = Pipeline(cfg, self.policy)
         if opts.dry_run:
             detect_format(opts.replay or SAMPLE_RECORDING)  # a bad path fails here, clearly

@@ -94,10 +94,13 @@ class LidarConfig:
     # Body CCW sectors (start, end) in degrees to ignore: the drone's own arms and legs.
     blanked_sectors_deg: tuple[tuple[float, float], ...] = PerceptionConfig.blanked_sectors_deg
     stale_timeout_s: float = 0.3  # no revolution for longer → hover, then hold
+    scan_rate_hz: float = 10.0  # revolutions per second (the A2's motor default)
 
     def __post_init__(self) -> None:
         if self.baud != "auto":
             _check(self.baud > 0, "baud", f"must be 'auto' or a positive integer, got {self.baud}")
+        _check(1.0 <= self.scan_rate_hz <= 50.0, "scan_rate_hz",
+               f"must be in [1, 50] Hz, got {self.scan_rate_hz}")
         _check(0.05 <= self.stale_timeout_s <= 5.0, "stale_timeout_s",
                f"must be in [0.05, 5] s, got {self.stale_timeout_s}")
         for s in self.blanked_sectors_deg:

@@ -114,42 +114,77 @@ class PolicyContract:
         self,
         *,
         n_beams: int | None = None,
+        range_min_m: float | None = None,
         range_max_m: float | None = None,
         scan_rate_hz: float | None = None,
         max_speed_m_s: float | None = None,
+        max_acc_m_s2: float | None = None,
     ) -> None:
-        """Raise :class:`ContractError` naming every mismatch with the sensor/config."""
+        """Raise :class:`ContractError` naming every mismatch with the sensor/config.
+
+        Checked against what flightd computes (:mod:`flightd.perception` bins, fills and
+        normalises one way; one decision per revolution; a body FLU velocity action) and
+        against the arguments: the perception settings, the LiDAR's revolution rate and the
+        vehicle's acceleration limit. :data:`INFORMATIONAL` lists the fields that are not.
+        """
         problems: list[str] = []
-        if self.beam_angle_convention != "body_ccw_from_forward":
-            problems.append(f"unknown beam angle convention {self.beam_angle_convention!r}")
-        if self.action_meaning != "body_velocity_xy" or self.action_frame != "body_flu":
-            problems.append(
-                f"action {self.action_meaning!r} in frame {self.action_frame!r} is not "
-                "'body_velocity_xy' in 'body_flu'"
-            )
-        if self.obs_extra not in OBS_EXTRA_SIZE:
-            problems.append(f"unknown extra observation {self.obs_extra!r}")
-        if self.binning != "min_per_bin":
-            problems.append(f"unknown binning {self.binning!r}")
-        if n_beams is not None and n_beams != self.n_beams:
-            problems.append(f"policy expects {self.n_beams} beams, perception gives {n_beams}")
-        if range_max_m is not None and abs(range_max_m - self.range_max_m) > 1e-6:
-            problems.append(
-                f"policy was trained with range_max {self.range_max_m} m, "
-                f"config says {range_max_m} m"
-            )
-        if abs(self.obs_offset_m - self.range_max_m / 2) > 1e-6 or abs(
-            self.obs_scale_m - self.range_max_m / 2
-        ) > 1e-6:
-            problems.append(
-                f"normalisation (r - {self.obs_offset_m}) / {self.obs_scale_m} is not "
-                f"the half-range rule for range_max {self.range_max_m}"
-            )
-        if scan_rate_hz is not None and scan_rate_hz < 0.5 * self.scan_rate_hz:
-            problems.append(
-                f"sensor scans at {scan_rate_hz} Hz, policy was trained at {self.scan_rate_hz} Hz"
-            )
-        if max_speed_m_s is not None and max_speed_m_s <= 0:
-            problems.append(f"max_speed_m_s must be > 0, got {max_speed_m_s}")
+
+        def need(ok: bool, name: str, message: str) -> None:
+            if not ok:
+                problems.append(f"{name}: {message}")
+
+        need(self.beam_angle_convention == "body_ccw_from_forward", "beam_angle_convention",
+             f"unknown beam angle convention {self.beam_angle_convention!r}")
+        need(self.beam0_deg == 0.0, "beam0_deg",
+             f"beam 0 looks {self.beam0_deg}° from forward; flightd's beam 0 looks forward (0°)")
+        need(self.binning == "min_per_bin", "binning", f"unknown binning {self.binning!r}")
+        need(self.invalid_fill == "neighbour_then_max", "invalid_fill",
+             f"unknown invalid fill {self.invalid_fill!r} (flightd fills 'neighbour_then_max')")
+        need(self.obs_extra in OBS_EXTRA_SIZE, "obs_extra",
+             f"unknown extra observation {self.obs_extra!r}")
+        for name in ("obs_offset_m", "obs_scale_m"):
+            need(abs(getattr(self, name) - self.range_max_m / 2) <= 1e-6, name,
+                 f"normalisation (r - {self.obs_offset_m}) / {self.obs_scale_m} is not "
+                 f"the half-range rule for range_max {self.range_max_m}")
+        for name, want in (("action_meaning", "body_velocity_xy"), ("action_frame", "body_flu")):
+            need(getattr(self, name) == want, name,
+                 f"action {self.action_meaning!r} in frame {self.action_frame!r} is not "
+                 "'body_velocity_xy' in 'body_flu'")
+        for name in ("action_low", "action_high"):
+            need(-1.0 <= self.action_low < self.action_high <= 1.0, name,
+                 f"action range [{self.action_low}, {self.action_high}] is not inside [-1, 1]")
+        need(self.action_scale_m_s > 0, "action_scale_m_s",
+             f"must be > 0, got {self.action_scale_m_s}")
+        need(abs(self.decision_rate_hz - self.scan_rate_hz) <= 1e-6, "decision_rate_hz",
+             f"policy decides at {self.decision_rate_hz} Hz, flightd decides once per LiDAR "
+             f"revolution ({self.scan_rate_hz} Hz in the policy's training)")
+        if n_beams is not None:
+            need(n_beams == self.n_beams, "n_beams",
+                 f"policy expects {self.n_beams} beams, perception gives {n_beams}")
+        if range_min_m is not None:
+            need(abs(range_min_m - self.range_min_m) <= 1e-6, "range_min_m",
+                 f"policy was trained with range_min {self.range_min_m} m, "
+                 f"config says {range_min_m} m")
+        if range_max_m is not None:
+            need(abs(range_max_m - self.range_max_m) <= 1e-6, "range_max_m",
+                 f"policy was trained with range_max {self.range_max_m} m, "
+                 f"config says {range_max_m} m")
+        if scan_rate_hz is not None:
+            need(0.5 * self.scan_rate_hz <= scan_rate_hz <= 2.0 * self.scan_rate_hz,
+                 "scan_rate_hz", f"sensor scans at {scan_rate_hz} Hz, policy was trained at "
+                 f"{self.scan_rate_hz} Hz (more than a factor 2 apart)")
+        if max_speed_m_s is not None:
+            need(max_speed_m_s > 0, "max_speed_m_s", f"must be > 0, got {max_speed_m_s}")
+        if max_acc_m_s2 is not None:
+            need(abs(max_acc_m_s2 - self.max_acc_m_s2) <= 1e-6, "max_acc_m_s2",
+                 f"policy was trained with max_acc {self.max_acc_m_s2} m/s², config "
+                 f"vehicle.max_acc_m_s2 says {max_acc_m_s2} m/s²")
         if problems:
             raise ContractError("policy does not fit this drone: " + "; ".join(problems))
+
+
+#: Contract fields that describe the policy but are not checked: the simulator's physics and
+#: setpoint rate (PX4 runs its own velocity loop) and the provenance. ``schema``,
+#: ``obs_input`` and ``action_output`` are checked when the file is loaded (``flightd.policy``).
+INFORMATIONAL = ("control_rate_hz", "training_commit", "training_seed", "training_steps",
+                 "created_by")

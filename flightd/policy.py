@@ -36,7 +36,7 @@ class Policy:
 
     def __init__(self, path: str | Path, perception: PerceptionConfig | None = None, *,
                  max_speed_m_s: float | None = None, scan_rate_hz: float | None = None,
-                 timing_window: int = 1000) -> None:
+                 max_acc_m_s2: float | None = None, timing_window: int = 1000) -> None:
         import onnxruntime as ort  # heavy; imported only when a policy is loaded
 
         self.path = Path(path)
@@ -56,13 +56,13 @@ class Policy:
             self.contract = PolicyContract.from_metadata(meta)
             if perception is not None:
                 self.contract.check_against(n_beams=perception.n_beams,
+                                            range_min_m=perception.range_min_m,
                                             range_max_m=perception.range_max_m,
                                             scan_rate_hz=scan_rate_hz,
-                                            max_speed_m_s=max_speed_m_s)
-                if abs(perception.range_min_m - self.contract.range_min_m) > 1e-6:
-                    raise ContractError(
-                        f"policy does not fit this drone: policy was trained with range_min "
-                        f"{self.contract.range_min_m} m, config says {perception.range_min_m} m")
+                                            max_speed_m_s=max_speed_m_s,
+                                            max_acc_m_s2=max_acc_m_s2)
+            else:
+                self.contract.check_against()
         except ContractError as e:
             raise PolicyError(f"{self.path}: {e}") from None
         inputs = {i.name: i for i in self.session.get_inputs()}
@@ -79,6 +79,10 @@ class Policy:
             raise PolicyError(f"{self.path}: input {c.obs_input!r} has shape {shape}, the "
                               f"contract says {c.n_beams} beams + {c.obs_size - c.n_beams} "
                               f"extra inputs ({c.obs_extra})")
+        out_shape = outputs[c.action_output].shape
+        if not out_shape or not isinstance(out_shape[-1], int) or out_shape[-1] != 2:
+            raise PolicyError(f"{self.path}: action_output: output {c.action_output!r} has shape "
+                              f"{out_shape}, the contract's {c.action_meaning!r} is 2 values")
         self._in, self._out = c.obs_input, c.action_output
         self._batched = len(shape) == 2
         self.inference_ms: deque[float] = deque(maxlen=timing_window)
