@@ -159,3 +159,12 @@ def test_the_shipped_policy_is_one_file_in_the_source_tree() -> None:
     link = repo / "flightd" / "data" / "policy.onnx"
     assert link == SHIPPED_POLICY and link.is_symlink()
     assert link.resolve() == (repo / "policies" / "forest_v2.onnx").resolve()
+
+
+def test_shipped_metadata_names_no_path() -> None:
+    """The ONNX metadata of the shipped policies carries no file paths of the training machine."""
+    for path in sorted((Path(__file__).resolve().parents[1] / "policies").glob("*.onnx")):
+        meta = {p.key: p.value for p in onnx.load(str(path), load_external_data=False)
+                .metadata_props}
+        meta.pop("flightd.schema")  # "flightd.policy/1": a schema name
+        assert not [k for k, v in meta.items() if "/" in v], path.name
