@@ -280,6 +280,19 @@ class PolarPlot:
 
 
 # --- main -----------------------------------------------------------------------------------------
+NO_SAMPLES_HINT_S = 5.0  # the daemon publishes several times a second: silence this long is a setup
+
+
+def no_samples_hint(cfg: TelemetryConfig) -> str:
+    """What a monitor that hears nothing most likely lacks: the drone must listen (or connect)
+    on an endpoint the monitor reaches, since flightd opens none by default."""
+    where = ", ".join(cfg.connect) or ", ".join(cfg.listen)
+    return (f"flightd-monitor: no samples on flightd/{cfg.vehicle_id}/** via {where}. The drone "
+            "opens no Zenoh endpoint by default: set telemetry.listen: [tcp/0.0.0.0:7447] in its "
+            "flightd.yaml (or flightd --telemetry --set 'telemetry.listen=[tcp/0.0.0.0:7447]') "
+            "and --connect tcp/<drone>:7447 here; check --vehicle-id")
+
+
 def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(
         prog="flightd-monitor",
@@ -388,6 +401,7 @@ def main(argv: list[str] | None = None) -> int:
     window: list[tuple[float, str]] = []
     t0 = time.monotonic()
     deadline = t0 + args.duration if args.duration > 0 else math.inf
+    hinted = False
     try:
         session.declare_subscriber(prefix + "**", on_sample)
         session.liveliness().declare_subscriber(prefix + "alive", on_alive, history=True)
@@ -419,6 +433,9 @@ def main(argv: list[str] | None = None) -> int:
                 if args.once:
                     break
             now = time.monotonic()
+            if not hinted and st.samples == 0 and now - t0 >= NO_SAMPLES_HINT_S:
+                hinted = True
+                print(no_samples_hint(tcfg), file=sys.stderr)
             if now - last_draw >= 0.25:
                 last_draw = now
                 window = [(t, k) for t, k in window if now - t <= 2.0]
@@ -447,6 +464,8 @@ def main(argv: list[str] | None = None) -> int:
         "recorded": str(recorder.path) if recorder else None,
         "recorded_counts": dict(recorder.counts) if recorder else None,
     }
+    if st.samples == 0 and not hinted:
+        print(no_samples_hint(tcfg), file=sys.stderr)
     if args.json:
         print(json.dumps(summary))
     elif not dashboard:
