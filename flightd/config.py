@@ -1,14 +1,10 @@
 """flightd's configuration: YAML in, frozen dataclasses out, validated once at start-up.
 
-Why so strict: this file decides how far and how fast a drone may fly. A typo such as
-``max_sped_m_s`` must not silently fall back to a default, so every unknown key is an
-error, every value is type- and range-checked, and every error names the key *and* the
-YAML line (``yaml.compose`` keeps the node marks). The CLI turns a :class:`ConfigError`
-into a one-line message and exit status 2 — never a traceback.
-
-Every default lives in the dataclasses below and is documented, with the same values,
-in ``examples/flightd.example.yaml`` (shipped as package data ``flightd/data/``; a test
-keeps the two identical and checks that the example loads to exactly these defaults).
+Strict because it decides how far and how fast a drone may fly: an unknown key (a typo
+such as ``max_sped_m_s``) is an error, every value is type- and range-checked, and every
+error names the key and the YAML line. The sections are dataclasses, the perception and
+telemetry ones those of their modules; every default is declared there once and shown in
+``examples/flightd.example.yaml`` (a test keeps the two in step).
 
 Frames: geofence and goal are expressed in the *engage frame* — origin at the point where
 the policy took control, ``forward`` along the heading at that moment, ``left`` 90° CCW of

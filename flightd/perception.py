@@ -20,12 +20,10 @@ Steps (each documented where it is implemented):
 
 All functions accept a leading batch dimension: ``(..., samples)`` → ``(..., n_beams)``.
 
-Speed: the simulator calls this on batches of 10–64 revolutions thousands of times a
-second, so the batch path has no per-row Python work, no ``np.mod`` (an ``fmod`` per
-element), no per-bin accumulate, and few large temporaries (on a VM, memory that malloc
-returns to the kernel costs a page fault per 4 KiB when it is touched again). Every
-shortcut keeps the session-2 results bit for bit; ``tests/test_perception.py`` holds
-that implementation as the reference and ``benchmarks/bench_perception.py`` the timings.
+Speed: the simulator calls this on batches of revolutions thousands of times a second, so
+the batch path avoids per-row Python work, ``np.mod`` and large temporaries, while giving
+the same bits as the plain reference in ``tests/perception_v0.py`` (policies were trained
+on those bits).
 """
 
 from __future__ import annotations
@@ -166,15 +164,9 @@ def _bin_min_rows(
     """:func:`bin_min` on ``(rows, samples)`` arrays, ``shifted_deg = mod(angle + w/2, 360)``
     (a scratch array, overwritten). Returns ``(rows, n_beams)``.
 
-    The bin is ``floor(shifted / w) mod n`` with the same roundings as ever, so that every
-    sample lands where it always did. The quotient is at most ``n`` (by rounding), so the
-    integer ``mod n`` is needed only for that value and for NaN angles (whatever the
-    platform's float → int cast makes of those, exactly as before); everything else is
-    a cheap int32 cast. Invalid samples are not compacted away (a slow boolean pass over
-    two arrays): they are all sent to one extra bin that is then dropped, so one
-    ``np.minimum.at`` over contiguous arrays does the whole batch, valid samples in the
-    same order as before. (Their values never reach a real bin, but must not be NaN:
-    ``np.minimum.at`` would warn.)
+    The bin is ``floor(shifted / w) mod n``; the integer ``mod n`` is needed only where
+    rounding gives ``n`` or the angle is NaN. Invalid samples go to one extra, dropped bin,
+    so a single ``np.minimum.at`` over contiguous arrays does the whole batch.
     """
     rows = shifted_deg.shape[0]
     x = shifted_deg
@@ -209,16 +201,9 @@ def fill_invalid(
 def _fill_rows(
     r2: np.ndarray, range_max_m: float, max_gap: int, always_fill: np.ndarray | None
 ) -> np.ndarray:
-    """:func:`fill_invalid` on ``(rows, n)``, in place, run by run instead of bin by bin.
-
-    Every maximal circular run of empty bins has one left and one right valid neighbour
-    and one length, which decide the fill of all its bins; so the per-bin work is one
-    scan for where the runs begin and end, and one scatter of each run's fill value over
-    its bins. The runs are found on a copy of the validity mask with a "valid" sentinel
-    before every row (so no run crosses rows): its value changes exactly at run starts
-    and ends. A run across a row's seam shows up as a head and a tail piece; both take
-    the row's last and first valid bins as neighbours and the wrapped length as gap,
-    as the bin-by-bin rule does.
+    """:func:`fill_invalid` on ``(rows, n)``, in place, run by run instead of bin by bin:
+    each circular run of empty bins takes one fill value, decided by its two valid
+    neighbours and its length (a "valid" sentinel before every row keeps runs in one row).
     """
     rows, n = r2.shape
     w = n + 1
@@ -295,10 +280,7 @@ def scan_to_ranges(
     # body angles are in [0, 360): mod(a + w/2, 360) is one exact subtraction where needed
     body += cfg.beam_width_deg / 2.0
     np.subtract(body, 360.0, out=body, where=body >= 360.0)
-    # Binning and filling the raw distances and clipping the result to the sensor limits
-    # gives the same bits as clipping every sample first (clipping is monotonic, so it
-    # commutes with the minima, and range_max is its own clip), without a copy of the
-    # whole batch.
+    # clipping after binning gives the same bits as clipping each sample (it is monotonic)
     ranges = _bin_min_rows(body, d2, valid, cfg.n_beams)
     always = (
         _blanked_beams(cfg.n_beams, tuple(map(tuple, cfg.blanked_sectors_deg)))

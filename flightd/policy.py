@@ -1,14 +1,10 @@
 """The ONNX policy at run time: load, check its contract, infer, guard the output.
 
-Why the checks: a policy trained for another sensor layout (180 beams instead of 360, a
-different range normalisation) still *runs* — it just flies badly. So at start-up the
-contract stored in the ONNX metadata (:mod:`flightd.contract`) is compared with the
-perception config, and a mismatch is refused with a message naming it. At run time an
-output that is not finite raises :class:`PolicyFailure`, which the daemon turns into a
-supervisor event (hover, then hold) — a NaN must never become a velocity.
-
-The session runs on the CPU with one intra-op and one inter-op thread: the model is tiny,
-and on the Jetson the other cores belong to the driver and MAVSDK.
+A policy trained for another sensor or vehicle still *runs*, it just flies badly, so its
+contract (:mod:`flightd.contract`) is checked against the config at start-up; at run time
+a non-finite output raises :class:`PolicyFailure` (the daemon hovers, then holds), so a NaN
+never becomes a velocity. One onnxruntime thread: the model is tiny, and on the Jetson the
+other cores belong to the driver and MAVSDK.
 """
 
 from __future__ import annotations
