@@ -65,16 +65,16 @@ class Policy:
         outputs = {o.name: o for o in self.session.get_outputs()}
         c = self.contract
         if c.obs_input not in inputs:
-            raise PolicyError(f"{self.path}: contract names input {c.obs_input!r}, the model has "
-                              f"{sorted(inputs)}")
+            raise PolicyError(f"{self.path}: obs_input: contract names input {c.obs_input!r}, "
+                              f"the model has {sorted(inputs)}")
         if c.action_output not in outputs:
-            raise PolicyError(f"{self.path}: contract names output {c.action_output!r}, the "
-                              f"model has {sorted(outputs)}")
+            raise PolicyError(f"{self.path}: action_output: contract names output "
+                              f"{c.action_output!r}, the model has {sorted(outputs)}")
         shape = inputs[c.obs_input].shape
         if not shape or not isinstance(shape[-1], int) or shape[-1] != c.obs_size:
-            raise PolicyError(f"{self.path}: input {c.obs_input!r} has shape {shape}, the "
-                              f"contract says {c.n_beams} beams + {c.obs_size - c.n_beams} "
-                              f"extra inputs ({c.obs_extra})")
+            raise PolicyError(f"{self.path}: obs_input: input {c.obs_input!r} has shape {shape}, "
+                              f"the contract says {c.n_beams} beams + "
+                              f"{c.obs_size - c.n_beams} extra inputs ({c.obs_extra})")
         out_shape = outputs[c.action_output].shape
         if not out_shape or not isinstance(out_shape[-1], int) or out_shape[-1] != 2:
             raise PolicyError(f"{self.path}: action_output: output {c.action_output!r} has shape "
