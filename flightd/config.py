@@ -253,17 +253,14 @@ class Config:
     }
 
     def __post_init__(self) -> None:
-        _check(bool(self.vehicle_id) and all(c.isalnum() or c in "-_" for c in self.vehicle_id),
-               "vehicle_id",
-               f"must be letters, digits, '-' or '_' (it is a Zenoh key), got {self.vehicle_id!r}")
+        for section, sources in self.DERIVED.items():  # their own checks run (vehicle_id's)
+            values = {name: self._get(src) for name, src in sources.items()}
+            object.__setattr__(self, section, replace(getattr(self, section), **values))
         g = self.geofence
         _check(g.min_altitude_m + g.margin_m <= self.vehicle.target_altitude_m
                <= g.max_altitude_m - g.margin_m, "vehicle.target_altitude_m",
                f"{self.vehicle.target_altitude_m} m is outside the geofence altitude band "
                f"[{g.min_altitude_m}, {g.max_altitude_m}] m shrunk by its margin {g.margin_m} m")
-        for section, sources in self.DERIVED.items():
-            values = {name: self._get(src) for name, src in sources.items()}
-            object.__setattr__(self, section, replace(getattr(self, section), **values))
 
     def _get(self, dotted: str) -> Any:
         obj: Any = self

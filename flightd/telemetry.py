@@ -101,8 +101,8 @@ class TelemetryConfig:
         object.__setattr__(self, "connect", tuple(self.connect))
         if not _ID_RE.match(str(self.vehicle_id)):
             raise TelemetryConfigError(
-                f"telemetry.vehicle_id {self.vehicle_id!r}: use 1-64 letters, digits, '_' or '-' "
-                "(it becomes one zenoh key chunk)", "vehicle_id")
+                f"vehicle_id {self.vehicle_id!r}: use 1-64 letters, digits, '_' or '-' "
+                "(it becomes one Zenoh key chunk)", "vehicle_id")
         if self.mode not in ("peer", "client"):
             raise TelemetryConfigError(
                 f"telemetry.mode {self.mode!r}: expected 'peer' or 'client'", "mode")

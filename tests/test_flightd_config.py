@@ -87,6 +87,7 @@ def err(text: str) -> ConfigError:
         ("telemetry:\n  connect: tcp/1.2.3.4:7447\n", "telemetry.connect", 2, "a list"),
         ("telemetry:\n  listen: [http://x]\n", "telemetry.listen", 2, "zenoh endpoint"),
         ("vehicle_id: 'my drone'\n", "vehicle_id", 1, "Zenoh key"),
+        ("vehicle_id: dröhne\n", "vehicle_id", 1, "Zenoh key"),
         ("lidar: 3\n", "lidar", 1, "mapping"),
         ("perception:\n  n_beams: 360.5\n", "perception.n_beams", 2, "integer"),
         ("vehicle:\n  max_speed_m_s: 1\n  max_speed_m_s: 2\n", "vehicle.max_speed_m_s", 3,
