@@ -1,14 +1,10 @@
 """The ONNX policy at run time: load, check its contract, infer, guard the output.
 
-Why the checks: a policy trained for another sensor layout (180 beams instead of 360, a
-different range normalisation) still *runs* — it just flies badly. So at start-up the
-contract stored in the ONNX metadata (:mod:`flightd.contract`) is compared with the
-perception config, and a mismatch is refused with a message naming it. At run time an
-output that is not finite raises :class:`PolicyFailure`, which the daemon turns into a
-supervisor event (hover, then hold) — a NaN must never become a velocity.
-
-The session runs on the CPU with one intra-op and one inter-op thread: the model is tiny,
-and on the Jetson the other cores belong to the driver and MAVSDK.
+A policy trained for another sensor or vehicle still *runs*, it just flies badly, so its
+contract (:mod:`flightd.contract`) is checked against the config at start-up; at run time
+a non-finite output raises :class:`PolicyFailure` (the daemon hovers, then holds), so a NaN
+never becomes a velocity. One onnxruntime thread: the model is tiny, and on the Jetson the
+other cores belong to the driver and MAVSDK.
 """
 
 from __future__ import annotations
@@ -36,7 +32,7 @@ class Policy:
 
     def __init__(self, path: str | Path, perception: PerceptionConfig | None = None, *,
                  max_speed_m_s: float | None = None, scan_rate_hz: float | None = None,
-                 timing_window: int = 1000) -> None:
+                 max_acc_m_s2: float | None = None, timing_window: int = 1000) -> None:
         import onnxruntime as ort  # heavy; imported only when a policy is loaded
 
         self.path = Path(path)
@@ -56,29 +52,33 @@ class Policy:
             self.contract = PolicyContract.from_metadata(meta)
             if perception is not None:
                 self.contract.check_against(n_beams=perception.n_beams,
+                                            range_min_m=perception.range_min_m,
                                             range_max_m=perception.range_max_m,
                                             scan_rate_hz=scan_rate_hz,
-                                            max_speed_m_s=max_speed_m_s)
-                if abs(perception.range_min_m - self.contract.range_min_m) > 1e-6:
-                    raise ContractError(
-                        f"policy does not fit this drone: policy was trained with range_min "
-                        f"{self.contract.range_min_m} m, config says {perception.range_min_m} m")
+                                            max_speed_m_s=max_speed_m_s,
+                                            max_acc_m_s2=max_acc_m_s2)
+            else:
+                self.contract.check_against()
         except ContractError as e:
             raise PolicyError(f"{self.path}: {e}") from None
         inputs = {i.name: i for i in self.session.get_inputs()}
         outputs = {o.name: o for o in self.session.get_outputs()}
         c = self.contract
         if c.obs_input not in inputs:
-            raise PolicyError(f"{self.path}: contract names input {c.obs_input!r}, the model has "
-                              f"{sorted(inputs)}")
+            raise PolicyError(f"{self.path}: obs_input: contract names input {c.obs_input!r}, "
+                              f"the model has {sorted(inputs)}")
         if c.action_output not in outputs:
-            raise PolicyError(f"{self.path}: contract names output {c.action_output!r}, the "
-                              f"model has {sorted(outputs)}")
+            raise PolicyError(f"{self.path}: action_output: contract names output "
+                              f"{c.action_output!r}, the model has {sorted(outputs)}")
         shape = inputs[c.obs_input].shape
         if not shape or not isinstance(shape[-1], int) or shape[-1] != c.obs_size:
-            raise PolicyError(f"{self.path}: input {c.obs_input!r} has shape {shape}, the "
-                              f"contract says {c.n_beams} beams + {c.obs_size - c.n_beams} "
-                              f"extra inputs ({c.obs_extra})")
+            raise PolicyError(f"{self.path}: obs_input: input {c.obs_input!r} has shape {shape}, "
+                              f"the contract says {c.n_beams} beams + "
+                              f"{c.obs_size - c.n_beams} extra inputs ({c.obs_extra})")
+        out_shape = outputs[c.action_output].shape
+        if not out_shape or not isinstance(out_shape[-1], int) or out_shape[-1] != 2:
+            raise PolicyError(f"{self.path}: action_output: output {c.action_output!r} has shape "
+                              f"{out_shape}, the contract's {c.action_meaning!r} is 2 values")
         self._in, self._out = c.obs_input, c.action_output
         self._batched = len(shape) == 2
         self.inference_ms: deque[float] = deque(maxlen=timing_window)
