@@ -48,11 +48,11 @@ SHIPPED_POLICY = Path(__file__).resolve().parents[1] / "policies" / "forest_v2.o
 def with_policy(episodes: int) -> tuple[float, float, float]:
     """(env-steps/s, decisions, success rate) of ``forestsim evaluate``'s loop flying the
     shipped ONNX policy (6-member ensemble + shield, onnxruntime) over held-out forests."""
-    from forestsim.cli import _world_for
-    from forestsim.evaluate import evaluate, load_policy
+    from forestsim.evaluate import evaluate
+    from forestsim.runs import load_policy, world_for
 
     policy = load_policy(SHIPPED_POLICY)
-    cfg = _world_for(str(SHIPPED_POLICY), [], False)
+    cfg = world_for(str(SHIPPED_POLICY), [], False)
     decisions = [0]
 
     def act(obs: np.ndarray) -> np.ndarray:

@@ -40,9 +40,9 @@ VEHICLES = ("real", "stock", "virtual")
 
 
 def _world(policy: str, goal: float, max_time: float):
-    from forestsim.cli import _world_for
+    from forestsim.runs import world_for
 
-    w = _world_for(policy, [], False)
+    w = world_for(policy, [], False)
     return replace(w, task=replace(w.task, goal_x_m=goal, max_time_s=max_time))
 
 
@@ -70,7 +70,8 @@ def fly_one(vehicle: str, k: int, a: argparse.Namespace, world) -> dict:
 
 
 def report(out: Path, a: argparse.Namespace) -> int:
-    from forestsim.evaluate import evaluate, load_policy, wilson
+    from forestsim.evaluate import evaluate, wilson
+    from forestsim.runs import load_policy
 
     rows = {}
     for v in VEHICLES:

@@ -36,8 +36,8 @@ import numpy as np
 
 
 def main(argv: list[str] | None = None) -> int:
-    from forestsim.cli import _world_for
-    from forestsim.evaluate import evaluate, load_policy, wilson
+    from forestsim.evaluate import evaluate, wilson
+    from forestsim.runs import load_policy, world_for
     from forestsim.sitl.demo import fly
     from forestsim.sitl.pilot import PilotPlan
     from forestsim.sitl.world import SitlOptions
@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     if not Path(a.policy).exists():
         print(f"bench: policy file not found: {a.policy}", file=sys.stderr)
         return 2
-    world = _world_for(a.policy, [], False)
+    world = world_for(a.policy, [], False)
     world = replace(world, task=replace(world.task, goal_x_m=a.goal, max_time_s=a.max_time))
 
     t0 = time.perf_counter()

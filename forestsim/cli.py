@@ -6,68 +6,15 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from forestsim.config import WorldConfig
+from flightd import overrides
+from forestsim.runs import run_meta, world_for
 
 
 class UserError(Exception):
     """A problem with the user's input: printed as one line, exit status 2."""
-
-
-def _run_meta(checkpoint: str | Path) -> dict:
-    """The ``config.yaml`` of the run a checkpoint belongs to (beside it, or one level up
-    for ``checkpoints/step_N.zip``); empty when there is none."""
-    ckpt = Path(checkpoint)
-    for cfg_file in (ckpt.parent / "config.yaml", ckpt.parent.parent / "config.yaml"):
-        if cfg_file.exists():
-            import yaml
-
-            return yaml.safe_load(cfg_file.read_text()) or {}
-    return {}
-
-
-def _world_for(policy: str | None, overrides: list[str], clean_sensor: bool) -> WorldConfig:
-    """The world a policy was trained in (from its ONNX metadata), with overrides."""
-    from dataclasses import replace
-
-    from forestsim.config import SensorConfig
-    from forestsim.train import TrainConfig
-
-    world: dict = {}
-    if policy and policy.endswith(".onnx") and Path(policy).exists():
-        import onnxruntime as ort
-
-        meta = ort.InferenceSession(policy, providers=["CPUExecutionProvider"]) \
-            .get_modelmeta().custom_metadata_map
-        if "forestsim.world" in meta:
-            world = json.loads(meta["forestsim.world"])
-    elif policy and policy.endswith(".zip"):
-        world = _run_meta(policy).get("train", {}).get("world", {})
-    tc = TrainConfig(world=world)
-    for item in overrides:
-        tc = tc.override(item if item.startswith("world.") else "world." + item)
-    wc = tc.world_config()
-    if clean_sensor:
-        wc = replace(wc, sensor=SensorConfig(samples_per_rev=wc.sensor.samples_per_rev))
-    return wc
-
-
-def _overridden(cfg: Any, items: list[str] | None, what: str) -> Any:
-    """A frozen config dataclass with ``KEY=VALUE`` (YAML value) overrides applied."""
-    from dataclasses import fields, replace
-
-    import yaml
-
-    names = {f.name for f in fields(cfg)}
-    for item in items or []:
-        key, _, raw = item.partition("=")
-        if key not in names or not raw:
-            raise UserError(f"unknown {what} parameter {item!r} (known: {sorted(names)})")
-        cfg = replace(cfg, **{key: yaml.safe_load(raw)})
-    return cfg
 
 
 def cmd_train(a: argparse.Namespace) -> int:
@@ -80,16 +27,23 @@ def cmd_train(a: argparse.Namespace) -> int:
         import yaml
 
         saved = yaml.safe_load((run / "config.yaml").read_text())["train"]
-        cfg = TrainConfig(**saved)
-        for item in a.set or []:
-            cfg = cfg.override(item)
+        cfg = TrainConfig(**saved).with_overrides(a.set)
         train(cfg, run, resume=True)
         return 0
     cfg = TrainConfig.load(a.config or DEFAULT_CONFIG, a.set)
-    run = Path(a.run_dir)
+    run = _fresh_run_dir(a.run_dir, resumable=True)
     train(cfg, run)
     print(f"trained: {run}/best.zip  (export with: forestsim export {run}/best.zip --out P.onnx)")
     return 0
+
+
+def _fresh_run_dir(path: str, resumable: bool) -> Path:
+    """``path``, refused when it already holds a run (two runs must not mix their files)."""
+    run = Path(path)
+    if (run / "config.yaml").exists():
+        hint = f"; continue it with --resume {run}" if resumable else ""
+        raise UserError(f"{run} already holds a run: choose another --run-dir{hint}")
+    return run
 
 
 def cmd_imitate(a: argparse.Namespace) -> int:
@@ -97,34 +51,39 @@ def cmd_imitate(a: argparse.Namespace) -> int:
     from forestsim.train import DEFAULT_CONFIG, TrainConfig
 
     cfg = TrainConfig.load(a.config or DEFAULT_CONFIG, a.set)
-    icfg = _overridden(ImitationConfig(), a.imitation, "imitation")
-    run = imitate(cfg, icfg, a.run_dir)
+    icfg = overrides.apply_to_dataclass(ImitationConfig(), a.imitation, flag="--imitation",
+                                        what="imitation parameter")
+    run = imitate(cfg, icfg, _fresh_run_dir(a.run_dir, resumable=False))
     print(f"student: {run}/best.zip  (fine-tune: forestsim train --set init_from={run}/best.zip)")
     return 0
 
 
 def cmd_evaluate(a: argparse.Namespace) -> int:
-    from forestsim.evaluate import evaluate, format_table, load_policy
+    from forestsim.evaluate import EvaluationInterrupted, evaluate, format_table
+    from forestsim.runs import load_policy
 
     if not Path(a.policy).exists():
         raise UserError(f"policy file not found: {a.policy}")
-    world = _world_for(a.policy, a.world or [], a.clean_sensor)
+    act = load_policy(a.policy)
+    world = world_for(a.policy, a.world, a.clean_sensor)
     if a.goal is not None:
         from dataclasses import replace
 
         world = replace(world, task=replace(world.task, goal_x_m=a.goal))
-    act = load_policy(a.policy)
-    res = evaluate(act, world, episodes=a.episodes, seed=a.seed, batch=a.batch)
-    if a.json:
-        print(json.dumps(res))
-    else:
-        print(format_table(res))
-    return 0
+    print(f"evaluating {a.policy}: {a.episodes} episodes, seed {a.seed} (Ctrl-C prints the "
+          "episodes flown so far)", file=sys.stderr, flush=True)
+    try:
+        res, status = evaluate(act, world, episodes=a.episodes, seed=a.seed, batch=a.batch), 0
+    except EvaluationInterrupted as e:
+        res, status = e.result, 130
+        print(f"forestsim: interrupted: {res['episodes']} of {a.episodes} episodes flown",
+              file=sys.stderr)
+    print(json.dumps(res) if a.json else format_table(res), flush=True)
+    return status
 
 
 def cmd_export(a: argparse.Namespace) -> int:
     from forestsim.export import export_onnx, max_abs_difference
-    from forestsim.shield import ShieldConfig
     from forestsim.train import TrainConfig
 
     ckpts = [Path(c) for c in a.checkpoint]
@@ -134,13 +93,12 @@ def cmd_export(a: argparse.Namespace) -> int:
     if any(c.suffix == ".onnx" for c in ckpts):
         return _reshield(a, ckpts)
     ckpt = ckpts[0]
-    meta = _run_meta(ckpt)
+    meta = run_meta(ckpt)
     train_cfg: dict = meta.get("train", {})
     commit = meta.get("commit", "unknown")
     tc = TrainConfig(**train_cfg) if train_cfg else TrainConfig()
     member = ckpts if len(ckpts) > 1 else ckpt
-    shield = _overridden(ShieldConfig(), a.shield_set, "shield") \
-        if a.shield or a.shield_set else None
+    shield = _shield(a) if a.shield or a.shield_set else None
     world = tc.world_config()
     contract = export_onnx(member, a.out, world, commit=commit, seed=tc.seed,
                            train_config=train_cfg or None, shield=shield)
@@ -153,23 +111,29 @@ def cmd_export(a: argparse.Namespace) -> int:
 def _reshield(a: argparse.Namespace, files: list[Path]) -> int:
     """``forestsim export POLICY.onnx --out NEW.onnx --shield-set ...``: one more shield."""
     from forestsim.export import reshield_onnx
-    from forestsim.shield import ShieldConfig
 
     if len(files) != 1:
         raise UserError("an exported .onnx policy is re-shielded alone (one file, no .zip)")
-    shield = _overridden(ShieldConfig(), a.shield_set, "shield")
+    shield = _shield(a)
     reshield_onnx(files[0], a.out, shield)
     print(f"exported {a.out}: {files[0].name} followed by the shield {shield.to_dict()}")
     return 0
 
 
+def _shield(a: argparse.Namespace):
+    from forestsim.shield import ShieldConfig
+
+    return overrides.apply_to_dataclass(ShieldConfig(), a.shield_set, flag="--shield-set",
+                                        what="shield parameter")
+
+
 def cmd_render(a: argparse.Namespace) -> int:
     from forestsim.env import EVAL_DOMAIN
-    from forestsim.evaluate import load_policy
     from forestsim.render import render_frame, save_flight_png, save_gif
+    from forestsim.runs import load_policy
     from forestsim.world import OUTCOMES, RUNNING, BatchWorld
 
-    world_cfg = _world_for(a.policy, a.world or [], a.clean_sensor)
+    world_cfg = world_for(a.policy, a.world or [], a.clean_sensor)
     act = load_policy(a.policy)
     w = BatchWorld(world_cfg, 1)
     w.reset_env(0, np.random.SeedSequence([EVAL_DOMAIN, a.seed, a.episode]))
@@ -260,18 +224,36 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# top-level modules of the ``[sim]`` extra (pyproject.toml) that forestsim's commands import
+SIM_MODULES = frozenset({"torch", "gymnasium", "stable_baselines3", "onnx", "pymavlink",
+                         "scipy", "numba", "matplotlib", "PIL", "tqdm", "rich"})
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
+        args = build_parser().parse_args(argv)
         return int(args.func(args) or 0)
-    except UserError as exc:
-        print(f"forestsim: error: {exc}", file=sys.stderr)
-        return 2
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"forestsim: error: {exc}", file=sys.stderr)
-        return 2
+    except (UserError, FileNotFoundError, ValueError) as exc:
+        return _fail(str(exc))
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] not in SIM_MODULES:
+            raise
+        return _fail(f"this command needs the simulator: pip install 'flightd[sim]' "
+                     f"(missing module {exc.name!r})")
     except KeyboardInterrupt:
+        print("forestsim: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # the reader (e.g. ``| head``) has gone: no more output, no traceback at exit
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
+
+
+def _fail(message: str) -> int:
+    print(f"forestsim: error: {message}", file=sys.stderr)
+    return 2
 
 
 if __name__ == "__main__":

@@ -201,12 +201,18 @@ class WorldConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> WorldConfig:
+        known_top = [f.name for f in fields(cls)]
+        for k in d:
+            if k not in known_top:
+                raise ValueError(f"unknown world key {k} (known: {', '.join(known_top)})")
+
         def sub(klass, key):
             vals = dict(d.get(key) or {})
             known = {f.name for f in fields(klass)}
             for k, v in vals.items():
                 if k not in known:
-                    raise ValueError(f"unknown world key {key}.{k} (known: {sorted(known)})")
+                    raise ValueError(f"unknown world key {key}.{k} "
+                                     f"(known: {', '.join(sorted(known))})")
                 if isinstance(v, list):
                     vals[k] = tuple(v)
             return klass(**vals)

@@ -1,7 +1,8 @@
 """``forestsim evaluate POLICY``: deterministic flights over held-out forests.
 
-A policy is an ONNX file (the file the drone flies, run through onnxruntime exactly as
-the daemon runs it) or an SB3 checkpoint (``.zip``). Forest ``k`` of an evaluation
+A policy is an ONNX file (the file the drone flies, run through the daemon's
+:class:`flightd.policy.Policy`, contract checked) or an SB3 checkpoint (``.zip``); see
+:func:`forestsim.runs.load_policy`. Forest ``k`` of an evaluation
 with seed ``S`` is drawn from ``SeedSequence([EVAL_DOMAIN, S, k])`` — a domain no
 training forest uses — so the same seed gives the same forests and the same result,
 whatever the batch size.
@@ -15,17 +16,14 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 
 from forestsim.config import WorldConfig
 from forestsim.env import EVAL_DOMAIN
+from forestsim.runs import ActFn
 from forestsim.world import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, BatchWorld
-
-ActFn = Callable[[np.ndarray], np.ndarray]
 
 
 def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -39,36 +37,12 @@ def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def load_policy(path: str | Path) -> ActFn:
-    """An action function ``obs (B, n_beams) -> actions (B, 2)`` for ONNX or SB3 files."""
-    p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"policy file not found: {p}")
-    if p.suffix == ".onnx":
-        import onnxruntime as ort
+class EvaluationInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`evaluate`; ``result`` summarises the episodes finished so far."""
 
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = 1
-        sess = ort.InferenceSession(str(p), so, providers=["CPUExecutionProvider"])
-        name = sess.get_inputs()[0].name
-
-        def act(obs: np.ndarray) -> np.ndarray:
-            return sess.run(None, {name: obs.astype(np.float32)})[0]
-
-        return act
-    if p.suffix == ".zip":
-        from stable_baselines3 import PPO
-
-        model = PPO.load(str(p), device="cpu")
-
-        from forestsim.train import pad_for_model
-
-        def act_sb3(obs: np.ndarray) -> np.ndarray:
-            a, _ = model.predict(pad_for_model(model, obs), deterministic=True)
-            return np.clip(a, -1.0, 1.0)
-
-        return act_sb3
-    raise ValueError(f"unknown policy format {p.suffix!r}: expected .onnx or .zip")
+    def __init__(self, result: dict) -> None:
+        super().__init__()
+        self.result = result
 
 
 def evaluate(
@@ -81,13 +55,22 @@ def evaluate(
 ) -> dict:
     """Fly ``episodes`` held-out forests of ``seed``; counts and rates at the goal (and 48 m).
     ``per_episode``: also ``"outcomes"``, each episode's verdict at the goal, in order."""
+    results: list[dict] = []  # filled as flights end, so an interrupt keeps them
+    try:
+        _fly(act, cfg, episodes, seed, batch, results)
+    except KeyboardInterrupt:
+        raise EvaluationInterrupted(summarise(results, per_episode)) from None
+    return summarise(results, per_episode)
+
+
+def _fly(act: ActFn, cfg: WorldConfig, episodes: int, seed: int, batch: int,
+         results: list[dict]) -> None:
+    """Fly the episodes in a batch of ``batch`` worlds; each ended flight is appended."""
     goal = cfg.task.goal_x_m
     run_cfg = replace(cfg, task=replace(cfg.task, goal_x_m=max(48.0, goal)))
     n_batch = min(batch, episodes)
     world = BatchWorld(run_cfg, n_batch)
     world.milestone_x_m = goal
-    outcomes: list[int] = []
-    results: list[dict] = []
     next_ep = 0
     slot_ep = np.full(n_batch, -1)
     for i in range(n_batch):
@@ -114,8 +97,13 @@ def evaluate(
             else:
                 slot_ep[i] = -1
                 world.outcome[i] = SUCCESS  # parked: never stepped again
-    results.sort(key=lambda r: r["episode"])
+
+
+def summarise(results: list[dict], per_episode: bool = False) -> dict:
+    """Counts and rates at the goal (and 48 m) of finished episodes, in episode order."""
+    results = sorted(results, key=lambda r: r["episode"])
     n = len(results)
+    outcomes: list[int] = []
     # the 30 m verdict of each flight
     names = {SUCCESS: "success", COLLISION: "collision", OUT_OF_BOUNDS: "out_of_bounds",
              TIMEOUT: "timeout"}
@@ -140,7 +128,8 @@ def evaluate(
         "success_rate_48m": succ48 / n if n else 0.0,
         "mean_time_s": float(np.mean([r["t30"] for r in ok])) if ok else None,
         "mean_path_m": float(np.mean([r["path30"] for r in ok])) if ok else None,
-        "min_clearance_m_median": float(np.median([r["min_clearance"] for r in results])),
+        "min_clearance_m_median": float(np.median([r["min_clearance"] for r in results]))
+        if results else None,
     }
 
 

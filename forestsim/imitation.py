@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from forestsim.train import TrainConfig, git_commit, pad_for_model
+from forestsim.runs import pad_for_model
+from forestsim.train import TrainConfig, git_commit
 
 
 @dataclass

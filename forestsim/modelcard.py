@@ -15,8 +15,8 @@ import json
 import time
 from pathlib import Path
 
-from forestsim.cli import _world_for
-from forestsim.evaluate import evaluate, load_policy
+from forestsim.evaluate import evaluate
+from forestsim.runs import load_policy, world_for
 
 BEGIN, END = "<!-- eval:begin -->", "<!-- eval:end -->"
 
@@ -35,7 +35,7 @@ def table(policy: str, episodes: int, seed: int) -> tuple[str, list[dict]]:
             ("clean sensor", True, []),
             ("trained sensor realism, SITL vehicle (px4 model, lag 0.3 s, ≤ 80 ms delay)",
              False, SITL_VEHICLE)):
-        world = _world_for(policy, over, clean)
+        world = world_for(policy, over, clean)
         t0 = time.time()
         res = evaluate(act, world, episodes=episodes, seed=seed)
         res["wall_s"] = time.time() - t0

@@ -16,16 +16,21 @@ A run directory holds ``config.yaml``, ``checkpoints/step_<n>.zip``, ``latest.zi
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
+import sys
+import threading
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
 
+from flightd import overrides
 from forestsim.config import WorldConfig
+from forestsim.runs import pad_for_model, world_from_dict
 
 DEFAULT_CONFIG = Path(__file__).with_name("configs") / "ppo.yaml"
 
@@ -81,49 +86,28 @@ class TrainConfig:
         return WorldConfig.from_dict(self.world)
 
     @classmethod
-    def load(cls, path: str | Path | None = None, overrides: list[str] | None = None):
+    def load(cls, path: str | Path | None = None,
+             items: list[str] | None = None) -> TrainConfig:
+        """A YAML file's config (unknown keys refused by name), then ``KEY=VALUE`` overrides."""
         data: dict[str, Any] = {}
         if path is not None:
             text = Path(path).read_text()
             data = yaml.safe_load(text) or {}
             if not isinstance(data, dict):
                 raise ValueError(f"{path}: top level must be a mapping")
-        names = {f.name for f in fields(cls)}
-        unknown = set(data) - names
+        names = [f.name for f in fields(cls)]
+        unknown = [k for k in data if k not in names]
         if unknown:
-            raise ValueError(f"{path}: unknown keys {sorted(unknown)}")
-        cfg = cls(**data)
-        for item in overrides or []:
-            cfg = cfg.override(item)
+            raise ValueError(f"{path}: unknown key {unknown[0]}; known: {', '.join(names)}")
+        return cls(**data).with_overrides(items)
+
+    def with_overrides(self, items: list[str] | None, flag: str = "--set") -> TrainConfig:
+        """``key=value`` (YAML value); ``world.task.goal_x_m=48`` reaches into the world,
+        whose keys are checked at once."""
+        cfg = overrides.apply_to_dataclass(self, items, flag=flag, what="training parameter",
+                                           nested=("world",))
+        world_from_dict(cfg.world, flag=flag)
         return cfg
-
-    def override(self, item: str) -> TrainConfig:
-        """``key=value`` (YAML value); ``world.task.goal_x_m=48`` reaches into the world."""
-        if "=" not in item:
-            raise ValueError(f"override {item!r} is not key=value")
-        key, raw = item.split("=", 1)
-        value = yaml.safe_load(raw)
-        parts = key.split(".")
-        if parts[0] == "world":
-            world = json.loads(json.dumps(self.world))
-            node = world
-            for p in parts[1:-1]:
-                node = node.setdefault(p, {})
-            node[parts[-1]] = value
-            WorldConfig.from_dict(world)  # validate
-            return replace(self, world=world)
-        if parts[0] not in {f.name for f in fields(self)} or len(parts) != 1:
-            raise ValueError(f"unknown training parameter {key!r}")
-        return replace(self, **{key: value})
-
-
-def pad_for_model(model: Any, obs: np.ndarray) -> np.ndarray:
-    """Actor observations → the model's input: zeros for critic-only inputs (the actor
-    masks them out, so their value never matters for the action)."""
-    n = int(model.observation_space.shape[0])
-    if obs.shape[1] == n:
-        return obs
-    return np.concatenate([obs, np.zeros((len(obs), n - obs.shape[1]), obs.dtype)], axis=1)
 
 
 def git_commit() -> str:
@@ -184,9 +168,10 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
     from forestsim.evaluate import evaluate
 
     torch.set_num_threads(cfg.torch_threads)
+    world_cfg = cfg.world_config()
+    kwargs = policy_kwargs(cfg)  # a bad network setting fails before the run folder exists
     run = Path(run_dir)
     (run / "checkpoints").mkdir(parents=True, exist_ok=True)
-    world_cfg = cfg.world_config()
     meta = {"train": asdict(cfg), "commit": git_commit(), "started": time.time()}
     if not resume:
         (run / "config.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
@@ -208,7 +193,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
             use_sde=cfg.use_sde, sde_sample_freq=cfg.sde_sample_freq, target_kl=cfg.target_kl,
             device="cpu", verbose=0,
             tensorboard_log=str(run / "tb") if cfg.tensorboard else None,
-            policy_kwargs=policy_kwargs(cfg),
+            policy_kwargs=kwargs,
         )
 
     if cfg.init_from and not resume:
@@ -244,6 +229,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
                 log_std.data.fill_(lo + (hi - lo) * frac)
 
         def _on_step(self) -> bool:
+            if stop_requested:
+                return False
             for info in self.locals["infos"]:
                 if "outcome" in info:
                     self.outcomes.append(info["outcome"])
@@ -281,10 +268,31 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
                 model.save(str(run / "best.zip"))
                 (run / "best.json").write_text(json.dumps(res))
 
+    # Ctrl-C stops at the next step and saves latest.zip, so --resume works at any time;
+    # a second Ctrl-C interrupts at once.
+    stop_requested = False
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        nonlocal stop_requested
+        stop_requested = True
+        signal.signal(signal.SIGINT, previous)
+
     cb = Periodic()
     remaining = max(0, cfg.total_timesteps - model.num_timesteps)
-    model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=not resume,
-                progress_bar=cfg.progress_bar)
+    print(f"training {run}: {remaining} steps (Ctrl-C saves latest.zip and stops)",
+          file=sys.stderr, flush=True)
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
+    try:
+        model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=not resume,
+                    progress_bar=cfg.progress_bar)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
     cb._save(run / "latest.zip")
+    if stop_requested:
+        print(f"interrupted at step {model.num_timesteps}: saved {run / 'latest.zip'} "
+              f"(continue with: forestsim train --resume {run})", file=sys.stderr, flush=True)
+        raise KeyboardInterrupt
     cb._evaluate(model.num_timesteps)
     return run

@@ -421,11 +421,12 @@ def test_bad_estimate_values_are_refused_by_name(section, message):
 def test_the_cli_world_overrides_reach_the_section(capsys):
     """``forestsim evaluate POLICY --world estimate.preset=px4_stock`` (the override path
     of forestsim.cli), and a bad key there is one error line, exit status 2."""
-    from forestsim.cli import _world_for, main
+    from forestsim.cli import main
+    from forestsim.runs import world_for
 
     policy = str(Path(__file__).resolve().parents[1] / "policies" / "forest_v2.onnx")
-    base = _world_for(policy, [], False)
-    got = _world_for(policy, ["estimate.preset=px4_stock", "estimate.velocity_delay_s=0.1"],
+    base = world_for(policy, [], False)
+    got = world_for(policy, ["estimate.preset=px4_stock", "estimate.velocity_delay_s=0.1"],
                      False)
     assert got == base.with_(estimate={**vars(px4_estimate(matched=False)),
                                        "velocity_delay_s": 0.1})

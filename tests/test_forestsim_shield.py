@@ -239,4 +239,4 @@ def test_export_of_an_onnx_policy_appends_the_shield_and_bad_keys_are_one_line(t
     assert '"repel_gain_per_s": 4.0' in meta["forestsim.shield_outer"]
     assert main(["export", "policies/forest_v2.onnx", "--out", str(out),
                  "--shield-set", "repel=4"]) == 2
-    assert "unknown shield parameter 'repel=4'" in capsys.readouterr().err
+    assert "--shield-set repel: unknown shield parameter" in capsys.readouterr().err

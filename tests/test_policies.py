@@ -8,8 +8,8 @@ import pytest
 
 from flightd.config import SHIPPED_POLICY
 from flightd.contract import PolicyContract
-from forestsim.cli import _world_for
-from forestsim.evaluate import evaluate, load_policy
+from forestsim.evaluate import evaluate
+from forestsim.runs import load_policy, world_for
 
 POLICY = Path(__file__).resolve().parents[1] / "policies" / "forest_v2.onnx"
 
@@ -41,6 +41,6 @@ def test_model_card_carries_a_measured_table(policy):
 
 def test_it_still_flies_held_out_forests():
     act = load_policy(POLICY)
-    res = evaluate(act, _world_for(str(POLICY), [], False), episodes=40, seed=99)
+    res = evaluate(act, world_for(str(POLICY), [], False), episodes=40, seed=99)
     assert res["episodes"] == 40
     assert res["success_rate"] >= 0.8, res

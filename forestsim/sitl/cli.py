@@ -40,9 +40,9 @@ def _shipped_policy() -> Path:
 
 def _world_config(policy: str):
     """The forest the policy was trained for (its ONNX metadata), like ``forestsim evaluate``."""
-    from forestsim.cli import _world_for
+    from forestsim.runs import world_for
 
-    return _world_for(policy, [], False)
+    return world_for(policy, [], False)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
