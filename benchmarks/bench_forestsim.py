@@ -6,7 +6,7 @@ With ``action_repeat=5`` one decision is 5 physics steps; both rates are printed
 Actions are uniform random in [-1, 1]² (like the original's measurement, which keeps
 the drone near the start) and, separately, "forward" (vx = 1 with random vy, so the
 drone flies into the forest, sees more trunks and ends episodes); episodes auto-reset
-through :class:`forestsim.env.ForestVecEnv`, so resets are included in the rate.
+through :class:`forestsim.vecenv.ForestVecEnv`, so resets are included in the rate.
 
 Peer figures (the original code is not installed here): ≈ 1.8 k env-steps/s on one
 core with random actions and a median ``reset()`` of 0.13 s, measured on this machine
@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from forestsim.config import WorldConfig, realistic_sensor
-from forestsim.env import ForestVecEnv
+from forestsim.vecenv import ForestVecEnv
 from forestsim.world import BatchWorld
 
 ORIGINAL_STEPS_PER_S = 1796.0  # original_sim.md, random actions, quiet, median of 3 × 20 s

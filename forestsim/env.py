@@ -1,9 +1,6 @@
-"""Gymnasium environment and SB3 vector environment over :class:`forestsim.world.BatchWorld`.
-
-* ``gymnasium.make("forestsim/Forest-v0", config=...)`` — one world, Gymnasium API.
-* :class:`ForestVecEnv` — an SB3 ``VecEnv`` stepping N worlds in one numpy batch, with
-  auto-reset (``terminal_observation`` and ``TimeLimit.truncated`` in ``infos`` as SB3
-  expects) and per-episode ``episode`` stats like ``VecMonitor``.
+"""The Gymnasium environment over :class:`forestsim.world.BatchWorld`:
+``gymnasium.make("forestsim/Forest-v0", config=...)`` — one world, Gymnasium API, no
+stable-baselines3 needed (its batched ``VecEnv`` is :class:`forestsim.vecenv.ForestVecEnv`).
 
 Seeds: every forest is drawn from a ``SeedSequence`` whose first word names its domain
 (:data:`TRAIN_DOMAIN` for training, :data:`EVAL_DOMAIN` for evaluation), so evaluation
@@ -17,17 +14,16 @@ from typing import Any, ClassVar
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from forestsim.config import WorldConfig
-from forestsim.world import OUTCOMES, RUNNING, BatchWorld
+from forestsim.world import OUTCOMES, BatchWorld
 
 TRAIN_DOMAIN = 0x7EA1
 EVAL_DOMAIN = 0xE7A1
 ENV_ID = "forestsim/Forest-v0"
 
 
-def _as_config(config: WorldConfig | dict | None) -> WorldConfig:
+def as_config(config: WorldConfig | dict | None) -> WorldConfig:
     if config is None:
         return WorldConfig()
     if isinstance(config, dict):
@@ -66,12 +62,42 @@ def episode_info(world: BatchWorld, i: int) -> dict[str, Any]:
 
 
 class ForestEnv(gym.Env):
-    """One forest world. ``reset(options={"forest_seed": s})`` flies a chosen forest."""
+    """Fly a drone through a random forest along +x, from one 2D LiDAR scan per decision.
+
+    ## Action Space
+    ``Box(-1, 1, (2,), float32)``: the requested body velocity (forward, left) as a fraction
+    of ``drone.max_speed_m_s``; values outside [-1, 1] are clipped, and a request longer
+    than 1 is scaled down to the speed limit.
+
+    ## Observation Space
+    ``Box(-1, 1, (n,), float32)``: one value per LiDAR beam (``sensor.samples_per_rev``,
+    360 by default), the range mapped linearly from 0 m → -1 to ``sensor.range_max_m`` →
+    +1 (what :func:`flightd.perception.scan_to_observation` gives the daemon); with
+    ``observe_velocity`` two more values, the body velocity / max speed. With
+    ``critic_state`` (training only) the space widens to [-2, 2] and carries the critic's
+    privileged state after them.
+
+    ## Rewards
+    Summed every physics step (``drone.dt_s``, 20 ms): ``reward_speed`` × vx (tripled by
+    ``reward_backward_factor`` when vx < 0), ``reward_off_centre`` × |y|,
+    ``reward_near_tree`` when the body is within ``near_tree_m`` of a trunk, and
+    ``reward_collision`` once on a collision (all in ``task``).
+
+    ## Episode End
+    Terminated on a collision, on reaching ``task.goal_x_m`` (success), or on leaving the
+    corridor (|y| > ``corridor_half_width_m`` or x < ``x_min_m``); truncated after
+    ``task.max_time_s``. ``info["outcome"]`` names which.
+
+    ## Arguments
+    ``config``: a :class:`forestsim.config.WorldConfig`, or a dict for
+    :meth:`WorldConfig.from_dict`, or None for the defaults. ``render_mode``:
+    ``"rgb_array"`` or None. ``reset(options={"forest_seed": s})`` flies a chosen forest.
+    """
 
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, config: WorldConfig | dict | None = None, render_mode: str | None = None):
-        self.cfg = _as_config(config)
+        self.cfg = as_config(config)
         self.world = BatchWorld(self.cfg, 1)
         self.observation_space = observation_space(self.world)
         self.action_space = ACTION_SPACE
@@ -99,87 +125,3 @@ class ForestEnv(gym.Env):
         from forestsim.render import render_frame
 
         return render_frame(self.world, 0, np.array(self._path))
-
-
-class ForestVecEnv(VecEnv):
-    """N worlds in one batch, SB3 ``VecEnv`` API, auto-reset."""
-
-    def __init__(self, n_envs: int, config: WorldConfig | dict | None = None, seed: int = 0,
-                 threads: bool = False):
-        self.cfg = _as_config(config)
-        self.world = BatchWorld(self.cfg, n_envs, threads=threads)
-        self.render_mode = None
-        super().__init__(n_envs, observation_space(self.world), ACTION_SPACE)
-        self._seed = int(seed)
-        self._episode = np.zeros(n_envs, dtype=np.int64)
-        self._ret = np.zeros(n_envs)
-        self._len = np.zeros(n_envs, dtype=np.int64)
-        self._actions: np.ndarray | None = None
-        self.render_mode = None
-
-    def _new_forests(self, idx) -> None:
-        seeds = []
-        for i in idx:
-            seeds.append(np.random.SeedSequence([TRAIN_DOMAIN, self._seed, int(i),
-                                                 int(self._episode[i])]))
-            self._episode[i] += 1
-            self._ret[i] = 0.0
-            self._len[i] = 0
-        self.world.reset_envs(idx, seeds)
-
-    def seed(self, seed: int | None = None):
-        if seed is not None:
-            self._seed = int(seed)
-            self._episode[:] = 0
-        return [self._seed] * self.num_envs
-
-    def reset(self):
-        self._new_forests(np.arange(self.num_envs))
-        return env_observation(self.world)
-
-    def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions)
-
-    def step_wait(self):
-        assert self._actions is not None, "step_async first"
-        obs, rew, term, trunc = self.world.step(self._actions)
-        obs = env_observation(self.world, obs)
-        self._ret += rew
-        self._len += 1
-        done = term | trunc
-        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-        finished = np.nonzero(done)[0]
-        for i in finished:
-            info = episode_info(self.world, i)
-            info["terminal_observation"] = obs[i].copy()
-            info["TimeLimit.truncated"] = bool(trunc[i] and not term[i])
-            info["episode"] = {"r": float(self._ret[i]), "l": int(self._len[i]), "t": 0.0}
-            info["is_success"] = info["outcome"] == "success"
-            infos[i] = info
-        if len(finished):  # new episodes: their first revolutions and observations in one pass
-            self._new_forests(finished)
-            obs[finished] = env_observation(self.world)[finished]
-        assert (self.world.outcome == RUNNING).all()
-        return obs, rew.astype(np.float32), done, infos
-
-    def close(self) -> None:
-        pass
-
-    def get_attr(self, attr_name, indices=None):
-        return [getattr(self, attr_name)] * len(self._idx(indices))
-
-    def set_attr(self, attr_name, value, indices=None):
-        setattr(self, attr_name, value)
-
-    def env_method(self, method_name, *args, indices=None, **kwargs):
-        return [getattr(self, method_name)(*args, **kwargs) for _ in self._idx(indices)]
-
-    def env_is_wrapped(self, wrapper_class, indices=None):
-        return [False] * len(self._idx(indices))
-
-    def _idx(self, indices):
-        if indices is None:
-            return range(self.num_envs)
-        if isinstance(indices, int):
-            return [indices]
-        return list(indices)

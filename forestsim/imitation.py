@@ -60,10 +60,11 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
     import torch
     from stable_baselines3 import PPO
 
-    from forestsim.env import TRAIN_DOMAIN, ForestVecEnv, env_observation
+    from forestsim.env import TRAIN_DOMAIN, env_observation
     from forestsim.evaluate import evaluate
     from forestsim.expert import Planner, expert_actions
     from forestsim.train import actor_parameters, policy_class, policy_kwargs
+    from forestsim.vecenv import ForestVecEnv
     from forestsim.world import RUNNING
 
     torch.set_num_threads(train_cfg.torch_threads)

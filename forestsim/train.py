@@ -164,8 +164,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from forestsim.env import ForestVecEnv
     from forestsim.evaluate import evaluate
+    from forestsim.vecenv import ForestVecEnv
 
     torch.set_num_threads(cfg.torch_threads)
     world_cfg = cfg.world_config()

@@ -11,7 +11,8 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 import forestsim  # noqa: F401  (registers forestsim/Forest-v0)
 from forestsim.config import WorldConfig, realistic_sensor
-from forestsim.env import ENV_ID, TRAIN_DOMAIN, ForestEnv, ForestVecEnv
+from forestsim.env import ENV_ID, TRAIN_DOMAIN, ForestEnv
+from forestsim.vecenv import ForestVecEnv
 from forestsim.world import BatchWorld
 
 REALISTIC = WorldConfig().with_(sensor=vars(realistic_sensor()))
@@ -28,6 +29,27 @@ def test_gymnasium_make_after_import():
         assert info["outcome"] == "running"
     finally:
         env.close()
+
+
+def test_gymnasium_make_needs_no_stable_baselines3():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, importlib.abc\n"
+        "class Hide(importlib.abc.MetaPathFinder):\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] in ('stable_baselines3', 'torch'):\n"
+        "            raise ModuleNotFoundError(name, name=name)\n"
+        "sys.meta_path.insert(0, Hide())\n"
+        "import gymnasium, forestsim\n"
+        f"env = gymnasium.make({ENV_ID!r})\n"
+        "obs, _ = env.reset(seed=0)\n"
+        "print(obs.shape, env.step(env.action_space.sample())[4]['outcome'])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["(360,)", "running"]
 
 
 def test_make_accepts_a_config_dict():

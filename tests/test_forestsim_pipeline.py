@@ -90,9 +90,9 @@ def test_asymmetric_critic_actor_ignores_privileged_inputs(tmp_path):
     from stable_baselines3 import PPO
 
     from forestsim.config import WorldConfig
-    from forestsim.env import ForestVecEnv
     from forestsim.export import actor_module, export_onnx
     from forestsim.networks import AsymmetricActorCriticPolicy
+    from forestsim.vecenv import ForestVecEnv
 
     world = WorldConfig(observe_velocity=True, critic_state=True, action_repeat=5)
     venv = ForestVecEnv(2, world, seed=0)

@@ -110,8 +110,8 @@ def test_exported_shielded_policy_matches_torch_and_records_its_parameters(tmp_p
     from stable_baselines3 import PPO
 
     from forestsim.config import WorldConfig
-    from forestsim.env import ForestVecEnv
     from forestsim.export import export_onnx, max_abs_difference
+    from forestsim.vecenv import ForestVecEnv
     from forestsim.world import BatchWorld
 
     world = WorldConfig(action_repeat=5, observe_velocity=True)
@@ -177,8 +177,8 @@ def test_exporting_a_shielded_training_run_moves_the_shield_into_the_graph(tmp_p
     from stable_baselines3 import PPO
 
     from forestsim.config import WorldConfig
-    from forestsim.env import ForestVecEnv
     from forestsim.export import export_onnx
+    from forestsim.vecenv import ForestVecEnv
 
     world = WorldConfig(action_repeat=5, observe_velocity=True, shield=ShieldConfig())
     assert WorldConfig.from_dict(world.to_dict()) == world
