@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from flightd import overrides
+from forestsim.compiled import announce_compile
 from forestsim.runs import run_meta, world_for
 
 
@@ -28,10 +29,12 @@ def cmd_train(a: argparse.Namespace) -> int:
 
         saved = yaml.safe_load((run / "config.yaml").read_text())["train"]
         cfg = TrainConfig(**saved).with_overrides(a.set)
+        announce_compile()
         train(cfg, run, resume=True)
         return 0
     cfg = TrainConfig.load(a.config or DEFAULT_CONFIG, a.set)
     run = _fresh_run_dir(a.run_dir, resumable=True)
+    announce_compile()
     train(cfg, run)
     print(f"trained: {run}/best.zip  (export with: forestsim export {run}/best.zip --out P.onnx)")
     return 0
@@ -53,7 +56,9 @@ def cmd_imitate(a: argparse.Namespace) -> int:
     cfg = TrainConfig.load(a.config or DEFAULT_CONFIG, a.set)
     icfg = overrides.apply_to_dataclass(ImitationConfig(), a.imitation, flag="--imitation",
                                         what="imitation parameter")
-    run = imitate(cfg, icfg, _fresh_run_dir(a.run_dir, resumable=False))
+    run_dir = _fresh_run_dir(a.run_dir, resumable=False)
+    announce_compile()
+    run = imitate(cfg, icfg, run_dir)
     print(f"student: {run}/best.zip  (fine-tune: forestsim train --set init_from={run}/best.zip)")
     return 0
 
@@ -70,6 +75,7 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
         from dataclasses import replace
 
         world = replace(world, task=replace(world.task, goal_x_m=a.goal))
+    announce_compile()
     print(f"evaluating {a.policy}: {a.episodes} episodes, seed {a.seed} (Ctrl-C prints the "
           "episodes flown so far)", file=sys.stderr, flush=True)
     try:
@@ -135,6 +141,7 @@ def cmd_render(a: argparse.Namespace) -> int:
 
     world_cfg = world_for(a.policy, a.world or [], a.clean_sensor)
     act = load_policy(a.policy)
+    announce_compile()
     w = BatchWorld(world_cfg, 1)
     w.reset_env(0, np.random.SeedSequence([EVAL_DOMAIN, a.seed, a.episode]))
     path = [w.pos[0].copy()]

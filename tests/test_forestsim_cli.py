@@ -2,6 +2,7 @@
 Ctrl-C keeps the work done so far (exit 130), and a closed pipe ends it quietly."""
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -157,3 +158,17 @@ def test_ctrl_c_in_train_saves_latest_zip_and_resume_continues(tmp_path):
     assert (run / "best.zip").exists()
     line = one_error_line(forestsim("train", "--run-dir", str(run), *sets(TINY)))
     assert "already holds a run" in line
+
+
+@pytest.mark.slow
+def test_a_cold_compile_cache_is_announced_once(tmp_path):
+    from forestsim.compiled import COMPILE_NOTICE
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    args = [sys.executable, "-m", "forestsim.cli", "evaluate", str(POLICY), "--episodes", "1"]
+    first = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert COMPILE_NOTICE in first.stderr
+    again = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
+    assert again.returncode == 0 and COMPILE_NOTICE not in again.stderr, again.stderr[-2000:]
+    assert first.stdout == again.stdout
