@@ -175,7 +175,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
 
     t = sub.add_parser("train", help="PPO training (stable-baselines3)")
-    t.add_argument("--config", help="TrainConfig YAML (default: configs/ppo.yaml)")
+    t.add_argument("--config", help="TrainConfig YAML (default: forestsim/configs/ppo.yaml)")
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter")
     t.add_argument("--run-dir", default="runs/ppo", help="where checkpoints and logs go")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its latest.zip")

@@ -3,8 +3,8 @@
 Read top to bottom:
 
 1. Build the same SB3 PPO model ``forestsim train`` builds (the paper's networks), so
-   the student *is* a PPO policy: it can be fine-tuned by ``forestsim train --init`` and
-   exported by ``forestsim export`` unchanged.
+   the student *is* a PPO policy: ``forestsim train --set init_from=...`` fine-tunes it
+   and ``forestsim export`` exports it unchanged.
 2. Each round, fly ``n_envs`` training forests; at every decision the expert
    (:mod:`forestsim.expert`, which knows the trees) labels the state, and the drone flies
    the expert's command with probability ``beta`` (1 in round 0, halving each round) and
@@ -34,26 +34,24 @@ from forestsim.train import TrainConfig, git_commit
 
 @dataclass
 class ImitationConfig:
-    rounds: int = 6
-    decisions_per_round: int = 60_000
-    n_envs: int = 64
-    epochs: int = 6
-    batch_size: int = 512
-    learning_rate: float = 1e-3
-    beta_decay: float = 0.5
-    expert_horizon_s: float = 1.5
-    expert_margin_m: float = 0.15
-    # the expert's rollouts model the flown vehicle (lag, drone.vehicle)
-    expert_models_vehicle: bool = True
-    # progress on each forest's cost-to-go map (forestsim.planner): a better pilot, a worse
-    # teacher (see forestsim.expert.expert_actions), so off by default
-    expert_plan: bool = False
-    eval_episodes: int = 100
-    seed: int = 7
-    # continue from an earlier student (its weights); its rounds then start at beta_start
-    init_from: str | None = None
+    """Every DAgger hyper-parameter, one line each (``--imitation key=value`` overrides)."""
+
+    rounds: int = 6  # DAgger rounds
+    decisions_per_round: int = 60_000  # expert-labelled decisions flown per round
+    n_envs: int = 64  # forests flown in parallel
+    epochs: int = 6  # passes over all labels so far, per round
+    batch_size: int = 512  # minibatch size of the fit
+    learning_rate: float = 1e-3  # Adam step size
+    beta_decay: float = 0.5  # the expert's share of the flying, × this each round
+    expert_horizon_s: float = 1.5  # the expert's look-ahead
+    expert_margin_m: float = 0.15  # the expert's clearance margin to trunks
+    expert_models_vehicle: bool = True  # the expert's rollouts model the flown vehicle (lag)
+    expert_plan: bool = False  # follow each forest's cost-to-go map: better pilot, worse teacher
+    eval_episodes: int = 100  # held-out forests after each round
+    seed: int = 7  # training forests and network initialisation
+    init_from: str | None = None  # continue from an earlier student's weights
     action_noise: float = 0.0  # Gaussian noise on the flown command: visit more states
-    beta_start: float = 1.0
+    beta_start: float = 1.0  # the expert's share of the flying in round 0
 
 
 def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) -> Path:

@@ -1,12 +1,11 @@
 """``forestsim train``: PPO (stable-baselines3) on the batched forest, read top to bottom.
 
-All hyper-parameters live in :class:`TrainConfig` (defaults = ``configs/ppo.yaml``);
-a YAML file and ``--set key=value`` overrides change them. The networks default to the
-paper's: policy [128, 128], value [256, 256], ReLU, separate.
+All hyper-parameters live in :class:`TrainConfig`; a YAML file (``configs/ppo.yaml``)
+and ``--set key=value`` overrides change them. The networks default to the paper's:
+policy [128, 128], value [256, 256], ReLU, separate.
 
 The agent decides once per LiDAR revolution (``world.action_repeat = 5`` physics steps
-of 20 ms = 10 Hz), which is exactly what the daemon does on the drone: the observation
-only changes per revolution, so a 50 Hz decision would repeat itself four times in five.
+of 20 ms = 10 Hz), as the daemon does: the observation only changes per revolution.
 
 A run directory holds ``config.yaml``, ``checkpoints/step_<n>.zip``, ``latest.zip``,
 ``best.zip`` (by held-out success rate), ``evals.jsonl`` and ``vecnormalize.pkl``;
@@ -37,49 +36,45 @@ DEFAULT_CONFIG = Path(__file__).with_name("configs") / "ppo.yaml"
 
 @dataclass
 class TrainConfig:
+    """Every training hyper-parameter, one line each (``configs/ppo.yaml`` sets the shipped
+    run's values; ``--set key=value`` overrides any)."""
+
     total_timesteps: int = 3_000_000  # agent decisions (10 Hz), all envs together
-    n_envs: int = 32
-    n_steps: int = 128
-    batch_size: int = 512
-    n_epochs: int = 10
-    learning_rate: float = 3e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    log_std_init: float = -0.5
-    # Exploration noise on a fixed schedule instead of a learned std: the speed reward
-    # saturates at vx = max_speed, so any noise only costs reward and a learned std
-    # collapses within a few hundred thousand steps (σ ≈ 0.06 measured), after which
-    # PPO's updates blow through its trust region (approx_kl ≈ 0.9). [start, end] log σ,
-    # linear over the run; null = learned (SB3's default).
+    n_envs: int = 32  # forests flown in parallel (one numpy batch)
+    n_steps: int = 128  # decisions per env per PPO update
+    batch_size: int = 512  # minibatch size of the PPO update
+    n_epochs: int = 10  # passes over each rollout
+    learning_rate: float = 3e-4  # Adam step size
+    gamma: float = 0.99  # discount per decision
+    gae_lambda: float = 0.95  # GAE bias/variance trade-off
+    clip_range: float = 0.2  # PPO's ratio clip
+    ent_coef: float = 0.0  # entropy bonus
+    vf_coef: float = 0.5  # value-loss weight
+    max_grad_norm: float = 0.5  # gradient-norm clip
+    log_std_init: float = -0.5  # initial log σ of the Gaussian policy
+    # [start, end] log σ, linear over the run (null: learned); a learned σ collapses
+    # (σ ≈ 0.06 measured) because the speed reward saturates, after which PPO's updates
+    # overshoot (approx_kl ≈ 0.9)
     log_std_schedule: list[float] | None = None
-    target_kl: float | None = None
-    # Start from another model's weights (e.g. the DAgger student of `forestsim imitate`)
-    # and train only the critic for the first actor_freeze_steps, so a random critic does
-    # not wreck a good actor with noisy advantages.
-    init_from: str | None = None
-    actor_freeze_steps: int = 0
+    target_kl: float | None = None  # stop an update's epochs early past this KL
+    init_from: str | None = None  # start from another model's weights (e.g. a DAgger student)
+    actor_freeze_steps: int = 0  # train only the critic this long, so it cannot wreck the actor
     use_sde: bool = False  # generalised state-dependent exploration (smooth, consistent noise)
     sde_sample_freq: int = -1  # resample the exploration matrix every n steps (-1: per rollout)
-    pi_layers: list[int] = field(default_factory=lambda: [128, 128])
-    vf_layers: list[int] = field(default_factory=lambda: [256, 256])
-    activation: str = "relu"
+    pi_layers: list[int] = field(default_factory=lambda: [128, 128])  # policy MLP (the paper's)
+    vf_layers: list[int] = field(default_factory=lambda: [256, 256])  # value MLP (the paper's)
+    activation: str = "relu"  # "relu" or "tanh"
     features: str = "mlp"  # "mlp" (the paper's) or "cnn" (circular conv over the beams)
-    normalize_reward: bool = True
-    seed: int = 1
-    torch_threads: int = 1
-    # Spread the simulator's compiled world loop over numba's threads (ForestVecEnv
-    # threads=True): worth it when the learner leaves a core idle, e.g. torch_threads: 1.
-    sim_threads: bool = False
-    eval_every: int = 250_000
-    eval_episodes: int = 100
-    eval_seed: int = 12345
-    checkpoint_every: int = 250_000
-    tensorboard: bool = False
-    progress_bar: bool = True
+    normalize_reward: bool = True  # VecNormalize on rewards only; observations stay raw
+    seed: int = 1  # training forests and network initialisation
+    torch_threads: int = 1  # torch's intra-op threads
+    sim_threads: bool = False  # the simulator's world loop on numba's threads too
+    eval_every: int = 250_000  # decisions between held-out evaluations
+    eval_episodes: int = 100  # held-out forests per evaluation
+    eval_seed: int = 12345  # the evaluation forests' seed
+    checkpoint_every: int = 250_000  # decisions between checkpoints/step_<n>.zip
+    tensorboard: bool = False  # write TensorBoard logs to RUN/tb
+    progress_bar: bool = True  # SB3's progress bar
     world: dict[str, Any] = field(default_factory=dict)  # WorldConfig.from_dict overrides
 
     def world_config(self) -> WorldConfig:
