@@ -1,7 +1,7 @@
 """Every parameter of the simulated world, in one place, with the paper's values as defaults.
 
 Where forestsim deliberately departs from the original simulator
-(vision-agh/python_drone_game_laser_scan, see ``shared/reference/original_sim.md``),
+(github.com/vision-agh/python_drone_game_laser_scan),
 the departure is listed here — this docstring is the one place they are written down:
 
 * **Speed limit on the norm**, not per axis: a requested velocity longer than
@@ -256,16 +256,8 @@ def realistic_sensor() -> SensorConfig:
 
 
 # PX4's estimate errors, fitted to flights of PX4 SITL (SIH quadrotor, EKF2) against the
-# simulator's truth. Measured: the velocity estimate is off by 0.09–0.15 m/s (per-flight
-# median) with EKF2's noise parameters matched to the simulator, 0.14–0.50 m/s (p95 up to
-# 0.87) with stock EKF2; the heading by 0.5–3° (matched) or 1–21° (stock). Bias and noise
-# split the velocity error evenly (matched) / 5:3 (stock): per-flight medians of
-# |bias + noise| then span 0.07–0.16 m/s and 0.15–0.50 m/s (5–95 % of flights, p95 of a
-# stock flight up to 0.69). The vehicle flies the velocity error (``flown``: PX4's
-# velocity controller tracks its estimate, so the truth settles at the command minus the
-# error, measured in SITL). Not measured: the 40 ms delay (two physics steps: the
-# estimate's stream period and link), the drift (0) and the noise's 2 s correlation time
-# (assumed: the error follows GPS, not white per decision).
+# simulator's truth, with EKF2's noise matched to the simulator or stock; the 40 ms delay,
+# zero drift and 2 s correlation time are assumed (the error follows GPS), not fitted.
 PX4_ESTIMATE = {
     "matched": EstimateConfig(velocity_bias_std_m_s=0.06, velocity_noise_std_m_s=0.06,
                               velocity_delay_s=0.04, heading_error_std_deg=1.5,

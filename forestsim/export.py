@@ -184,10 +184,8 @@ def max_abs_difference(model_path: str | Path | list, onnx_path: str | Path, n: 
     if shield is not None:
         n_b = n_in - (2 if w.observe_velocity else 0)
         actor = with_shield(actor, shield, w, n_b)
-        # No beam closer than 0.2 m beyond the shield's standoff: there, every direction
-        # is blocked, the command is zero in both runtimes, and which near-tied beam the
-        # projection removes first (an argmax on float32 actor outputs) leaves residuals
-        # of ~1e-4 m/s that differ between them. Outside that region they agree to 1e-7.
+        # Beams stay 0.2 m beyond the shield's standoff: closer, every direction is
+        # blocked and the two runtimes break a near-tie between beams differently.
         h = w.sensor.range_max_m / 2
         obs[:, :n_b] = np.maximum(obs[:, :n_b], (shield.standoff_m + 0.2 - h) / h)
     with torch.no_grad():

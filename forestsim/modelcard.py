@@ -1,6 +1,6 @@
 """``python -m forestsim.modelcard POLICY.onnx``: the evaluation table of a shipped policy.
 
-Evaluates the ONNX file (through onnxruntime, as the drone runs it) on held-out forests
+Evaluates the ONNX file (through flightd.policy.Policy, as the drone runs it) on held-out forests
 — with the sensor realism it was trained with, with a clean sensor, and on the slower
 vehicle of the software-in-the-loop world — and writes the
 measured table into the model card next to it (``POLICY.md``, between the markers
