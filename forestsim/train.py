@@ -164,12 +164,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
 
     torch.set_num_threads(cfg.torch_threads)
     world_cfg = cfg.world_config()
-    kwargs = policy_kwargs(cfg)  # a bad network setting fails before the run folder exists
     run = Path(run_dir)
-    (run / "checkpoints").mkdir(parents=True, exist_ok=True)
     meta = {"train": asdict(cfg), "commit": git_commit(), "started": time.time()}
-    if not resume:
-        (run / "config.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
 
     venv = ForestVecEnv(cfg.n_envs, world_cfg, seed=cfg.seed, threads=cfg.sim_threads)
     if resume and (run / "vecnormalize.pkl").exists():
@@ -188,7 +184,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
             use_sde=cfg.use_sde, sde_sample_freq=cfg.sde_sample_freq, target_kl=cfg.target_kl,
             device="cpu", verbose=0,
             tensorboard_log=str(run / "tb") if cfg.tensorboard else None,
-            policy_kwargs=kwargs,
+            policy_kwargs=policy_kwargs(cfg),
         )
 
     if cfg.init_from and not resume:
@@ -196,6 +192,10 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
         model.policy.load_state_dict(src.policy.state_dict())
         print(f"initialised from {cfg.init_from}", flush=True)
     actor_params = actor_parameters(model.policy)
+    # the run folder is made once the model is built, so a bad setting leaves none behind
+    (run / "checkpoints").mkdir(parents=True, exist_ok=True)
+    if not resume:
+        (run / "config.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
 
     class Periodic(BaseCallback):
         """Checkpoints and held-out evaluation; keeps ``best.zip``."""

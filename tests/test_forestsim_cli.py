@@ -51,6 +51,14 @@ def test_a_badly_typed_value_is_one_line_and_leaves_no_run_folder(tmp_path):
     assert not run.exists()
 
 
+def test_a_bad_network_setting_is_one_line_and_leaves_no_run_folder(tmp_path):
+    run = tmp_path / "run"
+    line = one_error_line(forestsim("train", "--run-dir", str(run), *sets(TINY),
+                                    "--set", "features=rnn"))
+    assert "features" in line and "'rnn'" in line
+    assert not run.exists()
+
+
 def test_a_run_dir_that_holds_a_run_is_refused_unless_resumed(tmp_path):
     (tmp_path / "config.yaml").write_text("train: {}\n")
     line = one_error_line(forestsim("train", "--run-dir", str(tmp_path), *sets(TINY)))
