@@ -1,12 +1,11 @@
 """``forestsim train``: PPO (stable-baselines3) on the batched forest, read top to bottom.
 
-All hyper-parameters live in :class:`TrainConfig` (defaults = ``configs/ppo.yaml``);
-a YAML file and ``--set key=value`` overrides change them. The networks default to the
-paper's: policy [128, 128], value [256, 256], ReLU, separate.
+All hyper-parameters live in :class:`TrainConfig`; a YAML file (``configs/ppo.yaml``)
+and ``--set key=value`` overrides change them. The networks default to the paper's:
+policy [128, 128], value [256, 256], ReLU, separate.
 
 The agent decides once per LiDAR revolution (``world.action_repeat = 5`` physics steps
-of 20 ms = 10 Hz), which is exactly what the daemon does on the drone: the observation
-only changes per revolution, so a 50 Hz decision would repeat itself four times in five.
+of 20 ms = 10 Hz), as the daemon does: the observation only changes per revolution.
 
 A run directory holds ``config.yaml``, ``checkpoints/step_<n>.zip``, ``latest.zip``,
 ``best.zip`` (by held-out success rate), ``evals.jsonl`` and ``vecnormalize.pkl``;
@@ -16,114 +15,94 @@ A run directory holds ``config.yaml``, ``checkpoints/step_<n>.zip``, ``latest.zi
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
+import sys
+import threading
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
 
+from flightd import overrides
 from forestsim.config import WorldConfig
+from forestsim.runs import pad_for_model, world_from_dict
 
 DEFAULT_CONFIG = Path(__file__).with_name("configs") / "ppo.yaml"
 
 
 @dataclass
 class TrainConfig:
+    """Every training hyper-parameter, one line each (``configs/ppo.yaml`` sets the shipped
+    run's values; ``--set key=value`` overrides any)."""
+
     total_timesteps: int = 3_000_000  # agent decisions (10 Hz), all envs together
-    n_envs: int = 32
-    n_steps: int = 128
-    batch_size: int = 512
-    n_epochs: int = 10
-    learning_rate: float = 3e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
-    log_std_init: float = -0.5
-    # Exploration noise on a fixed schedule instead of a learned std: the speed reward
-    # saturates at vx = max_speed, so any noise only costs reward and a learned std
-    # collapses within a few hundred thousand steps (σ ≈ 0.06 measured), after which
-    # PPO's updates blow through its trust region (approx_kl ≈ 0.9). [start, end] log σ,
-    # linear over the run; null = learned (SB3's default).
+    n_envs: int = 32  # forests flown in parallel (one numpy batch)
+    n_steps: int = 128  # decisions per env per PPO update
+    batch_size: int = 512  # minibatch size of the PPO update
+    n_epochs: int = 10  # passes over each rollout
+    learning_rate: float = 3e-4  # Adam step size
+    gamma: float = 0.99  # discount per decision
+    gae_lambda: float = 0.95  # GAE bias/variance trade-off
+    clip_range: float = 0.2  # PPO's ratio clip
+    ent_coef: float = 0.0  # entropy bonus
+    vf_coef: float = 0.5  # value-loss weight
+    max_grad_norm: float = 0.5  # gradient-norm clip
+    log_std_init: float = -0.5  # initial log σ of the Gaussian policy
+    # [start, end] log σ, linear over the run (null: learned); a learned σ collapses
+    # (σ ≈ 0.06 measured) because the speed reward saturates, after which PPO's updates
+    # overshoot (approx_kl ≈ 0.9)
     log_std_schedule: list[float] | None = None
-    target_kl: float | None = None
-    # Start from another model's weights (e.g. the DAgger student of `forestsim imitate`)
-    # and train only the critic for the first actor_freeze_steps, so a random critic does
-    # not wreck a good actor with noisy advantages.
-    init_from: str | None = None
-    actor_freeze_steps: int = 0
+    target_kl: float | None = None  # stop an update's epochs early past this KL
+    init_from: str | None = None  # start from another model's weights (e.g. a DAgger student)
+    actor_freeze_steps: int = 0  # train only the critic this long, so it cannot wreck the actor
     use_sde: bool = False  # generalised state-dependent exploration (smooth, consistent noise)
     sde_sample_freq: int = -1  # resample the exploration matrix every n steps (-1: per rollout)
-    pi_layers: list[int] = field(default_factory=lambda: [128, 128])
-    vf_layers: list[int] = field(default_factory=lambda: [256, 256])
-    activation: str = "relu"
+    pi_layers: list[int] = field(default_factory=lambda: [128, 128])  # policy MLP (the paper's)
+    vf_layers: list[int] = field(default_factory=lambda: [256, 256])  # value MLP (the paper's)
+    activation: str = "relu"  # "relu" or "tanh"
     features: str = "mlp"  # "mlp" (the paper's) or "cnn" (circular conv over the beams)
-    normalize_reward: bool = True
-    seed: int = 1
-    torch_threads: int = 1
-    # Spread the simulator's compiled world loop over numba's threads (ForestVecEnv
-    # threads=True): worth it when the learner leaves a core idle, e.g. torch_threads: 1.
-    sim_threads: bool = False
-    eval_every: int = 250_000
-    eval_episodes: int = 100
-    eval_seed: int = 12345
-    checkpoint_every: int = 250_000
-    tensorboard: bool = False
-    progress_bar: bool = True
+    normalize_reward: bool = True  # VecNormalize on rewards only; observations stay raw
+    seed: int = 1  # training forests and network initialisation
+    torch_threads: int = 1  # torch's intra-op threads
+    sim_threads: bool = False  # the simulator's world loop on numba's threads too
+    eval_every: int = 250_000  # decisions between held-out evaluations
+    eval_episodes: int = 100  # held-out forests per evaluation
+    eval_seed: int = 12345  # the evaluation forests' seed
+    checkpoint_every: int = 250_000  # decisions between checkpoints/step_<n>.zip
+    tensorboard: bool = False  # write TensorBoard logs to RUN/tb
+    progress_bar: bool = True  # SB3's progress bar
     world: dict[str, Any] = field(default_factory=dict)  # WorldConfig.from_dict overrides
 
     def world_config(self) -> WorldConfig:
         return WorldConfig.from_dict(self.world)
 
     @classmethod
-    def load(cls, path: str | Path | None = None, overrides: list[str] | None = None):
+    def load(cls, path: str | Path | None = None,
+             items: list[str] | None = None) -> TrainConfig:
+        """A YAML file's config (unknown keys refused by name), then ``KEY=VALUE`` overrides."""
         data: dict[str, Any] = {}
         if path is not None:
             text = Path(path).read_text()
             data = yaml.safe_load(text) or {}
             if not isinstance(data, dict):
                 raise ValueError(f"{path}: top level must be a mapping")
-        names = {f.name for f in fields(cls)}
-        unknown = set(data) - names
+        names = [f.name for f in fields(cls)]
+        unknown = [k for k in data if k not in names]
         if unknown:
-            raise ValueError(f"{path}: unknown keys {sorted(unknown)}")
-        cfg = cls(**data)
-        for item in overrides or []:
-            cfg = cfg.override(item)
+            raise ValueError(f"{path}: unknown key {unknown[0]}; known: {', '.join(names)}")
+        return cls(**data).with_overrides(items)
+
+    def with_overrides(self, items: list[str] | None, flag: str = "--set") -> TrainConfig:
+        """``key=value`` (YAML value); ``world.task.goal_x_m=48`` reaches into the world,
+        whose keys are checked at once."""
+        cfg = overrides.apply_to_dataclass(self, items, flag=flag, what="training parameter",
+                                           nested=("world",))
+        world_from_dict(cfg.world, flag=flag)
         return cfg
-
-    def override(self, item: str) -> TrainConfig:
-        """``key=value`` (YAML value); ``world.task.goal_x_m=48`` reaches into the world."""
-        if "=" not in item:
-            raise ValueError(f"override {item!r} is not key=value")
-        key, raw = item.split("=", 1)
-        value = yaml.safe_load(raw)
-        parts = key.split(".")
-        if parts[0] == "world":
-            world = json.loads(json.dumps(self.world))
-            node = world
-            for p in parts[1:-1]:
-                node = node.setdefault(p, {})
-            node[parts[-1]] = value
-            WorldConfig.from_dict(world)  # validate
-            return replace(self, world=world)
-        if parts[0] not in {f.name for f in fields(self)} or len(parts) != 1:
-            raise ValueError(f"unknown training parameter {key!r}")
-        return replace(self, **{key: value})
-
-
-def pad_for_model(model: Any, obs: np.ndarray) -> np.ndarray:
-    """Actor observations → the model's input: zeros for critic-only inputs (the actor
-    masks them out, so their value never matters for the action)."""
-    n = int(model.observation_space.shape[0])
-    if obs.shape[1] == n:
-        return obs
-    return np.concatenate([obs, np.zeros((len(obs), n - obs.shape[1]), obs.dtype)], axis=1)
 
 
 def git_commit() -> str:
@@ -180,16 +159,13 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from forestsim.env import ForestVecEnv
     from forestsim.evaluate import evaluate
+    from forestsim.vecenv import ForestVecEnv
 
     torch.set_num_threads(cfg.torch_threads)
-    run = Path(run_dir)
-    (run / "checkpoints").mkdir(parents=True, exist_ok=True)
     world_cfg = cfg.world_config()
+    run = Path(run_dir)
     meta = {"train": asdict(cfg), "commit": git_commit(), "started": time.time()}
-    if not resume:
-        (run / "config.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
 
     venv = ForestVecEnv(cfg.n_envs, world_cfg, seed=cfg.seed, threads=cfg.sim_threads)
     if resume and (run / "vecnormalize.pkl").exists():
@@ -216,6 +192,10 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
         model.policy.load_state_dict(src.policy.state_dict())
         print(f"initialised from {cfg.init_from}", flush=True)
     actor_params = actor_parameters(model.policy)
+    # the run folder is made once the model is built, so a bad setting leaves none behind
+    (run / "checkpoints").mkdir(parents=True, exist_ok=True)
+    if not resume:
+        (run / "config.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
 
     class Periodic(BaseCallback):
         """Checkpoints and held-out evaluation; keeps ``best.zip``."""
@@ -244,6 +224,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
                 log_std.data.fill_(lo + (hi - lo) * frac)
 
         def _on_step(self) -> bool:
+            if stop_requested:
+                return False
             for info in self.locals["infos"]:
                 if "outcome" in info:
                     self.outcomes.append(info["outcome"])
@@ -281,10 +263,31 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
                 model.save(str(run / "best.zip"))
                 (run / "best.json").write_text(json.dumps(res))
 
+    # Ctrl-C stops at the next step and saves latest.zip, so --resume works at any time;
+    # a second Ctrl-C interrupts at once.
+    stop_requested = False
+
+    def on_sigint(signum: int, frame: Any) -> None:
+        nonlocal stop_requested
+        stop_requested = True
+        signal.signal(signal.SIGINT, previous)
+
     cb = Periodic()
     remaining = max(0, cfg.total_timesteps - model.num_timesteps)
-    model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=not resume,
-                progress_bar=cfg.progress_bar)
+    print(f"training {run}: {remaining} steps (Ctrl-C saves latest.zip and stops)",
+          file=sys.stderr, flush=True)
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
+    try:
+        model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=not resume,
+                    progress_bar=cfg.progress_bar)
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
     cb._save(run / "latest.zip")
+    if stop_requested:
+        print(f"interrupted at step {model.num_timesteps}: saved {run / 'latest.zip'} "
+              f"(continue with: forestsim train --resume {run})", file=sys.stderr, flush=True)
+        raise KeyboardInterrupt
     cb._evaluate(model.num_timesteps)
     return run
