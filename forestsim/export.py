@@ -155,11 +155,18 @@ def export_onnx(model_path: str | Path | list, out_path: str | Path, world: Worl
     if train_config is not None:
         meta["forestsim.train"] = json.dumps(train_config)
     if len(models) > 1:
-        meta["forestsim.ensemble"] = json.dumps([str(p) for p in _as_list(model_path)])
+        # run names, not paths: the metadata must not carry the training machine's folders
+        meta["forestsim.ensemble"] = json.dumps([_member_name(p) for p in _as_list(model_path)])
     if shield is not None:
         meta["forestsim.shield"] = json.dumps(shield.to_dict())
     _save(proto, meta, out)
     return contract
+
+
+def _member_name(path: str | Path) -> str:
+    """A member's run name (``run`` for ``run/best.zip``, else ``run:latest``)."""
+    p = Path(path)
+    return p.parent.name if p.stem == "best" else f"{p.parent.name}:{p.stem}"
 
 
 def max_abs_difference(model_path: str | Path | list, onnx_path: str | Path, n: int = 256,

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import onnx
 
 from forestsim.config import WorldConfig
 from forestsim.env import EVAL_DOMAIN
@@ -59,6 +60,8 @@ def test_dagger_round_trip_writes_a_student_that_exports(tmp_path):
     members = [run / "best.zip", run / "latest.zip"]
     c2 = export_onnx(members, tmp_path / "e.onnx", tc.world_config())
     assert c2.training_steps == 2 * 2 * 512
+    meta = {m.key: m.value for m in onnx.load(str(tmp_path / "e.onnx")).metadata_props}
+    assert json.loads(meta["forestsim.ensemble"]) == [run.name, f"{run.name}:latest"]
     assert max_abs_difference(members, tmp_path / "e.onnx") <= 1e-5
     obs = np.random.default_rng(0).uniform(-1, 1, (8, 362)).astype(np.float32)
     one = ort.InferenceSession(str(tmp_path / "s.onnx")).run(None, {"obs": obs})[0]
