@@ -19,6 +19,9 @@ import sys
 import threading
 from pathlib import Path
 
+#: Where ``--telemetry`` makes flightd listen (loopback only), for flightd-monitor --connect.
+TELEMETRY_LISTEN = "tcp/127.0.0.1:7447"
+
 _PERSONALITIES = ("A2M8", "A2M12")
 
 
@@ -86,8 +89,8 @@ def cmd_demo(a: argparse.Namespace) -> int:
     if not a.json:
         print(f"SITL: forest {a.seed}/{a.episode}, goal {a.goal:g} m, {a.personality}, "
               f"engagement {a.engagement}; starting flightd ...", flush=True)
-    rep = fly(opts, plan, telemetry=a.telemetry, progress=progress, render=a.render,
-              config=config, timeout_s=a.max_time + 60.0)
+    rep = fly(opts, plan, telemetry=TELEMETRY_LISTEN if a.telemetry else False,
+              progress=progress, render=a.render, config=config, timeout_s=a.max_time + 60.0)
     r = rep.result
     if not a.json:
         print(f"outcome: {r['outcome']} ({rep.reason}); {r['distance_m']:.1f} m in "
@@ -155,7 +158,8 @@ def add_sitl_parser(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--json", action="store_true", help="only the verdict, as one JSON line")
     d.add_argument("--render", metavar="FILE.png", help="draw the flight path")
     d.add_argument("--telemetry", action="store_true",
-                   help="let flightd publish Zenoh telemetry (watch with flightd-monitor)")
+                   help="let flightd publish Zenoh telemetry on "
+                   f"{TELEMETRY_LISTEN} (watch with flightd-monitor --connect)")
     d.set_defaults(func=_guard(cmd_demo))
 
     w = ss.add_parser("world", help="run the world only (virtual PX4 + RPLIDAR); prints a "

@@ -140,7 +140,7 @@ class Flight:
     """
 
     def __init__(self, opts: SitlOptions | None = None, plan: PilotPlan | None = None, *,
-                 telemetry: bool = False, config: dict[str, dict] | None = None,
+                 telemetry: bool | str = False, config: dict[str, dict] | None = None,
                  env: dict[str, str] | None = None, workdir: str | Path | None = None,
                  ready_timeout_s: float = 60.0, order: str = "world_first") -> None:
         if order not in ("world_first", "daemon_first"):
@@ -317,7 +317,7 @@ def latencies_from_logs(rev_times: list[float], setpoints: list, min_turn_deg: f
     return out
 
 
-def fly(opts: SitlOptions, plan: PilotPlan | None = None, *, telemetry: bool = False,
+def fly(opts: SitlOptions, plan: PilotPlan | None = None, *, telemetry: bool | str = False,
         timeout_s: float | None = None, progress=None, render: str | None = None,
         config: dict[str, dict] | None = None) -> FlightReport:
     """One SITL flight to its outcome (what ``forestsim sitl demo`` does)."""

@@ -442,7 +442,7 @@ class SitlWorld:
             return np.array([(x, y) for _t, x, y in self.path]).reshape(-1, 2)
 
     # ------------------------------------------------------------------ flightd config
-    def flightd_config(self, engagement: str = "pilot", telemetry: bool = False,
+    def flightd_config(self, engagement: str = "pilot", telemetry: bool | str = False,
                        goal_margin_m: float = 1.0, **sections: dict) -> dict[str, Any]:
         """A flightd config (as a dict) for this world: the LiDAR's pty, the UDP port, a
         geofence around the forest corridor and the goal a little past the world's (so the
@@ -463,14 +463,16 @@ class SitlWorld:
                          "min_altitude_m": 0.5, "max_altitude_m": 6.0, "margin_m": 0.5,
                          "breach_action": "hold"},
             "goal": {"distance_m": tc.goal_x_m + goal_margin_m, "action": "hold"},
-            "telemetry": {"enabled": bool(telemetry)},
+            # a string is an endpoint to listen on, so flightd-monitor can connect to it
+            "telemetry": ({"enabled": True, "listen": [telemetry]} if isinstance(telemetry, str)
+                          else {"enabled": bool(telemetry)}),
         }
         for name, values in sections.items():
             cfg.setdefault(name, {}).update(values)
         return cfg
 
     def write_flightd_config(self, path: str | Path, engagement: str = "pilot",
-                             telemetry: bool = False, **sections: dict) -> Path:
+                             telemetry: bool | str = False, **sections: dict) -> Path:
         import yaml
 
         p = Path(path)
