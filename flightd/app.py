@@ -16,8 +16,8 @@ decisions become vehicle calls (:class:`VehicleSink`). Mode requests run as back
 tasks so that a slow ``start_offboard`` (PX4 wants a 1 s stream first) never stalls the
 setpoint path.
 
-``--dry-run`` swaps the vehicle for :class:`DryRunVehicle` — a simulated drone whose pilot
-switches to OFFBOARD once the hover stream has run for a second — so the whole decision
+``--dry-run`` swaps the vehicle for :class:`flightd.dryrun.DryRunVehicle` — a simulated drone
+whose pilot switches to OFFBOARD once the hover stream has run a while — so the whole decision
 path runs and nothing is ever sent to a real vehicle. Other modules of the package
 (``vehicle``, ``telemetry``, ``notify``, ``rplidar_driver``) are imported lazily, so a
 dry-run needs none of the flight hardware libraries to be importable beyond onnxruntime.
@@ -35,15 +35,16 @@ import signal
 import sys
 import time
 from collections import deque
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 
-from flightd.config import DATA_DIR, Config
+from flightd.config import Config
 from flightd.control import Velocity
+from flightd.dryrun import SAMPLE_RECORDING, DryRunVehicle, VirtualClock, paced
 from flightd.frames import ned_velocity_to_body_flu
 from flightd.perception import PerceptionError, normalise, scan_to_ranges
 from flightd.policy import Policy, PolicyFailure
@@ -60,13 +61,12 @@ from flightd.safety import (
     Supervisor,
     Tick,
     Transition,
-    from_vehicle_state,
 )
 from flightd.safety import PolicyFailure as PolicyFailureEvent
+from flightd.vehicle_state import VehicleState
 
 log = logging.getLogger("flightd")
 
-SAMPLE_RECORDING = DATA_DIR / "sample.rplcap"
 TICK_S = 0.05
 
 
@@ -104,7 +104,7 @@ class Pipeline:
         self.supervisor = supervisor or Supervisor(cfg)
         self.stats = Stats()
         self.last_ranges: np.ndarray | None = None
-        self.last_state: Any = None
+        self.last_state: VehicleState | None = None
 
     def on_revolution(self, rev: Revolution, t: float) -> list[Decision]:
         sup = self.supervisor
@@ -140,9 +140,9 @@ class Pipeline:
             return None
         return ned_velocity_to_body_flu(s.vn, s.ve, s.yaw_deg)
 
-    def on_vehicle(self, state: Any) -> Decision:
+    def on_vehicle(self, state: VehicleState) -> Decision:
         self.last_state = state
-        return self._count([self.supervisor.handle(from_vehicle_state(state))])[0]
+        return self._count([self.supervisor.handle(state)])[0]
 
     def on_tick(self, t: float) -> Decision:
         return self._count([self.supervisor.handle(Tick(t))])[0]
@@ -162,123 +162,6 @@ class Pipeline:
 
 
 # ---------------------------------------------------------------------------- vehicles
-@dataclass
-class SimState:
-    """Duck-types ``flightd.vehicle.VehicleState`` for the dry-run."""
-
-    connected: bool = True
-    armed: bool = True
-    in_air: bool = True
-    flight_mode: str = "POSCTL"
-    north_m: float = 0.0
-    east_m: float = 0.0
-    down_m: float = -2.0
-    vn: float = 0.0
-    ve: float = 0.0
-    vd: float = 0.0
-    yaw_deg: float = 0.0
-    health_ok: bool = True
-    landed_state: str = "IN_AIR"
-    t: float = 0.0
-
-
-class DryRunVehicle:
-    """A simulated, already flying drone. Never talks to anything.
-
-    Its pilot selects OFFBOARD once setpoints have streamed for ``pilot_engage_after_s``
-    (default: half a second past the supervisor's ``safety.pilot_switch_after_s``, before
-    which an OFFBOARD is taken for PX4's own), once; mode requests are obeyed at once;
-    commanded velocities are integrated (first-order, like a velocity-controlled
-    multicopter) while in OFFBOARD.
-    """
-
-    def __init__(self, cfg: Config, *, pilot_engage_after_s: float | None = None,
-                 rate_hz: float = 20.0, clock: Callable[[], float] = time.monotonic) -> None:
-        self.clock = clock
-        self.rate_hz = rate_hz
-        self.engage_after = (cfg.safety.pilot_switch_after_s + 0.5
-                             if pilot_engage_after_s is None else pilot_engage_after_s)
-        self.auto = cfg.vehicle.engagement == "auto"
-        self.s = SimState(down_m=-cfg.vehicle.target_altitude_m, t=clock())
-        self.cmd = (0.0, 0.0, 0.0, 0.0)
-        self.stream_since: float | None = None
-        self.pilot_engaged = False
-        self.setpoints = 0
-        self.requests: list[str] = []
-        self.closed = False
-        self.on_setpoint: Callable[[], None] | None = None
-
-    async def connect(self, url: str, timeout_s: float = 10.0) -> None:
-        return None
-
-    async def wait_healthy(self, timeout_s: float = 10.0) -> None:
-        return None
-
-    def _advance(self) -> SimState:
-        now = self.clock()
-        dt = max(0.0, now - self.s.t)
-        s = self.s
-        if (not self.auto and not self.pilot_engaged and self.stream_since is not None
-                and now - self.stream_since >= self.engage_after and s.flight_mode == "POSCTL"):
-            s.flight_mode = "OFFBOARD"
-            self.pilot_engaged = True
-        if s.flight_mode == "OFFBOARD":
-            f, left, up, _ = self.cmd
-            psi = math.radians(s.yaw_deg)
-            vn = f * math.cos(psi) + left * math.sin(psi)
-            ve = f * math.sin(psi) - left * math.cos(psi)
-            k = min(1.0, dt / 0.3)
-            s.vn += (vn - s.vn) * k
-            s.ve += (ve - s.ve) * k
-            s.vd += (-up - s.vd) * k
-        else:
-            s.vn = s.ve = s.vd = 0.0
-        s.north_m += s.vn * dt
-        s.east_m += s.ve * dt
-        s.down_m += s.vd * dt
-        if s.flight_mode == "LAND" and s.in_air:
-            s.down_m = min(0.0, s.down_m + 0.7 * dt)
-            if s.down_m >= -0.05:
-                s.in_air = False
-        s.t = now
-        return SimState(**vars(s))
-
-    async def states(self) -> AsyncIterator[SimState]:
-        while not self.closed:
-            yield self._advance()
-            await asyncio.sleep(1.0 / self.rate_hz)
-
-    async def set_velocity_body_flu(self, forward: float, left: float, up: float,
-                                    yaw_rate_ccw_deg_s: float) -> None:
-        if not all(math.isfinite(v) for v in (forward, left, up, yaw_rate_ccw_deg_s)):
-            raise ValueError("non-finite setpoint")  # the real Vehicle refuses these too
-        if self.on_setpoint is not None:
-            self.on_setpoint()
-        self.cmd = (forward, left, up, yaw_rate_ccw_deg_s)
-        self.setpoints += 1
-        if self.stream_since is None:
-            self.stream_since = self.clock()
-
-    async def start_offboard(self) -> None:
-        self.requests.append("start_offboard")
-        self.s.flight_mode = "OFFBOARD"
-
-    async def hold(self) -> None:
-        self.requests.append("hold")
-        self.s.flight_mode = "HOLD"
-
-    async def land(self) -> None:
-        self.requests.append("land")
-        self.s.flight_mode = "LAND"
-
-    async def return_to_launch(self) -> None:
-        self.requests.append("return")
-        self.s.flight_mode = "RETURN_TO_LAUNCH"
-
-    async def close(self) -> None:
-        self.closed = True
-
-
 class VehicleSink:
     """Turns decisions into vehicle calls; the only place that does."""
 
@@ -352,26 +235,7 @@ class VehicleSink:
             await asyncio.wait(list(self._request_tasks), timeout=timeout_s)
 
 
-# ---------------------------------------------------------------------------- sources
-async def paced(revs: Iterator[Revolution], speed: float,
-                stop: asyncio.Event) -> AsyncIterator[Revolution]:
-    """Yield revolutions at their recorded pace × ``speed`` (0 = as fast as possible)."""
-    t0_rec: float | None = None
-    t0 = time.monotonic()
-    for rev in revs:
-        if stop.is_set():
-            return
-        if t0_rec is None:
-            t0_rec = rev.t
-        if speed > 0:
-            delay = (rev.t - t0_rec) / speed - (time.monotonic() - t0)
-            if delay > 0:
-                await asyncio.sleep(delay)
-        else:
-            await asyncio.sleep(0)
-        yield rev
-
-
+# ---------------------------------------------------------------------------- tasks
 class _GatherGroup:
     """``asyncio.TaskGroup`` for Python 3.10 (the Jetson's Python): same use, first error wins."""
 
@@ -454,18 +318,6 @@ class Summary:
     def as_json_dict(self) -> dict[str, Any]:
         d = {k: v for k, v in vars(self).items() if k != "events"}
         return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in d.items()}
-
-
-class VirtualClock:
-    """Dry-run time when replaying as fast as possible (``speed=0``): it follows the
-    recording's own timestamps, so timers (stale LiDAR, stop/hover times, the simulated
-    pilot) behave as in real time and the run is deterministic."""
-
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def __call__(self) -> float:
-        return self.now
 
 
 class Daemon:

@@ -119,6 +119,13 @@ def ned_velocity_to_body_flu(vn: float, ve: float, yaw_deg: float) -> tuple[floa
     return (float(forward), float(-right))
 
 
+def body_flu_to_ned_velocity(forward: float, left: float, yaw_deg: float) -> tuple[float, float]:
+    """Inverse of :func:`ned_velocity_to_body_flu`: body FLU (forward, left) horizontal velocity
+    and heading → PX4 local NED (north, east) velocity."""
+    c, s = np.cos(np.deg2rad(yaw_deg)), np.sin(np.deg2rad(yaw_deg))
+    return (float(forward * c + left * s), float(forward * s - left * c))
+
+
 def ned_to_enu_xy(north: float, east: float) -> tuple[float, float]:
     """PX4 local NED (north, east) → ENU (east, north) for maps and logs."""
     return (float(east), float(north))

@@ -52,7 +52,7 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from typing import Any
 
 from flightd.config import Config
@@ -66,29 +66,12 @@ from flightd.control import (
     point_in_polygon,
     to_engage_frame,
 )
+from flightd.vehicle_state import VehicleState
 
 OFFBOARD = "OFFBOARD"
 
 
 # ---------------------------------------------------------------------------- events
-@dataclass(frozen=True)
-class VehicleUpdate:
-    """A vehicle state sample (see :func:`from_vehicle_state` for ``flightd.vehicle``'s)."""
-
-    t: float
-    connected: bool = True
-    armed: bool = False
-    in_air: bool = False
-    flight_mode: str = "UNKNOWN"
-    north_m: float = 0.0
-    east_m: float = 0.0
-    down_m: float = 0.0
-    yaw_deg: float = 0.0
-    health_ok: bool = True
-    landed_state: str = "UNKNOWN"  # MAVSDK LandedState name: ON_GROUND, TAKING_OFF, IN_AIR, …
-    vd: float = 0.0  # vertical velocity estimate, m/s down
-
-
 @dataclass(frozen=True)
 class LinkLost:
     t: float
@@ -132,19 +115,8 @@ class Tick:
     t: float
 
 
-Event = (VehicleUpdate | LinkLost | LidarRevolution | LidarFault | PolicyOutput
+Event = (VehicleState | LinkLost | LidarRevolution | LidarFault | PolicyOutput
          | PolicyFailure | AbortRequest | Tick)
-
-
-def from_vehicle_state(state: Any) -> VehicleUpdate:
-    """Adapt a ``flightd.vehicle.VehicleState`` (duck-typed) into a :class:`VehicleUpdate`."""
-    return VehicleUpdate(
-        t=float(state.t), connected=bool(state.connected), armed=bool(state.armed),
-        in_air=bool(state.in_air), flight_mode=str(state.flight_mode),
-        north_m=float(state.north_m), east_m=float(state.east_m), down_m=float(state.down_m),
-        yaw_deg=float(state.yaw_deg), health_ok=bool(state.health_ok),
-        landed_state=str(state.landed_state), vd=float(state.vd),
-    )
 
 
 # ---------------------------------------------------------------------------- outputs
@@ -199,20 +171,8 @@ class Decision:
 
 
 # ---------------------------------------------------------------------------- supervisor
-@dataclass
-class _Vehicle:
-    t: float = -math.inf
-    connected: bool = False
-    armed: bool = False
-    in_air: bool = False
-    mode: str = "UNKNOWN"
-    north: float = 0.0
-    east: float = 0.0
-    down: float = 0.0
-    yaw: float = 0.0
-    health_ok: bool = False
-    landed_state: str = "UNKNOWN"
-    vd: float = 0.0
+#: Before the first state: never heard from, at the origin (so the geometry stays finite).
+_NO_VEHICLE = VehicleState(t=-math.inf, north_m=0.0, east_m=0.0, down_m=0.0, yaw_deg=0.0, vd=0.0)
 
 
 @dataclass
@@ -220,7 +180,7 @@ class _Status:
     """Everything the supervisor remembers between events."""
 
     state: State = State.IDLE
-    vehicle: _Vehicle = field(default_factory=_Vehicle)
+    vehicle: VehicleState = _NO_VEHICLE
     link_up: bool = False
     last_rev_t: float = -math.inf
     lidar_fault: str | None = None
@@ -261,7 +221,7 @@ class Supervisor:
         s = self.s
         t = event.t
 
-        if isinstance(event, VehicleUpdate):
+        if isinstance(event, VehicleState):
             request = self._on_vehicle(event, ev)
         elif isinstance(event, LinkLost):
             self._link_down(t, event.reason, ev)
@@ -321,7 +281,7 @@ class Supervisor:
             s.link_up = False  # nothing to stop: no new event
             return
         s.link_up = False
-        s.vehicle.connected = False
+        s.vehicle = replace(s.vehicle, connected=False)
         was_in_control = s.state in (State.ENGAGED, State.STOPPING, State.HANDING_BACK)
         s.pending = None
         if s.state == State.LOCKED_OUT or (self.auto and was_in_control):
@@ -359,16 +319,15 @@ class Supervisor:
             ev.append(Transition(t, "abort", s.state, s.state, reason))
 
     # ------------------------------------------------------------------ vehicle updates
-    def _on_vehicle(self, u: VehicleUpdate, ev: list[Transition]) -> Request | None:
+    def _on_vehicle(self, u: VehicleState, ev: list[Transition]) -> Request | None:
         s = self.s
         t = u.t
-        prev_mode = s.vehicle.mode if s.link_up else None
+        prev_mode = s.vehicle.flight_mode if s.link_up else None
         if not u.connected:
-            s.vehicle.t = t
+            s.vehicle = replace(s.vehicle, t=t)
             self._link_down(t, "vehicle reports link down", ev)
             return None
-        s.vehicle = _Vehicle(t, True, u.armed, u.in_air, u.flight_mode, u.north_m, u.east_m,
-                             u.down_m, u.yaw_deg, u.health_ok, u.landed_state, u.vd)
+        s.vehicle = u
         self._track_settle(u)
         restored = not s.link_up
         s.link_up = True
@@ -426,7 +385,7 @@ class Supervisor:
             return Request.HOLD
         return None
 
-    def _track_settle(self, u: VehicleUpdate) -> None:
+    def _track_settle(self, u: VehicleState) -> None:
         """When did the take-off finish and the altitude become steady inside the band?"""
         s, g, sc = self.s, self.cfg.geofence, self.cfg.safety
         alt = -u.down_m
@@ -461,8 +420,8 @@ class Supervisor:
             refuse = ("policy_failure", f"engagement refused: {s.policy_failure}")
         elif not v.health_ok:
             refuse = ("unhealthy", "engagement refused: vehicle health not ok")
-        s.origin = (v.north, v.east)
-        s.heading_deg = v.yaw
+        s.origin = (v.north_m, v.east_m)
+        s.heading_deg = v.yaw_deg
         s.desired = None
         s.cmd = (0.0, 0.0)
         s.last_cmd_t = None
@@ -471,8 +430,8 @@ class Supervisor:
             self._stop(t, refuse[0], refuse[1], self.cfg.safety.fault_hover_s, Request.HOLD, ev)
             return None
         self._go(t, State.ENGAGED, "engaged",
-                 f"OFFBOARD: policy in control at N {v.north:.1f} E {v.east:.1f}, "
-                 f"heading {v.yaw:.0f}°", ev)
+                 f"OFFBOARD: policy in control at N {v.north_m:.1f} E {v.east_m:.1f}, "
+                 f"heading {v.yaw_deg:.0f}°", ev)
         self._check_mission(t, ev)
         return None
 
@@ -480,8 +439,8 @@ class Supervisor:
     def breach(self) -> str | None:
         """Why the current position is outside the fence (shrunk by its margin), or None."""
         s, g = self.s, self.cfg.geofence
-        p = to_engage_frame(s.vehicle.north, s.vehicle.east, s.origin, s.heading_deg)
-        alt = -s.vehicle.down
+        p = to_engage_frame(s.vehicle.north_m, s.vehicle.east_m, s.origin, s.heading_deg)
+        alt = -s.vehicle.down_m
         if not (math.isfinite(p[0]) and math.isfinite(p[1]) and math.isfinite(alt)):
             return "vehicle position unknown (not finite)"
         if g.shape == "box":
@@ -500,7 +459,7 @@ class Supervisor:
     def distance_along(self) -> float:
         """Distance flown along the engage heading since engagement (m)."""
         s = self.s
-        return to_engage_frame(s.vehicle.north, s.vehicle.east, s.origin, s.heading_deg)[0]
+        return to_engage_frame(s.vehicle.north_m, s.vehicle.east_m, s.origin, s.heading_deg)[0]
 
     def _check_mission(self, t: float, ev: list[Transition]) -> None:
         s = self.s
@@ -547,7 +506,7 @@ class Supervisor:
                 and not s.lidar_fault and not s.policy_failure and not s.aborted):
             s.last_request_t = t
             self._go(t, State.ENGAGING, "request",
-                     f"auto engagement: take-off finished, altitude {-s.vehicle.down:.1f} m "
+                     f"auto engagement: take-off finished, altitude {-s.vehicle.down_m:.1f} m "
                      "steady; requesting OFFBOARD", ev)
             return Request.START_OFFBOARD
         if s.state == State.ENGAGING and t - s.last_request_t >= 2 * retry:
@@ -572,7 +531,7 @@ class Supervisor:
         dt = 0.0 if s.last_cmd_t is None else min(0.5, max(0.0, t - s.last_cmd_t))
         s.cmd = limit_acceleration(want, s.cmd, dt, vc.max_acc_m_s2)
         s.last_cmd_t = t
-        up = altitude_hold_up(-s.vehicle.down, vc.target_altitude_m, vc.altitude_gain_per_s,
+        up = altitude_hold_up(-s.vehicle.down_m, vc.target_altitude_m, vc.altitude_gain_per_s,
                               vc.max_vertical_speed_m_s)
         return Decision(st, Command.POLICY, Velocity(s.cmd[0], s.cmd[1], up, 0.0), request,
                         tuple(ev))
@@ -583,7 +542,7 @@ class Supervisor:
         s = self.s
         return {
             "state": s.state.value, "engagement": self.cfg.vehicle.engagement,
-            "flight_mode": s.vehicle.mode, "link_up": s.link_up,
+            "flight_mode": s.vehicle.flight_mode, "link_up": s.link_up,
             "distance_m": self.distance_along() if s.state != State.IDLE else 0.0,
             "pending": s.pending.value if s.pending else None, "aborted": s.aborted,
         }

@@ -35,10 +35,11 @@ import logging
 import math
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
 from flightd.frames import flu_to_frd
+from flightd.vehicle_state import VehicleState
 
 log = logging.getLogger("flightd.vehicle")
 _mavsdk_log = logging.getLogger("flightd.mavsdk")
@@ -107,34 +108,6 @@ def check_udpin_free(url: str) -> None:
                 f"vehicle URL {url}: UDP port {port} is already in use by another process "
                 f"({exc.strerror}); stop it or pick another port"
             ) from None
-
-
-@dataclass(frozen=True)
-class VehicleState:
-    """One consistent view of the vehicle.
-
-    Positions/velocities are PX4 local NED (metres, m/s; NaN until known). ``yaw_deg`` is the
-    NED heading, clockwise from north (NaN until known). ``flight_mode`` is the MAVSDK
-    ``FlightMode`` name ("OFFBOARD", "POSCTL", "HOLD", …; "UNKNOWN" before the first heartbeat).
-    ``t`` is ``time.monotonic()`` when this snapshot was made.
-    """
-
-    connected: bool = False
-    armed: bool = False
-    in_air: bool = False
-    flight_mode: str = "UNKNOWN"
-    north_m: float = math.nan
-    east_m: float = math.nan
-    down_m: float = math.nan
-    vn: float = math.nan
-    ve: float = math.nan
-    vd: float = math.nan
-    yaw_deg: float = math.nan
-    health_ok: bool = False
-    #: MAVSDK ``LandedState`` name: ON_GROUND, TAKING_OFF, IN_AIR, LANDING or UNKNOWN. PX4
-    #: says TAKING_OFF while AUTO.TAKEOFF climbs, although ``in_air`` is already True then.
-    landed_state: str = "UNKNOWN"
-    t: float = 0.0
 
 
 _LOG_LEVELS = {0: logging.DEBUG, 1: logging.INFO, 2: logging.WARNING, 3: logging.ERROR}
@@ -379,28 +352,23 @@ class Vehicle:
 
     async def hold(self) -> None:
         """Switch to HOLD (PX4 AUTO.LOITER): brake and hover in place."""
-        self._require()
-        await self._command("hold", self._action.hold)
+        await self._action_command("hold", "hold")
 
     async def land(self) -> None:
         """Land where we are (PX4 AUTO.LAND)."""
-        self._require()
-        await self._command("land", self._action.land)
+        await self._action_command("land", "land")
 
     async def return_to_launch(self) -> None:
         """Return to the home position and land (PX4 AUTO.RTL)."""
-        self._require()
-        await self._command("return to launch", self._action.return_to_launch)
+        await self._action_command("return to launch", "return_to_launch")
 
     async def arm(self) -> None:
         """Arm (bench and SITL tools only — the daemon never arms a vehicle)."""
-        self._require()
-        await self._command("arm", self._action.arm)
+        await self._action_command("arm", "arm")
 
     async def takeoff(self) -> None:
         """Take off to MIS_TAKEOFF_ALT (bench and SITL tools only)."""
-        self._require()
-        await self._command("takeoff", self._action.takeoff)
+        await self._action_command("takeoff", "takeoff")
 
     async def close(self) -> None:
         """Stop the background tasks and release MAVSDK (idempotent)."""
@@ -430,6 +398,10 @@ class Vehicle:
     def _require(self) -> None:
         if self._closed or self._system is None:
             raise VehicleError("vehicle is not connected (call connect() first)")
+
+    async def _action_command(self, what: str, method: str) -> None:
+        self._require()
+        await self._command(what, getattr(self._action, method))
 
     async def _command(self, what: str, fn: Callable[[], Awaitable[Any]]) -> None:
         from mavsdk.asyncio import MavsdkError

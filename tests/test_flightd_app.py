@@ -12,7 +12,6 @@ from test_flightd_policy import write_model
 
 from flightd.app import (
     Daemon,
-    DryRunVehicle,
     Pipeline,
     RunOptions,
     Stats,
@@ -22,6 +21,7 @@ from flightd.app import (
 from flightd.config import SHIPPED_POLICY, defaults
 from flightd.contract import PolicyContract
 from flightd.control import Velocity
+from flightd.dryrun import DryRunVehicle
 from flightd.policy import Policy
 from flightd.replay import Revolution
 from flightd.safety import Command, Decision, Request, State

@@ -33,8 +33,8 @@ from flightd.safety import (
     State,
     Supervisor,
     Tick,
-    VehicleUpdate,
 )
+from flightd.vehicle_state import VehicleState, at_origin
 
 ALT = 2.0  # default target altitude
 
@@ -65,10 +65,15 @@ def test_an_offboard_right_after_the_hover_stream_starts_is_pxs_own_not_the_pilo
     assert sup.handle(fly(4.0, "OFFBOARD")).state == State.ENGAGED
 
 
-def fly(t: float, mode: str = "POSCTL", **kw) -> VehicleUpdate:
+def fly(t: float, mode: str = "POSCTL", **kw) -> VehicleState:
     base = {"armed": True, "in_air": True, "down_m": -ALT, "health_ok": True}
     base.update(kw)
-    return VehicleUpdate(t=t, flight_mode=mode, **base)
+    return update(t=t, flight_mode=mode, **base)
+
+
+def update(t: float, **kw) -> VehicleState:
+    """A vehicle state: link up, healthy, at the origin, unless ``kw`` says otherwise."""
+    return at_origin(t, **kw)
 
 
 def engaged(cfg=None, **kw) -> tuple[Supervisor, float]:
@@ -124,7 +129,7 @@ def test_fence_shapes_with_margin() -> None:
 # ----------------------------------------------------------------------------- pilot mode
 def test_idle_until_armed_and_in_air_then_hover_stream() -> None:
     sup = Supervisor(defaults())
-    d = sup.handle(VehicleUpdate(t=0.0, armed=False, in_air=False, flight_mode="POSCTL"))
+    d = sup.handle(update(t=0.0, armed=False, in_air=False, flight_mode="POSCTL"))
     assert d.state == State.IDLE and d.command == Command.NONE and d.velocity is None
     d = sup.handle(fly(0.1))
     assert d.state == State.STANDBY and d.command == Command.HOVER and d.velocity.is_zero()
@@ -361,7 +366,7 @@ def test_faults_hover_then_hold(event, kind) -> None:
 
 @pytest.mark.parametrize("event", [
     LinkLost(1.1),
-    VehicleUpdate(t=1.1, connected=False),
+    update(t=1.1, connected=False),
     Tick(2.2),  # no vehicle state for > 1 s
 ])
 def test_link_lost_stops_commanding(event) -> None:
@@ -393,7 +398,7 @@ def test_abort_stops_and_never_engages_again() -> None:
 
 def test_landing_in_offboard_goes_idle() -> None:
     sup, _t = engaged()
-    d = sup.handle(VehicleUpdate(t=1.1, armed=True, in_air=False, flight_mode="OFFBOARD"))
+    d = sup.handle(update(t=1.1, armed=True, in_air=False, flight_mode="OFFBOARD"))
     assert d.state == State.IDLE and d.command == Command.NONE
 
 
@@ -514,7 +519,7 @@ class SupervisorMachine(RuleBasedStateMachine):
             self.may_engage = True
         self.link, self.mode, self.flying = True, mode, armed and in_air
         self.last_vehicle_t = self.t
-        self._apply(VehicleUpdate(t=self.t, armed=armed, in_air=in_air, flight_mode=mode,
+        self._apply(update(t=self.t, armed=armed, in_air=in_air, flight_mode=mode,
                                   north_m=self.pos[0], east_m=self.pos[1], down_m=down,
                                   yaw_deg=yaw, health_ok=health))
 
@@ -563,7 +568,7 @@ class SupervisorMachine(RuleBasedStateMachine):
             self._apply(Tick(self.t))
             return
         self.link = False
-        self._apply(VehicleUpdate(t=self.t, connected=False))
+        self._apply(update(t=self.t, connected=False))
 
     @rule(dt=st.floats(0.0, 0.4), dice=st.integers(0, 5))
     def link_lost(self, dt, dice) -> None:

@@ -66,3 +66,18 @@ def test_wrap_deg_keeps_scalars_scalar_and_float32_float32():
     assert wrap_deg(-1e-60) == 0.0 and np.ndim(wrap_deg(370.0)) == 0
     assert wrap_deg(np.float32([-90.0, 450.0])).dtype == np.float32
     assert wrap_deg(np.arange(-720, 720, dtype=np.int64)).dtype == np.float64
+
+
+@given(st.floats(-5, 5), st.floats(-5, 5), st.floats(-360, 360))
+def test_body_flu_and_ned_velocity_round_trip(forward, left, yaw):
+    from flightd.frames import body_flu_to_ned_velocity, ned_velocity_to_body_flu
+
+    vn, ve = body_flu_to_ned_velocity(forward, left, yaw)
+    assert ned_velocity_to_body_flu(vn, ve, yaw) == pytest.approx((forward, left), abs=1e-9)
+
+
+def test_heading_east_forward_is_east_and_left_is_north():
+    from flightd.frames import body_flu_to_ned_velocity
+
+    assert body_flu_to_ned_velocity(1.0, 0.0, 90.0) == pytest.approx((0.0, 1.0), abs=1e-12)
+    assert body_flu_to_ned_velocity(0.0, 1.0, 90.0) == pytest.approx((1.0, 0.0), abs=1e-12)
