@@ -1,9 +1,8 @@
 """The safety supervisor: a pure, synchronous state machine between the policy and the vehicle.
 
-Why pure: it is the part that must never be wrong, so it has no I/O, no asyncio and no
-clock of its own — every input is an event carrying its time, every output a
-:class:`Decision`. That makes it deterministic and lets the tests drive it through
-millions of random event sequences (``tests/test_flightd_safety.py``).
+It has no I/O, no asyncio and no clock (every event carries its time), because it is the part
+that must never be wrong: deterministic, it can be driven through random event sequences by
+``tests/test_flightd_safety.py``. Every state change is a row of :func:`transition_table`.
 
 Inputs (:data:`Event`): vehicle state updates and link loss, LiDAR revolutions / faults,
 policy outputs / failures, abort requests and clock ticks. Output: what to command —
@@ -19,7 +18,7 @@ States::
                                └──mode left OFFBOARD── HANDING_BACK ◀── STOPPING
     (auto: every disengagement ends in LOCKED_OUT until restart)
 
-Rules (issue 4 §4):
+Rules:
 
 * ``pilot`` engagement never arms or takes off. While armed and in the air it streams a
   hover setpoint so PX4 will accept OFFBOARD, and it engages only on the pilot's switch
@@ -53,7 +52,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, ClassVar
 
 from flightd.config import Config
 from flightd.control import (
@@ -73,20 +72,37 @@ OFFBOARD = "OFFBOARD"
 
 # ---------------------------------------------------------------------------- events
 @dataclass(frozen=True)
-class LinkLost:
+class _Alarm:
+    """An event that carries a reason for humans (``DEFAULT`` when none is given)."""
+
     t: float
-    reason: str = "vehicle link lost"
+    reason: str = ""
+    DEFAULT: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        if not self.reason:
+            object.__setattr__(self, "reason", self.DEFAULT)
+
+
+class LinkLost(_Alarm):
+    DEFAULT = "vehicle link lost"
+
+
+class LidarFault(_Alarm):
+    DEFAULT = "LiDAR driver fault"
+
+
+class PolicyFailure(_Alarm):
+    DEFAULT = "policy failure"
+
+
+class AbortRequest(_Alarm):
+    DEFAULT = "abort requested"
 
 
 @dataclass(frozen=True)
 class LidarRevolution:
     t: float
-
-
-@dataclass(frozen=True)
-class LidarFault:
-    t: float
-    reason: str = "LiDAR driver fault"
 
 
 @dataclass(frozen=True)
@@ -96,18 +112,6 @@ class PolicyOutput:
     t: float
     forward: float
     left: float
-
-
-@dataclass(frozen=True)
-class PolicyFailure:
-    t: float
-    reason: str = "policy failure"
-
-
-@dataclass(frozen=True)
-class AbortRequest:
-    t: float
-    reason: str = "abort requested"
 
 
 @dataclass(frozen=True)
@@ -170,6 +174,95 @@ class Decision:
     events: tuple[Transition, ...] = ()
 
 
+# ---------------------------------------------------------------------------- the table
+class Trigger(str, enum.Enum):
+    """What the supervisor has found out; the table says what each means in each state."""
+
+    FLYING = "flying"  # armed and in the air
+    LANDED = "landed"  # disarmed or on the ground
+    OFFBOARD_SWITCH = "offboard_switch"  # OFFBOARD we may fly: the pilot's switch, our request
+    OFFBOARD_FOUND = "offboard_found"  # OFFBOARD nobody we know selected
+    MODE_LEFT = "mode_left"  # the flight mode left OFFBOARD
+    LINK_DOWN = "link_down"
+    FAULT = "fault"  # LiDAR stale or faulty, policy failure
+    ABORT = "abort"
+    BREACH = "breach"  # outside the geofence less its margin
+    GOAL = "goal"
+    STOP_DONE = "stop_done"  # the zero-velocity time before the mode request is over
+    AUTO_READY = "auto_ready"  # auto: take-off finished, everything healthy, stream long enough
+
+
+@dataclass(frozen=True)
+class Rule:
+    """One cell of the table. ``effect``: ``go`` (to ``to``), ``stop`` (zero velocity for the
+    ``hold`` time of ``cfg.safety``, then ``action``), ``disengage`` (control is gone: locked
+    out, standby or idle), ``note`` (an event, no state change), ``engage``, ``hand_back``
+    (hover and request hold), ``divert`` (the pending action becomes the breach action),
+    ``request`` (request the pending action). ``kind`` and ``reason`` (a template) replace the
+    trigger's; ``say`` is appended to the reason."""
+
+    effect: str
+    to: State | None = None
+    kind: str = ""
+    reason: str = ""
+    say: str = ""
+    hold: str = ""
+    action: str = ""  # hold, or the config's "breach" / "goal" action
+
+
+_NEVER_AGAIN = "; will not take control again"
+_IN_CONTROL = (State.ENGAGED, State.STOPPING, State.HANDING_BACK)
+_FLYING_STATES = (State.STANDBY, State.ENGAGING, *_IN_CONTROL)
+
+
+def transition_table(auto: bool) -> dict[tuple[State, Trigger], Rule]:
+    """Every state change of the supervisor, for ``pilot`` or ``auto`` engagement."""
+    T, S = Trigger, State
+    table = {
+        (S.IDLE, T.FLYING): Rule("go", S.STANDBY, "standby",
+                                 "armed and in the air: streaming hover setpoints"
+                                 + ("" if auto else "; waiting for the pilot to select OFFBOARD")),
+        (S.STANDBY, T.OFFBOARD_SWITCH): Rule("engage"),
+        (S.ENGAGING, T.OFFBOARD_SWITCH): Rule("engage"),
+        (S.ENGAGING, T.OFFBOARD_FOUND): Rule("engage"),
+        (S.STANDBY, T.OFFBOARD_FOUND): Rule("hand_back", S.HANDING_BACK, "unexpected_offboard",
+                                            say="; hover, request hold"),
+        (S.ENGAGED, T.FAULT): Rule("stop", hold="fault_hover_s", action="hold"),
+        (S.ENGAGING, T.FAULT): Rule("go", S.STANDBY, say="; not engaging"),
+        (S.ENGAGED, T.ABORT): Rule("stop", hold="stop_s", action="hold"),
+        (S.ENGAGED, T.BREACH): Rule("stop", kind="geofence_breach", reason="geofence breach: {why}",
+                                    hold="stop_s", action="breach"),
+        (S.STOPPING, T.BREACH): Rule("divert"),
+        (S.HANDING_BACK, T.BREACH): Rule("divert"),
+        (S.ENGAGED, T.GOAL): Rule("stop", kind="goal_reached", hold="stop_s", action="goal"),
+        (S.STOPPING, T.STOP_DONE): Rule("request", S.HANDING_BACK, "request",
+                                        "requesting {pending}"),
+        (S.HANDING_BACK, T.MODE_LEFT): Rule("disengage", kind="handed_back",
+                                            reason="vehicle in {mode} after our {pending}"),
+    }
+    for st in (S.ENGAGED, S.STOPPING):
+        table[st, T.MODE_LEFT] = Rule("disengage", kind="rc_override",
+                                      reason="flight mode left OFFBOARD (now {mode}): "
+                                             "pilot or PX4 took over")
+    for st in _FLYING_STATES:
+        table[st, T.LANDED] = Rule("go", S.IDLE, "landed", "vehicle disarmed or on the ground")
+    for st in (S.IDLE, S.STANDBY, S.ENGAGING, *_IN_CONTROL):
+        to = S.LOCKED_OUT if auto and st in _IN_CONTROL else S.IDLE
+        table[st, T.LINK_DOWN] = Rule("go", to, "link_lost", say="; stopped commanding")
+    for st in (S.IDLE, S.STANDBY, S.ENGAGING):
+        table[st, T.ABORT] = Rule("go", S.LOCKED_OUT, say="; will not take control")
+    for st in (S.STOPPING, S.HANDING_BACK, S.LOCKED_OUT):
+        table[st, T.ABORT] = Rule("note")
+    if auto:
+        table[S.STANDBY, T.AUTO_READY] = Rule(
+            "request", S.ENGAGING, "request",
+            "auto engagement: take-off finished, altitude {alt:.1f} m steady; requesting OFFBOARD")
+        for st in _IN_CONTROL:
+            table[st, T.MODE_LEFT] = replace(table[st, T.MODE_LEFT], to=S.LOCKED_OUT,
+                                             say=_NEVER_AGAIN)
+    return table
+
+
 # ---------------------------------------------------------------------------- supervisor
 #: Before the first state: never heard from, at the origin (so the geometry stays finite).
 _NO_VEHICLE = VehicleState(t=-math.inf, north_m=0.0, east_m=0.0, down_m=0.0, yaw_deg=0.0, vd=0.0)
@@ -202,11 +295,15 @@ class _Status:
 
 
 class Supervisor:
-    """Feed it events with :meth:`handle`; act on the returned :class:`Decision`."""
+    """Feed it events with :meth:`handle`; act on the returned :class:`Decision`.
+
+    State changes happen only in :meth:`_fire`, by :func:`transition_table`; the rest of the
+    class finds out which :class:`Trigger` an event or the passing time amounts to."""
 
     def __init__(self, cfg: Config) -> None:
         self.cfg = cfg
         self.auto = cfg.vehicle.engagement == "auto"
+        self.table = transition_table(self.auto)
         self.s = _Status()
 
     # ------------------------------------------------------------------ public
@@ -230,19 +327,22 @@ class Supervisor:
             s.lidar_fault = None  # the driver recovered: revolutions flow again
         elif isinstance(event, LidarFault):
             s.lidar_fault = event.reason
-            self._fault(t, "lidar_fault", event.reason, ev)
+            self._fire(t, Trigger.FAULT, "lidar_fault", event.reason, ev)
         elif isinstance(event, PolicyFailure):
             s.policy_failure = event.reason
-            self._fault(t, "policy_failure", event.reason, ev)
+            self._fire(t, Trigger.FAULT, "policy_failure", event.reason, ev)
         elif isinstance(event, PolicyOutput):
             if not (math.isfinite(event.forward) and math.isfinite(event.left)):
                 s.policy_failure = f"policy output not finite: ({event.forward}, {event.left})"
-                self._fault(t, "policy_failure", s.policy_failure, ev)
+                self._fire(t, Trigger.FAULT, "policy_failure", s.policy_failure, ev)
             else:
                 s.policy_failure = None
                 s.desired = (float(event.forward), float(event.left))
         elif isinstance(event, AbortRequest):
-            self._abort(t, event.reason, ev)
+            first = s.aborted is None
+            s.aborted = event.reason
+            if first or self.table.get((s.state, Trigger.ABORT), Rule("")).effect != "note":
+                self._fire(t, Trigger.ABORT, "abort", event.reason, ev)
         elif not isinstance(event, Tick):
             raise TypeError(f"not a supervisor event: {event!r}")
 
@@ -250,44 +350,82 @@ class Supervisor:
         if s.link_up and t - s.vehicle.t > self.cfg.vehicle.link_timeout_s:
             self._link_down(t, f"no vehicle state for {t - s.vehicle.t:.2f} s", ev)
         age = t - s.last_rev_t
-        if s.state in (State.ENGAGED, State.ENGAGING) and age > self.cfg.lidar.stale_timeout_s:
-            self._fault(t, "lidar_stale", f"no LiDAR revolution for {age:.2f} s", ev)
-        if s.state == State.ENGAGED:
-            self._check_mission(t, ev)
+        if age > self.cfg.lidar.stale_timeout_s:
+            self._fire(t, Trigger.FAULT, "lidar_stale", f"no LiDAR revolution for {age:.2f} s", ev)
+        self._check_mission(t, ev)
         request = self._timers(t, ev) or request
         return self._decide(t, request, ev)
 
     # ------------------------------------------------------------------ transitions
+    def _fire(self, t: float, trigger: Trigger, kind: str, reason: str, ev: list[Transition],
+              **ctx: Any) -> Request | None:
+        """Apply the table's rule for ``trigger`` in the current state (none: nothing happens);
+        return the mode request it makes now, if any."""
+        s = self.s
+        rule = self.table.get((s.state, trigger))
+        if rule is None:
+            return None
+        kind = rule.kind or kind
+        ctx.setdefault("pending", s.pending.value if s.pending else "request")
+        reason = (rule.reason.format(**ctx) if rule.reason else reason) + rule.say
+        if rule.effect == "go":
+            self._go(t, rule.to, kind, reason, ev)
+        elif rule.effect == "note":
+            ev.append(Transition(t, kind, s.state, s.state, reason))
+        elif rule.effect == "stop":
+            action = (self.cfg.geofence.breach_action if rule.action == "breach"
+                      else self.cfg.goal.action if rule.action == "goal" else rule.action)
+            self._stop(t, kind, reason, getattr(self.cfg.safety, rule.hold), _ACTIONS[action], ev)
+        elif rule.effect == "disengage":
+            s.pending = None
+            to = rule.to
+            if to is None and s.aborted:
+                to, reason = State.LOCKED_OUT, reason + _NEVER_AGAIN
+            elif to is None:
+                flying = s.vehicle.armed and s.vehicle.in_air and s.link_up
+                to = State.STANDBY if flying else State.IDLE
+            self._go(t, to, kind, reason, ev)
+        elif rule.effect == "engage":
+            self._engage(t, ev)
+        elif rule.effect == "hand_back":
+            s.stop_until = t
+            s.pending = Request.HOLD
+            s.pending_kind = kind
+            s.last_request_t = t
+            self._go(t, rule.to, kind, reason, ev)
+            return Request.HOLD
+        elif rule.effect == "divert":
+            s.pending = _ACTIONS[self.cfg.geofence.breach_action]
+            s.pending_kind = "geofence_breach"
+            ev.append(Transition(t, "geofence_breach", s.state, s.state,
+                                 f"geofence breach while stopping: {ctx['why']}; "
+                                 f"action is now {s.pending.value}"))
+            if s.state == State.HANDING_BACK:
+                s.last_request_t = t
+                return s.pending
+        elif rule.effect == "request":
+            request = s.pending if trigger == Trigger.STOP_DONE else Request.START_OFFBOARD
+            s.last_request_t = t
+            self._go(t, rule.to, kind, reason, ev)
+            return request
+        else:
+            raise AssertionError(f"unknown rule effect {rule.effect!r}")
+        return None
+
     def _go(self, t: float, new: State, kind: str, reason: str, ev: list[Transition]) -> None:
         ev.append(Transition(t, kind, self.s.state, new, reason))
         self.s.state = new
         if new == State.STANDBY:
             self.s.standby_since = t
 
-    def _disengaged(self, t: float, kind: str, reason: str, ev: list[Transition]) -> None:
-        """Control is gone from us (mode left OFFBOARD): where to go next."""
-        s = self.s
-        s.pending = None
-        if self.auto or s.aborted:
-            self._go(t, State.LOCKED_OUT, kind, reason + "; will not take control again", ev)
-        elif s.vehicle.armed and s.vehicle.in_air and s.link_up:
-            self._go(t, State.STANDBY, kind, reason, ev)
-        else:
-            self._go(t, State.IDLE, kind, reason, ev)
-
     def _link_down(self, t: float, reason: str, ev: list[Transition]) -> None:
         s = self.s
-        if s.state == State.LOCKED_OUT or (not s.link_up and s.state == State.IDLE):
-            s.link_up = False  # nothing to stop: no new event
-            return
-        s.link_up = False
+        was_up, s.link_up = s.link_up, False
+        if (s.state, Trigger.LINK_DOWN) not in self.table or (not was_up and s.state == State.IDLE):
+            return  # nothing to stop: no new event
         s.vehicle = replace(s.vehicle, connected=False)
-        was_in_control = s.state in (State.ENGAGED, State.STOPPING, State.HANDING_BACK)
         s.pending = None
-        if s.state == State.LOCKED_OUT or (self.auto and was_in_control):
-            self._go(t, State.LOCKED_OUT, "link_lost", reason + "; stopped commanding", ev)
-        else:
-            self._go(t, State.IDLE, "link_lost", reason + "; stopped commanding", ev)
+        self._fire(t, Trigger.LINK_DOWN, "link_lost", reason, ev)
 
     def _stop(self, t: float, kind: str, reason: str, hold_s: float, action: Request,
               ev: list[Transition]) -> None:
@@ -299,24 +437,6 @@ class Supervisor:
         s.desired = None
         s.cmd = (0.0, 0.0)
         self._go(t, State.STOPPING, kind, f"{reason}; zero velocity, then {action.value}", ev)
-
-    def _fault(self, t: float, kind: str, reason: str, ev: list[Transition]) -> None:
-        s = self.s
-        if s.state == State.ENGAGED:
-            self._stop(t, kind, reason, self.cfg.safety.fault_hover_s, Request.HOLD, ev)
-        elif s.state == State.ENGAGING:
-            self._go(t, State.STANDBY, kind, reason + "; not engaging", ev)
-
-    def _abort(self, t: float, reason: str, ev: list[Transition]) -> None:
-        s = self.s
-        first = s.aborted is None
-        s.aborted = reason
-        if s.state == State.ENGAGED:
-            self._stop(t, "abort", reason, self.cfg.safety.stop_s, Request.HOLD, ev)
-        elif s.state in (State.STANDBY, State.ENGAGING, State.IDLE):
-            self._go(t, State.LOCKED_OUT, "abort", reason + "; will not take control", ev)
-        elif first:
-            ev.append(Transition(t, "abort", s.state, s.state, reason))
 
     # ------------------------------------------------------------------ vehicle updates
     def _on_vehicle(self, u: VehicleState, ev: list[Transition]) -> Request | None:
@@ -333,57 +453,31 @@ class Supervisor:
         s.link_up = True
         flying = u.armed and u.in_air
         in_offboard = u.flight_mode == OFFBOARD
-        st = s.state
-
-        if st == State.LOCKED_OUT:
-            return None
-        if st in (State.ENGAGED, State.STOPPING, State.HANDING_BACK):
+        if s.state in _IN_CONTROL:
             if not in_offboard:
-                if st == State.HANDING_BACK:
-                    self._disengaged(t, "handed_back",
-                                     f"vehicle in {u.flight_mode} after our "
-                                     f"{s.pending.value if s.pending else 'request'}", ev)
-                else:
-                    self._disengaged(t, "rc_override",
-                                     f"flight mode left OFFBOARD (now {u.flight_mode}): "
-                                     "pilot or PX4 took over", ev)
-                return None
-            if not flying:
-                self._go(t, State.IDLE, "landed", "vehicle disarmed or on the ground", ev)
-                return None
+                self._fire(t, Trigger.MODE_LEFT, "", "", ev, mode=u.flight_mode)
+            elif not flying:
+                self._fire(t, Trigger.LANDED, "", "", ev)
             return None
         if not flying:
-            if st != State.IDLE:
-                self._go(t, State.IDLE, "landed", "vehicle disarmed or on the ground", ev)
+            self._fire(t, Trigger.LANDED, "", "", ev)
             return None
-        # flying, not in control
-        if st == State.IDLE:
-            self._go(t, State.STANDBY, "standby",
-                     "armed and in the air: streaming hover setpoints"
-                     + ("" if self.auto else "; waiting for the pilot to select OFFBOARD"), ev)
-            st = State.STANDBY
-        if in_offboard:
-            edge = (st == State.STANDBY and not self.auto and prev_mode is not None
-                    and prev_mode != OFFBOARD and not restored)
-            early = t - s.standby_since < self.cfg.safety.pilot_switch_after_s
-            if st == State.ENGAGING or (edge and not early):
-                return self._engage(t, ev)
-            # OFFBOARD that we did not see being selected (start-up, link restored, or
-            # auto without our request) — or PX4 returning to OFFBOARD by itself because
-            # our hover stream just (re)started and cleared its offboard-loss failsafe:
-            # hover and hand back rather than fly.
-            why = ("vehicle entered OFFBOARD within "
-                   f"{self.cfg.safety.pilot_switch_after_s:g} s of our hover stream starting "
-                   "(PX4 returning to OFFBOARD as its failsafe clears, not a pilot's switch)"
-                   if edge else "vehicle is in OFFBOARD without an engagement we saw")
-            s.stop_until = t
-            s.pending = Request.HOLD
-            s.pending_kind = "unexpected_offboard"
-            s.last_request_t = t
-            self._go(t, State.HANDING_BACK, "unexpected_offboard", why + "; hover, request hold",
-                     ev)
-            return Request.HOLD
-        return None
+        self._fire(t, Trigger.FLYING, "", "", ev)
+        if not in_offboard:
+            return None
+        edge = (s.state == State.STANDBY and not self.auto and prev_mode is not None
+                and prev_mode != OFFBOARD and not restored)
+        early = t - s.standby_since < self.cfg.safety.pilot_switch_after_s
+        if edge and not early:
+            return self._fire(t, Trigger.OFFBOARD_SWITCH, "", "", ev)
+        # OFFBOARD that we did not see being selected (start-up, link restored, or auto
+        # without our request), or PX4 returning to OFFBOARD by itself as our hover stream
+        # clears its offboard-loss failsafe: hover and hand back rather than fly
+        why = ("vehicle entered OFFBOARD within "
+               f"{self.cfg.safety.pilot_switch_after_s:g} s of our hover stream starting "
+               "(PX4 returning to OFFBOARD as its failsafe clears, not a pilot's switch)"
+               if edge else "vehicle is in OFFBOARD without an engagement we saw")
+        return self._fire(t, Trigger.OFFBOARD_FOUND, "unexpected_offboard", why, ev)
 
     def _track_settle(self, u: VehicleState) -> None:
         """When did the take-off finish and the altitude become steady inside the band?"""
@@ -406,7 +500,7 @@ class Supervisor:
         since = self.s.settled_since
         return since is not None and t - since >= self.cfg.safety.takeoff_settle_s
 
-    def _engage(self, t: float, ev: list[Transition]) -> Request | None:
+    def _engage(self, t: float, ev: list[Transition]) -> None:
         s = self.s
         v = s.vehicle
         refuse = None
@@ -428,12 +522,11 @@ class Supervisor:
         if refuse:
             self._go(t, State.ENGAGED, "engaged", "OFFBOARD selected", ev)
             self._stop(t, refuse[0], refuse[1], self.cfg.safety.fault_hover_s, Request.HOLD, ev)
-            return None
+            return
         self._go(t, State.ENGAGED, "engaged",
                  f"OFFBOARD: policy in control at N {v.north_m:.1f} E {v.east_m:.1f}, "
                  f"heading {v.yaw_deg:.0f}°", ev)
         self._check_mission(t, ev)
-        return None
 
     # ------------------------------------------------------------------ mission checks
     def breach(self) -> str | None:
@@ -462,53 +555,38 @@ class Supervisor:
         return to_engage_frame(s.vehicle.north_m, s.vehicle.east_m, s.origin, s.heading_deg)[0]
 
     def _check_mission(self, t: float, ev: list[Transition]) -> None:
+        """The geofence (it always wins over a goal, fault or abort action), then the goal."""
         s = self.s
+        if s.state not in _IN_CONTROL:
+            return
         why = self.breach()
         if why is not None:
-            self._stop(t, "geofence_breach", "geofence breach: " + why, self.cfg.safety.stop_s,
-                       _ACTIONS[self.cfg.geofence.breach_action], ev)
+            if s.pending_kind not in ("geofence_breach", "unexpected_offboard") or (
+                    s.state == State.ENGAGED):
+                self._fire(t, Trigger.BREACH, "geofence_breach", "", ev, why=why)
             return
         goal = self.cfg.goal
         if goal.distance_m > 0 and s.state == State.ENGAGED:
             d = self.distance_along()
             if d >= goal.distance_m:
-                self._stop(t, "goal_reached", f"goal reached: {d:.1f} m along the engage heading",
-                           self.cfg.safety.stop_s, _ACTIONS[goal.action], ev)
+                self._fire(t, Trigger.GOAL, "goal_reached",
+                           f"goal reached: {d:.1f} m along the engage heading", ev)
 
     # ------------------------------------------------------------------ timers
     def _timers(self, t: float, ev: list[Transition]) -> Request | None:
         s = self.s
         retry = self.cfg.safety.request_retry_s
-        if s.state in (State.STOPPING, State.HANDING_BACK) and s.pending_kind not in (
-            "geofence_breach", "unexpected_offboard"
-        ):
-            why = self.breach()
-            if why is not None:  # the geofence always wins over a goal / fault / abort action
-                s.pending = _ACTIONS[self.cfg.geofence.breach_action]
-                s.pending_kind = "geofence_breach"
-                ev.append(Transition(t, "geofence_breach", s.state, s.state,
-                                     f"geofence breach while stopping: {why}; "
-                                     f"action is now {s.pending.value}"))
-                if s.state == State.HANDING_BACK:
-                    s.last_request_t = t
-                    return s.pending
         if s.state == State.STOPPING and t >= s.stop_until and s.pending is not None:
-            s.last_request_t = t
-            self._go(t, State.HANDING_BACK, "request", f"requesting {s.pending.value}", ev)
-            return s.pending
+            return self._fire(t, Trigger.STOP_DONE, "request", "", ev)
         if s.state == State.HANDING_BACK and s.pending and t - s.last_request_t >= retry:
             s.last_request_t = t
             return s.pending
-        if (s.state == State.STANDBY and self.auto and s.link_up
+        if (s.state == State.STANDBY and s.link_up
                 and t - s.standby_since >= self.cfg.safety.offboard_stream_s
                 and self.settled(t) and s.vehicle.health_ok
                 and t - s.last_rev_t <= self.cfg.lidar.stale_timeout_s
                 and not s.lidar_fault and not s.policy_failure and not s.aborted):
-            s.last_request_t = t
-            self._go(t, State.ENGAGING, "request",
-                     f"auto engagement: take-off finished, altitude {-s.vehicle.down_m:.1f} m "
-                     "steady; requesting OFFBOARD", ev)
-            return Request.START_OFFBOARD
+            return self._fire(t, Trigger.AUTO_READY, "request", "", ev, alt=-s.vehicle.down_m)
         if s.state == State.ENGAGING and t - s.last_request_t >= 2 * retry:
             s.last_request_t = t
             return Request.START_OFFBOARD

@@ -507,6 +507,14 @@ class SupervisorMachine(RuleBasedStateMachine):
             assert self.flying and self.link
 
     # -- rules
+    def _tick_unless_rare(self, dt: float, dice: int) -> bool:
+        """Step ``dt``; unless ``dice`` is 0, just tick (so faults are rarer than normal
+        flight and engagements happen) and say so."""
+        self._step(dt)
+        if dice:
+            self._apply(Tick(self.t))
+        return bool(dice)
+
     def _vehicle(self, dt, armed, in_air, mode, dn, de, down, yaw, health) -> None:
         self._step(dt)
         in_air = in_air and armed
@@ -563,18 +571,14 @@ class SupervisorMachine(RuleBasedStateMachine):
 
     @rule(dt=st.floats(0.0, 0.4), dice=st.integers(0, 5))
     def disconnect(self, dt, dice) -> None:
-        self._step(dt)
-        if dice:  # make faults rarer than normal flight so that engagements happen
-            self._apply(Tick(self.t))
+        if self._tick_unless_rare(dt, dice):
             return
         self.link = False
         self._apply(update(t=self.t, connected=False))
 
     @rule(dt=st.floats(0.0, 0.4), dice=st.integers(0, 5))
     def link_lost(self, dt, dice) -> None:
-        self._step(dt)
-        if dice:  # make faults rarer than normal flight so that engagements happen
-            self._apply(Tick(self.t))
+        if self._tick_unless_rare(dt, dice):
             return
         self.link = False
         self._apply(LinkLost(self.t))
@@ -594,17 +598,13 @@ class SupervisorMachine(RuleBasedStateMachine):
 
     @rule(dt=st.floats(0.0, 0.4), dice=st.integers(0, 5))
     def lidar_fault(self, dt, dice) -> None:
-        self._step(dt)
-        if dice:  # make faults rarer than normal flight so that engagements happen
-            self._apply(Tick(self.t))
+        if self._tick_unless_rare(dt, dice):
             return
         self._apply(LidarFault(self.t))
 
     @rule(dt=st.floats(0.0, 0.4), dice=st.integers(0, 5))
     def policy_failure(self, dt, dice) -> None:
-        self._step(dt)
-        if dice:  # make faults rarer than normal flight so that engagements happen
-            self._apply(Tick(self.t))
+        if self._tick_unless_rare(dt, dice):
             return
         self._apply(PolicyFailure(self.t))
 
@@ -615,9 +615,7 @@ class SupervisorMachine(RuleBasedStateMachine):
 
     @rule(dt=st.floats(0.0, 0.4), dice=st.integers(0, 20))
     def abort(self, dt, dice) -> None:
-        self._step(dt)
-        if dice:  # rare: an abort latches for the rest of the run
-            self._apply(Tick(self.t))
+        if self._tick_unless_rare(dt, dice):  # rare: an abort latches for the rest of the run
             return
         self.aborted = True
         self._apply(AbortRequest(self.t))
@@ -642,3 +640,31 @@ def test_property_machine_is_not_vacuous() -> None:
     if ENGAGED_SEEN[0] == 0:
         TestSupervisorProperties().runTest()
     assert ENGAGED_SEEN[0] > 0
+
+
+def test_the_table_holds_every_state_change() -> None:
+    from flightd.safety import Trigger, transition_table
+
+    pilot, auto = transition_table(auto=False), transition_table(auto=True)
+    assert (State.STANDBY, Trigger.AUTO_READY) not in pilot
+    assert auto[State.STANDBY, Trigger.AUTO_READY].to == State.ENGAGING
+    for state in (State.ENGAGED, State.STOPPING, State.HANDING_BACK):
+        assert auto[state, Trigger.MODE_LEFT].to == State.LOCKED_OUT  # auto never takes back
+        assert pilot[state, Trigger.MODE_LEFT].to is None  # pilot: standby or idle
+    assert all((x, Trigger.LINK_DOWN) in pilot for x in State if x != State.LOCKED_OUT)
+    assert not any(x == State.LOCKED_OUT and r.to not in (None, State.LOCKED_OUT)
+                   for (x, _), r in auto.items())
+
+
+def test_the_supervisor_reads_no_clock(monkeypatch) -> None:
+    import time
+
+    def no_clock() -> float:
+        raise AssertionError("the supervisor read a clock")
+
+    for name in ("time", "monotonic", "perf_counter", "monotonic_ns", "time_ns"):
+        monkeypatch.setattr(time, name, no_clock)
+    sup, t = engaged()
+    sup.handle(PolicyOutput(t + 0.1, 1.0, 0.0))
+    states = [sup.handle(fly(t + 0.1 * k, "OFFBOARD")).state for k in range(1, 60)]
+    assert states[-1] == State.HANDING_BACK and State.STOPPING in states  # stale LiDAR
