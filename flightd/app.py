@@ -46,10 +46,12 @@ from flightd.config import Config
 from flightd.control import Velocity
 from flightd.dryrun import SAMPLE_RECORDING, DryRunVehicle, VirtualClock, paced
 from flightd.frames import ned_velocity_to_body_flu
+from flightd.lograte import RepeatLimiter
 from flightd.perception import PerceptionError, normalise, scan_to_ranges
 from flightd.policy import Policy, PolicyFailure
-from flightd.replay import Revolution, detect_format, open_replay
+from flightd.replay import Revolution, count_revolutions, detect_format, open_replay
 from flightd.safety import (
+    SAFETY_KINDS,
     AbortRequest,
     Command,
     Decision,
@@ -68,6 +70,8 @@ from flightd.vehicle_state import VehicleState
 log = logging.getLogger("flightd")
 
 TICK_S = 0.05
+#: Wait before re-opening a LiDAR that failed (s).
+LIDAR_RETRY_S = 1.0
 
 
 class AppError(RuntimeError):
@@ -81,7 +85,8 @@ class Stats:
     commands: int = 0  # setpoints handed to the vehicle layer
     policy_commands: int = 0
     requests: int = 0
-    safety_events: int = 0
+    transitions: int = 0  # every supervisor event, normal state changes included
+    safety_events: int = 0  # faults, overrides, breaches, aborts, refusals
     policy_failures: int = 0
     lidar_faults: int = 0
     latency_ms: deque = field(default_factory=lambda: deque(maxlen=100_000))
@@ -156,7 +161,8 @@ class Pipeline:
 
     def _count(self, decisions: list[Decision]) -> list[Decision]:
         for d in decisions:
-            self.stats.safety_events += len(d.events)
+            self.stats.transitions += len(d.events)
+            self.stats.safety_events += sum(e.kind in SAFETY_KINDS for e in d.events)
             self.stats.events.extend(d.events)
         return decisions
 
@@ -174,6 +180,7 @@ class VehicleSink:
         self.last: tuple[float, float, float, float] | None = None
         self.last_sent_t = 0.0
         self._request_tasks: set[asyncio.Task] = set()
+        self._errors = RepeatLimiter()
 
     async def apply(self, d: Decision, *, t_rev: float | None = None) -> None:
         for e in d.events:
@@ -191,7 +198,8 @@ class VehicleSink:
                 try:
                     await self.vehicle.set_velocity_body_flu(*sp)
                 except Exception as e:  # a refused setpoint must not kill the loop
-                    log.warning("vehicle refused setpoint %s: %s", sp, e)
+                    self._errors.log(log, logging.WARNING, "setpoint",
+                                     "vehicle refused setpoint %s: %s", sp, e)
                 else:
                     if t_rev is not None:
                         self.stats.latency_ms.append((time.perf_counter() - t_rev) * 1e3)
@@ -211,7 +219,8 @@ class VehicleSink:
                 try:
                     await self.vehicle.set_velocity_body_flu(0.0, 0.0, 0.0, 0.0)
                 except Exception as e:
-                    log.warning("vehicle refused the stop setpoint: %s", e)
+                    self._errors.log(log, logging.WARNING, "stop setpoint",
+                                     "vehicle refused the stop setpoint: %s", e)
             self.last = None
         if d.request is not None:
             self.stats.requests += 1
@@ -226,7 +235,8 @@ class VehicleSink:
             await getattr(self.vehicle, fn)()
             log.info("vehicle: %s requested", r.value)
         except Exception as e:  # the supervisor retries; just report it
-            log.warning("vehicle: %s request failed: %s", r.value, e)
+            self._errors.log(log, logging.WARNING, ("request", r), "vehicle: %s request failed: %s",
+                             r.value, e)
             self.publish("event", {"kind": "request_failed", "request": r.value,
                                    "reason": str(e)})
 
@@ -301,6 +311,7 @@ class Summary:
     revolutions: int
     commands: int
     safety_events: int
+    transitions: int
     latency_ms_p50: float
     latency_ms_p99: float
     policy_commands: int
@@ -313,6 +324,7 @@ class Summary:
     cpu_s: float
     wall_s: float
     max_rss_mb: float
+    interrupted: bool = False  # stopped by SIGINT (Ctrl-C)
     events: list[dict] = field(default_factory=list)
 
     def as_json_dict(self) -> dict[str, Any]:
@@ -339,6 +351,11 @@ class Daemon:
         self.sink: VehicleSink | None = None
         self._aborted = False
         self._last_status = 0.0
+        self.interrupted = False
+        self.total: int | None = None  # revolutions the dry-run will replay
+        self.recording_ended = False
+        self._lidar_errors = RepeatLimiter()
+        self._lidar_down = False
 
     # -------------------------------------------------------------- side channels
     def _open_side_channels(self) -> None:
@@ -371,6 +388,9 @@ class Daemon:
         every = self.cfg.telemetry.scan_every
         t0_rec: float | None = None
         async for rev in self._revolutions():
+            if self.stats.revolutions == 0:
+                # READY=1 means the LiDAR is up (as the policy and the vehicle link already are)
+                self.notifier.ready(f"LiDAR up: {self._lidar_name()}")
             if self.virtual:
                 t0_rec = rev.t if t0_rec is None else t0_rec
                 await self._advance_virtual(rev.t - t0_rec)
@@ -383,7 +403,17 @@ class Daemon:
             if (self.opts.max_revolutions is not None
                     and self.stats.revolutions >= self.opts.max_revolutions):
                 break
+        else:
+            if self.opts.dry_run and not self.stop.is_set():
+                self.recording_ended = True
+                log.info("dry-run: the recording ended after %d revolutions",
+                         self.stats.revolutions)
         self.stop.set()
+
+    def _lidar_name(self) -> str:
+        if self.opts.dry_run:
+            return f"replay of {self.opts.replay or SAMPLE_RECORDING}"
+        return self.cfg.lidar.port
 
     async def _check_abort(self, now: float) -> None:
         """Telemetry's abort flag (set only when abort is enabled there) → supervisor stop."""
@@ -447,17 +477,30 @@ class Daemon:
                                mode="typical" if lc.mode == "auto" else lc.mode)
             try:
                 async for scan in lidar.scans(reconnect=True):
+                    self._lidar_up(lc.port)
                     yield from_scan(scan)
                     if self.stop.is_set():
                         return
             except (RPLidarError, OSError) as e:
                 assert self.sink is not None
+                self._lidar_down = True
+                self._lidar_errors.log(
+                    log, logging.ERROR, "lidar",
+                    "LiDAR on %s is not delivering scans: %s; the policy will not fly until it "
+                    "does (retrying every %g s)", lc.port, e, LIDAR_RETRY_S)
                 await self.sink.apply(self.pipeline.on_lidar_fault(time.monotonic(),
                                                                    f"LiDAR driver: {e}"))
-                await asyncio.sleep(1.0)
+                await asyncio.sleep(LIDAR_RETRY_S)
             finally:
                 with contextlib.suppress(Exception):
                     await lidar.close()
+
+    def _lidar_up(self, port: str) -> None:
+        """Report the end of a LiDAR outage."""
+        if self._lidar_down:
+            self._lidar_down = False
+            self._lidar_errors.end("lidar")
+            log.warning("LiDAR on %s is delivering scans again", port)
 
     async def _vehicle_task(self) -> None:
         assert self.sink is not None
@@ -490,7 +533,8 @@ class Daemon:
     def _stats_dict(self) -> dict[str, Any]:
         s = self.stats
         d = {"revolutions": s.revolutions, "commands": s.commands,
-             "safety_events": s.safety_events, "latency_ms_p50": s.latency(50),
+             "safety_events": s.safety_events, "transitions": s.transitions,
+             "latency_ms_p50": s.latency(50),
              "latency_ms_p99": s.latency(99), "nearest_m": s.nearest_m}
         d.update(self.policy.timing())
         d.update(self.pipeline.supervisor.snapshot())
@@ -500,10 +544,12 @@ class Daemon:
         s, snap = self.stats, self.pipeline.supervisor.snapshot()
         v = s.last_velocity
         cmd = f"{v.forward:+.2f} {v.left:+.2f} {v.up:+.2f}" if v else "—"
+        rev = f"rev {s.revolutions:4d}" + ("" if self.total is None else f"/{self.total}")
+        end = " | recording ended" if self.recording_ended else ""
         return (f"flightd{' dry-run' if self.opts.dry_run else ''} | {snap['state']:<12} | "
-                f"mode {snap['flight_mode']:<8} | rev {s.revolutions:4d} | cmd {cmd} m/s | "
+                f"mode {snap['flight_mode']:<8} | {rev} | cmd {cmd} m/s | "
                 f"nearest {s.nearest_m:5.2f} m | dist {snap['distance_m']:5.1f} m | "
-                f"lat p50 {s.latency(50):.2f} ms")
+                f"safety events {s.safety_events} | lat p50 {s.latency(50):.2f} ms{end}")
 
     def _print_status(self) -> None:
         out = self.opts.status
@@ -526,6 +572,9 @@ class Daemon:
         self._open_side_channels()
         if self.opts.dry_run:
             self.vehicle = DryRunVehicle(self.cfg, clock=self.clock)
+            self.total = count_revolutions(self.opts.replay or SAMPLE_RECORDING, self.opts.topic)
+            if self.opts.max_revolutions is not None:
+                self.total = min(self.total, self.opts.max_revolutions)
         else:
             try:
                 from flightd.vehicle import Vehicle, VehicleConnectError, VehicleError
@@ -544,8 +593,7 @@ class Daemon:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                loop.add_signal_handler(sig, self.stop.set)
-        self.notifier.ready()
+                loop.add_signal_handler(sig, self._on_signal, sig)
         try:
             async with task_group() as tg:
                 tasks = [tg.create_task(self._lidar_task())]
@@ -573,6 +621,13 @@ class Daemon:
                     self.opts.status.write("\n")
         return self._summary(time.monotonic() - t0, time.process_time() - cpu0)
 
+    def _on_signal(self, sig: signal.Signals) -> None:
+        """SIGTERM is the service's normal stop; SIGINT (Ctrl-C) is an interruption."""
+        if sig == signal.SIGINT:
+            self.interrupted = True
+            log.warning("interrupted (Ctrl-C): stopping")
+        self.stop.set()
+
     async def _shutdown(self) -> None:
         sup = self.pipeline.supervisor
         if (not self.opts.dry_run and self.vehicle is not None
@@ -594,6 +649,7 @@ class Daemon:
         rss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         return Summary(
             revolutions=s.revolutions, commands=s.commands, safety_events=s.safety_events,
+            transitions=s.transitions, interrupted=self.interrupted,
             latency_ms_p50=s.latency(50), latency_ms_p99=s.latency(99),
             policy_commands=s.policy_commands, requests=s.requests,
             policy_failures=s.policy_failures, lidar_faults=s.lidar_faults,

@@ -140,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(s.as_json_dict()))
     sys.stdout.flush()
+    if s.interrupted:
+        return _fail("interrupted (Ctrl-C); the summary above is of what ran", EXIT_INTERRUPT)
     return EXIT_OK
 
 

@@ -162,3 +162,8 @@ def open_replay(path: str | Path, topic: str | None = None) -> Iterator[Revoluti
             raise ReplayError(f"{path}: --topic applies to bags, not to an RPLCAP capture")
         return replay_capture(path)
     return replay_bag(path, topic)
+
+
+def count_revolutions(path: str | Path, topic: str | None = None) -> int:
+    """How many revolutions :func:`open_replay` yields (it reads the whole recording)."""
+    return sum(1 for _ in open_replay(path, topic))

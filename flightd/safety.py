@@ -147,6 +147,13 @@ class Request(str, enum.Enum):
     RETURN = "return"
 
 
+#: Transition kinds that are safety events (the rest are the normal course of a flight:
+#: standby, engaged, request, handed_back, landed).
+SAFETY_KINDS = frozenset({
+    "rc_override", "unexpected_offboard", "link_lost", "lidar_stale", "lidar_fault",
+    "policy_failure", "unhealthy", "geofence_breach", "goal_reached", "abort",
+})
+
 _ACTIONS = {"hold": Request.HOLD, "land": Request.LAND, "return": Request.RETURN}
 
 

@@ -24,7 +24,7 @@ stream of about 1 s, so :meth:`Vehicle.start_offboard` sends a hover setpoint if
 until the stream is old enough.
 
 MAVSDK's own log lines are routed to the ``flightd.mavsdk`` logger (not stdout), so a daemon's
-stdout stays machine-readable.
+stdout stays machine-readable; a line repeated at full rate is logged once every 10 s.
 """
 
 from __future__ import annotations
@@ -39,10 +39,13 @@ from dataclasses import replace
 from typing import Any
 
 from flightd.frames import flu_to_frd
+from flightd.lograte import RepeatLimiter
 from flightd.vehicle_state import VehicleState
 
 log = logging.getLogger("flightd.vehicle")
 _mavsdk_log = logging.getLogger("flightd.mavsdk")
+# after a link loss MAVSDK reports each failed send, 20 times a second
+_mavsdk_log.addFilter(RepeatLimiter())
 
 __all__ = [
     "URL_SCHEMES",

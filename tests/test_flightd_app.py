@@ -146,3 +146,84 @@ def test_gather_group_shim_cancels_siblings_on_error() -> None:
 
 def test_shipped_policy_path_is_the_default() -> None:
     assert defaults().policy.resolved_path == SHIPPED_POLICY and SHIPPED_POLICY.is_file()
+
+
+# ----------------------------------------------------------------------------- first hour
+class RecordingNotifier:
+    def __init__(self) -> None:
+        self.calls: list[str] = []
+
+    def __getattr__(self, name: str):
+        return lambda *a, **k: self.calls.append(name)
+
+
+def test_repeated_errors_are_one_line_then_a_count_every_10_s() -> None:
+    import logging
+
+    from flightd.lograte import RepeatLimiter
+
+    now = [0.0]
+    lim = RepeatLimiter(10.0, clock=lambda: now[0])
+    logger = logging.getLogger("test.lograte")
+    logger.propagate = False
+    got: list[str] = []
+    handler = logging.Handler()
+    handler.emit = lambda r: got.append(r.getMessage())  # type: ignore[method-assign]
+    logger.addHandler(handler)
+    logger.addFilter(lim)
+    for k in range(500):  # 20 per second for 25 s
+        now[0] = k / 20
+        logger.warning("Sending message failed")
+    assert got == ["Sending message failed",
+                   "Sending message failed (and 199 more like it since the last)",
+                   "Sending message failed (and 199 more like it since the last)"]
+    assert lim.log(logger, logging.ERROR, "k", "once %s", 1) and not lim.log(logger, 40, "k", "x")
+    assert lim.end("k") == 1
+
+
+def test_mavsdk_lines_at_full_rate_are_logged_once(caplog) -> None:
+    from flightd.vehicle import _mavsdk_log
+
+    with caplog.at_level("INFO", logger="flightd.mavsdk"):
+        for _ in range(40):
+            _mavsdk_log.warning("Sending message failed")
+    assert [r.getMessage() for r in caplog.records] == ["Sending message failed"]
+
+
+def test_a_missing_lidar_port_is_said_at_once_and_ready_waits_for_the_lidar(caplog) -> None:
+    from flightd.config import with_overrides
+
+    port = "/dev/ttyNO_SUCH_LIDAR"
+    cfg = with_overrides(defaults(), lidar={"port": port})
+    d = Daemon(cfg, RunOptions(dry_run=False, telemetry=False))
+    d.notifier = RecordingNotifier()
+    d.sink = VehicleSink(DryRunVehicle(cfg), d.stats, d.publish)
+
+    async def go() -> None:
+        task = asyncio.get_running_loop().create_task(d._lidar_task())
+        await asyncio.sleep(2.5)
+        d.stop.set()
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+    with caplog.at_level("WARNING", logger="flightd"):
+        asyncio.run(go())
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert d.stats.lidar_faults >= 2 and len(errors) == 1  # at once, then every 10 s
+    assert port in errors[0] and "No such file" in errors[0] and "will not fly" in errors[0]
+    assert "ready" not in d.notifier.calls  # READY=1 means the LiDAR is up
+
+
+def test_dry_run_status_shows_progress_the_end_and_only_real_safety_events() -> None:
+    import io
+
+    out = io.StringIO()
+    d = Daemon(defaults(), RunOptions(dry_run=True, speed=0.0, telemetry=False, status=out))
+    d._open_side_channels = lambda: setattr(d, "notifier", RecordingNotifier())  # type: ignore
+    s = asyncio.run(d.run())
+    last = out.getvalue().strip().splitlines()[-1]
+    assert f"rev {s.revolutions:4d}/{s.revolutions} |" in last and "recording ended" in last
+    assert s.transitions >= 2 and s.safety_events == 0  # standby, engaged: a normal flight
+    assert "safety events 0" in last and not s.interrupted
+    assert d.notifier.calls.count("ready") == 1

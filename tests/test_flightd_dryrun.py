@@ -34,7 +34,8 @@ def test_shipped_recording_through_shipped_policy() -> None:
     s = summary(r)
     assert s["revolutions"] >= 100
     assert s["policy_commands"] > 0 and s["commands"] >= s["revolutions"]
-    assert s["safety_events"] >= 2 and s["final_state"] == "engaged"
+    # standby and engaged are the normal course of a flight, not safety events
+    assert s["transitions"] >= 2 and s["safety_events"] == 0 and s["final_state"] == "engaged"
     assert 0 < s["latency_ms_p50"] <= s["latency_ms_p99"]
     assert s["distance_m"] > 1.0  # the simulated drone flew forward under the policy
     assert "standby → engaged" in r.stdout
@@ -109,3 +110,24 @@ def test_dry_run_never_loads_the_vehicle_link() -> None:
             "else 'NO_VEHICLE', rc)\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.stdout.strip().splitlines()[-1] == "NO_VEHICLE 0", r.stderr
+
+
+def test_ctrl_c_exits_130_says_so_and_still_writes_the_summary() -> None:
+    import signal
+    import time
+
+    p = subprocess.Popen([sys.executable, "-m", "flightd.cli", "--dry-run", "--json"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        assert p.stderr is not None
+        while "flightd dry-run |" not in p.stderr.readline():  # the first status line
+            assert time.monotonic() < deadline and p.poll() is None
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=30)
+    finally:
+        p.kill()
+    assert p.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    s = json.loads(out.strip().splitlines()[-1])
+    assert s["interrupted"] is True and s["revolutions"] > 0
