@@ -14,8 +14,6 @@ from flightd.app import (
     Daemon,
     Pipeline,
     RunOptions,
-    Stats,
-    VehicleSink,
     _GatherGroup,
 )
 from flightd.config import SHIPPED_POLICY, defaults
@@ -25,6 +23,7 @@ from flightd.dryrun import DryRunVehicle
 from flightd.policy import Policy
 from flightd.replay import Revolution
 from flightd.safety import Command, Decision, Request, State
+from flightd.sink import Stats, VehicleSink
 
 
 def rev(t: float = 0.0, d: float = 5.0) -> Revolution:

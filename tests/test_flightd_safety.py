@@ -428,7 +428,7 @@ ENGAGED_SEEN = [0]  # policy commands seen by the property test (it must not be 
 
 
 class SupervisorMachine(RuleBasedStateMachine):
-    """Random event sequences; a simple model checks the safety properties of issue 4 §4."""
+    """Random event sequences; a simple model checks the supervisor's safety rules."""
 
     def __init__(self) -> None:
         super().__init__()
