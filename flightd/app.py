@@ -65,6 +65,8 @@ from flightd.vehicle_state import VehicleState
 log = logging.getLogger("flightd")
 
 TICK_S = 0.05
+#: Least time between two vehicle states published on telemetry (s).
+VEHICLE_PUBLISH_S = 0.1
 #: Wait before re-opening a LiDAR that failed (s).
 LIDAR_RETRY_S = 1.0
 
@@ -253,6 +255,7 @@ class Daemon:
         self.recording_ended = False
         self._lidar_errors = RepeatLimiter()
         self._lidar_down = False
+        self._last_vehicle_pub = -math.inf
 
     # -------------------------------------------------------------- side channels
     def _open_side_channels(self) -> None:
@@ -326,7 +329,7 @@ class Daemon:
         clock = self.clock
         while clock.now + TICK_S <= target:
             clock.now += TICK_S
-            await self.sink.apply(self.pipeline.on_vehicle(self.vehicle._advance()))
+            await self._on_vehicle_state(self.vehicle._advance())
             await self.sink.apply(self.pipeline.on_tick(clock.now))
             await self._check_abort(clock.now)
         clock.now = max(clock.now, target)
@@ -402,10 +405,16 @@ class Daemon:
     async def _vehicle_task(self) -> None:
         assert self.sink is not None
         async for state in self.vehicle.states():
-            d = self.pipeline.on_vehicle(state)
-            await self.sink.apply(d)
+            await self._on_vehicle_state(state)
             if self.stop.is_set():
                 return
+
+    async def _on_vehicle_state(self, state: VehicleState) -> None:
+        assert self.sink is not None
+        await self.sink.apply(self.pipeline.on_vehicle(state))
+        if state.t - self._last_vehicle_pub >= VEHICLE_PUBLISH_S:
+            self._last_vehicle_pub = state.t
+            self.publish("vehicle", state)
 
     async def _ticker(self) -> None:
         assert self.sink is not None

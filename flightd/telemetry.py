@@ -18,7 +18,7 @@ Key space (``<id>`` = ``vehicle_id``)::
 
     flightd/<id>/scan      LaserScan-like dict, see scan_payload()
     flightd/<id>/command   the velocity command handed to the vehicle
-    flightd/<id>/vehicle   VehicleState fields (flightd.vehicle)
+    flightd/<id>/vehicle   VehicleState fields (flightd.vehicle_state), at most 10 Hz
     flightd/<id>/safety    supervisor state
     flightd/<id>/event     one safety/lifecycle event with its reason
     flightd/<id>/stats     loop statistics (latency_ms_p50/p99, inference_ms, distance_m, …)

@@ -121,7 +121,7 @@ def test_abort_flag_stops_and_locks_out() -> None:
     kinds = [e["kind"] for e in s.events]
     assert "engaged" in kinds and "abort" in kinds
     assert s.final_state == "locked_out"
-    assert "event" in tel.kinds and "command" in tel.kinds
+    assert "event" in tel.kinds and "command" in tel.kinds and "vehicle" in tel.kinds
 
 
 def test_gather_group_shim_cancels_siblings_on_error() -> None:
