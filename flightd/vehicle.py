@@ -1,22 +1,20 @@
 """The vehicle link: a thin asyncio adapter over the MAVSDK 4.x *native* API.
 
-Why a wrapper at all: the rest of flightd (safety supervisor, control loop) must not know MAVSDK's
-object model, its FRD body frame, or which of its calls are one-shot getters and which are
-streams (they changed between 3.x and 4.x — see the MAVSDK-Python 4.x migration notes). This
-module turns MAVSDK into three things:
+It keeps MAVSDK's object model, its FRD body frame and its 4.x getter/stream split out of the
+rest of flightd. It offers:
 
-* :meth:`Vehicle.states` — an async iterator of immutable :class:`VehicleState` snapshots
-  (connection, arming, in-air, flight mode, local NED position/velocity, yaw, health);
+* :meth:`Vehicle.states` — an async iterator of :class:`~flightd.vehicle_state.VehicleState`
+  snapshots (connection, arming, in-air, flight mode, local NED position/velocity, yaw, health);
 * :meth:`Vehicle.set_velocity_body_flu` — a body-frame velocity command in *our* convention
   (REP 103 FLU, CCW yaw rate), converted once with :func:`flightd.frames.flu_to_frd`;
 * a handful of mode requests (offboard start/stop, hold, land, return) that raise
   :class:`VehicleCommandError` naming the refusal instead of returning result codes.
 
 Link loss: MAVSDK marks a system disconnected ~3 s after the last HEARTBEAT (measured,
-``benchmarks/bench_vehicle_link.py``); we additionally
-mark the link down when no telemetry arrived for ``link_timeout_s`` (default 1.5 s), so the
-supervisor hears about it sooner. States then carry ``connected=False``. UDP links recover by
-themselves (MAVSDK keeps listening); serial links are re-opened after ``reopen_after_s``.
+``benchmarks/bench_vehicle_link.py``); we additionally mark the link down when no telemetry
+arrived for ``link_timeout_s`` (default 1.5 s), so the supervisor hears about it sooner.
+States then carry ``connected=False``. UDP links recover by themselves (MAVSDK keeps
+listening); serial links are re-opened after ``reopen_after_s``.
 
 Offboard and RC override: MAVSDK stops streaming setpoints by itself once the autopilot reports a
 mode other than OFFBOARD (3 s after ``start()``); PX4 accepts OFFBOARD only after a setpoint
