@@ -11,13 +11,12 @@ Structure: one :class:`asyncio.TaskGroup` with three tasks and a one-way flow �
 Telemetry (:mod:`flightd.telemetry`) only watches from the side: publishing is a
 non-blocking queue put, and nothing received can move the drone (abort can only stop it).
 
-The supervisor (:mod:`flightd.safety`) is pure; this module is the only place where its
-decisions become vehicle calls (:class:`VehicleSink`). Mode requests run as background
-tasks so that a slow ``start_offboard`` (PX4 wants a 1 s stream first) never stalls the
-setpoint path.
+The supervisor (:mod:`flightd.safety`) is pure; :class:`flightd.sink.VehicleSink` is the
+only place where its decisions become vehicle calls. Mode requests run as background tasks so
+that a slow ``start_offboard`` (PX4 wants a 1 s stream first) never stalls the setpoint path.
 
-``--dry-run`` swaps the vehicle for :class:`DryRunVehicle` — a simulated drone whose pilot
-switches to OFFBOARD once the hover stream has run for a second — so the whole decision
+``--dry-run`` swaps the vehicle for :class:`flightd.dryrun.DryRunVehicle` — a simulated drone
+whose pilot switches to OFFBOARD once the hover stream has run a while — so the whole decision
 path runs and nothing is ever sent to a real vehicle. Other modules of the package
 (``vehicle``, ``telemetry``, ``notify``, ``rplidar_driver``) are imported lazily, so a
 dry-run needs none of the flight hardware libraries to be importable beyond onnxruntime.
@@ -34,63 +33,46 @@ import resource
 import signal
 import sys
 import time
-from collections import deque
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 
-from flightd.config import DATA_DIR, Config
-from flightd.control import Velocity
+from flightd.config import Config
+from flightd.dryrun import SAMPLE_RECORDING, DryRunVehicle, VirtualClock, paced
 from flightd.frames import ned_velocity_to_body_flu
+from flightd.lograte import RepeatLimiter
 from flightd.perception import PerceptionError, normalise, scan_to_ranges
 from flightd.policy import Policy, PolicyFailure
-from flightd.replay import Revolution, detect_format, open_replay
+from flightd.replay import Revolution, count_revolutions, detect_format, open_replay
 from flightd.safety import (
+    SAFETY_KINDS,
     AbortRequest,
-    Command,
     Decision,
     LidarFault,
     LidarRevolution,
     PolicyOutput,
-    Request,
     State,
     Supervisor,
     Tick,
-    Transition,
-    from_vehicle_state,
 )
 from flightd.safety import PolicyFailure as PolicyFailureEvent
+from flightd.sink import Stats, VehicleSink
+from flightd.vehicle_state import VehicleState
 
 log = logging.getLogger("flightd")
 
-SAMPLE_RECORDING = DATA_DIR / "sample.rplcap"
 TICK_S = 0.05
+#: Least time between two vehicle states published on telemetry (s).
+VEHICLE_PUBLISH_S = 0.1
+#: Wait before re-opening a LiDAR that failed (s).
+LIDAR_RETRY_S = 1.0
 
 
 class AppError(RuntimeError):
     """A start-up problem to report in one line (vehicle unreachable, LiDAR missing, ...)."""
-
-
-# ---------------------------------------------------------------------------- statistics
-@dataclass
-class Stats:
-    revolutions: int = 0
-    commands: int = 0  # setpoints handed to the vehicle layer
-    policy_commands: int = 0
-    requests: int = 0
-    safety_events: int = 0
-    policy_failures: int = 0
-    lidar_faults: int = 0
-    latency_ms: deque = field(default_factory=lambda: deque(maxlen=100_000))
-    nearest_m: float = math.inf
-    last_velocity: Velocity | None = None
-    events: list[Transition] = field(default_factory=list)
-
-    def latency(self, q: float) -> float:
-        return float(np.percentile(np.asarray(self.latency_ms), q)) if self.latency_ms else 0.0
 
 
 # ---------------------------------------------------------------------------- pipeline
@@ -104,7 +86,7 @@ class Pipeline:
         self.supervisor = supervisor or Supervisor(cfg)
         self.stats = Stats()
         self.last_ranges: np.ndarray | None = None
-        self.last_state: Any = None
+        self.last_state: VehicleState | None = None
 
     def on_revolution(self, rev: Revolution, t: float) -> list[Decision]:
         sup = self.supervisor
@@ -140,9 +122,9 @@ class Pipeline:
             return None
         return ned_velocity_to_body_flu(s.vn, s.ve, s.yaw_deg)
 
-    def on_vehicle(self, state: Any) -> Decision:
+    def on_vehicle(self, state: VehicleState) -> Decision:
         self.last_state = state
-        return self._count([self.supervisor.handle(from_vehicle_state(state))])[0]
+        return self._count([self.supervisor.handle(state)])[0]
 
     def on_tick(self, t: float) -> Decision:
         return self._count([self.supervisor.handle(Tick(t))])[0]
@@ -156,222 +138,13 @@ class Pipeline:
 
     def _count(self, decisions: list[Decision]) -> list[Decision]:
         for d in decisions:
-            self.stats.safety_events += len(d.events)
+            self.stats.transitions += len(d.events)
+            self.stats.safety_events += sum(e.kind in SAFETY_KINDS for e in d.events)
             self.stats.events.extend(d.events)
         return decisions
 
 
-# ---------------------------------------------------------------------------- vehicles
-@dataclass
-class SimState:
-    """Duck-types ``flightd.vehicle.VehicleState`` for the dry-run."""
-
-    connected: bool = True
-    armed: bool = True
-    in_air: bool = True
-    flight_mode: str = "POSCTL"
-    north_m: float = 0.0
-    east_m: float = 0.0
-    down_m: float = -2.0
-    vn: float = 0.0
-    ve: float = 0.0
-    vd: float = 0.0
-    yaw_deg: float = 0.0
-    health_ok: bool = True
-    landed_state: str = "IN_AIR"
-    t: float = 0.0
-
-
-class DryRunVehicle:
-    """A simulated, already flying drone. Never talks to anything.
-
-    Its pilot selects OFFBOARD once setpoints have streamed for ``pilot_engage_after_s``
-    (default: half a second past the supervisor's ``safety.pilot_switch_after_s``, before
-    which an OFFBOARD is taken for PX4's own), once; mode requests are obeyed at once;
-    commanded velocities are integrated (first-order, like a velocity-controlled
-    multicopter) while in OFFBOARD.
-    """
-
-    def __init__(self, cfg: Config, *, pilot_engage_after_s: float | None = None,
-                 rate_hz: float = 20.0, clock: Callable[[], float] = time.monotonic) -> None:
-        self.clock = clock
-        self.rate_hz = rate_hz
-        self.engage_after = (cfg.safety.pilot_switch_after_s + 0.5
-                             if pilot_engage_after_s is None else pilot_engage_after_s)
-        self.auto = cfg.vehicle.engagement == "auto"
-        self.s = SimState(down_m=-cfg.vehicle.target_altitude_m, t=clock())
-        self.cmd = (0.0, 0.0, 0.0, 0.0)
-        self.stream_since: float | None = None
-        self.pilot_engaged = False
-        self.setpoints = 0
-        self.requests: list[str] = []
-        self.closed = False
-        self.on_setpoint: Callable[[], None] | None = None
-
-    async def connect(self, url: str, timeout_s: float = 10.0) -> None:
-        return None
-
-    async def wait_healthy(self, timeout_s: float = 10.0) -> None:
-        return None
-
-    def _advance(self) -> SimState:
-        now = self.clock()
-        dt = max(0.0, now - self.s.t)
-        s = self.s
-        if (not self.auto and not self.pilot_engaged and self.stream_since is not None
-                and now - self.stream_since >= self.engage_after and s.flight_mode == "POSCTL"):
-            s.flight_mode = "OFFBOARD"
-            self.pilot_engaged = True
-        if s.flight_mode == "OFFBOARD":
-            f, left, up, _ = self.cmd
-            psi = math.radians(s.yaw_deg)
-            vn = f * math.cos(psi) + left * math.sin(psi)
-            ve = f * math.sin(psi) - left * math.cos(psi)
-            k = min(1.0, dt / 0.3)
-            s.vn += (vn - s.vn) * k
-            s.ve += (ve - s.ve) * k
-            s.vd += (-up - s.vd) * k
-        else:
-            s.vn = s.ve = s.vd = 0.0
-        s.north_m += s.vn * dt
-        s.east_m += s.ve * dt
-        s.down_m += s.vd * dt
-        if s.flight_mode == "LAND" and s.in_air:
-            s.down_m = min(0.0, s.down_m + 0.7 * dt)
-            if s.down_m >= -0.05:
-                s.in_air = False
-        s.t = now
-        return SimState(**vars(s))
-
-    async def states(self) -> AsyncIterator[SimState]:
-        while not self.closed:
-            yield self._advance()
-            await asyncio.sleep(1.0 / self.rate_hz)
-
-    async def set_velocity_body_flu(self, forward: float, left: float, up: float,
-                                    yaw_rate_ccw_deg_s: float) -> None:
-        if not all(math.isfinite(v) for v in (forward, left, up, yaw_rate_ccw_deg_s)):
-            raise ValueError("non-finite setpoint")  # the real Vehicle refuses these too
-        if self.on_setpoint is not None:
-            self.on_setpoint()
-        self.cmd = (forward, left, up, yaw_rate_ccw_deg_s)
-        self.setpoints += 1
-        if self.stream_since is None:
-            self.stream_since = self.clock()
-
-    async def start_offboard(self) -> None:
-        self.requests.append("start_offboard")
-        self.s.flight_mode = "OFFBOARD"
-
-    async def hold(self) -> None:
-        self.requests.append("hold")
-        self.s.flight_mode = "HOLD"
-
-    async def land(self) -> None:
-        self.requests.append("land")
-        self.s.flight_mode = "LAND"
-
-    async def return_to_launch(self) -> None:
-        self.requests.append("return")
-        self.s.flight_mode = "RETURN_TO_LAUNCH"
-
-    async def close(self) -> None:
-        self.closed = True
-
-
-class VehicleSink:
-    """Turns decisions into vehicle calls; the only place that does."""
-
-    def __init__(self, vehicle: Any, stats: Stats, publish: Callable[[str, Any], None],
-                 clock: Callable[[], float] = time.monotonic) -> None:
-        self.vehicle = vehicle
-        self.clock = clock
-        self.stats = stats
-        self.publish = publish
-        self.last: tuple[float, float, float, float] | None = None
-        self.last_sent_t = 0.0
-        self._request_tasks: set[asyncio.Task] = set()
-
-    async def apply(self, d: Decision, *, t_rev: float | None = None) -> None:
-        for e in d.events:
-            log.info("safety: %s → %s (%s): %s", e.old.value, e.new.value, e.kind, e.reason)
-            self.publish("event", e.as_dict())
-        if d.events:
-            self.publish("safety", {"state": d.state.value, "command": d.command.value})
-        if d.command != Command.NONE and d.velocity is not None:
-            v = d.velocity
-            sp = (v.forward, v.left, v.up, v.yaw_rate_ccw_deg_s)
-            now = self.clock()
-            # MAVSDK repeats the last setpoint at 20 Hz: send on change, on every revolution
-            # (fresh decision) and at least every 0.5 s
-            if sp != self.last or t_rev is not None or now - self.last_sent_t > 0.5:
-                try:
-                    await self.vehicle.set_velocity_body_flu(*sp)
-                except Exception as e:  # a refused setpoint must not kill the loop
-                    log.warning("vehicle refused setpoint %s: %s", sp, e)
-                else:
-                    if t_rev is not None:
-                        self.stats.latency_ms.append((time.perf_counter() - t_rev) * 1e3)
-                    self.stats.commands += 1
-                    self.stats.policy_commands += d.command == Command.POLICY
-                    self.stats.last_velocity = v
-                    self.last, self.last_sent_t = sp, now
-                    self.publish("command", {"kind": d.command.value, "forward": v.forward,
-                                             "left": v.left, "up": v.up,
-                                             "yaw_rate_ccw_deg_s": v.yaw_rate_ccw_deg_s})
-        else:
-            if self.last is not None and self.last != (0.0, 0.0, 0.0, 0.0):
-                # We stop commanding. MAVSDK keeps repeating the last setpoint at 20 Hz, so
-                # leave a zero velocity behind: should the vehicle still be in OFFBOARD
-                # (a one-way link loss), it hovers instead of flying the policy's last
-                # command blind. Outside OFFBOARD PX4 ignores it.
-                try:
-                    await self.vehicle.set_velocity_body_flu(0.0, 0.0, 0.0, 0.0)
-                except Exception as e:
-                    log.warning("vehicle refused the stop setpoint: %s", e)
-            self.last = None
-        if d.request is not None:
-            self.stats.requests += 1
-            task = asyncio.get_running_loop().create_task(self._request(d.request))
-            self._request_tasks.add(task)
-            task.add_done_callback(self._request_tasks.discard)
-
-    async def _request(self, r: Request) -> None:
-        fn = {Request.START_OFFBOARD: "start_offboard", Request.HOLD: "hold",
-              Request.LAND: "land", Request.RETURN: "return_to_launch"}[r]
-        try:
-            await getattr(self.vehicle, fn)()
-            log.info("vehicle: %s requested", r.value)
-        except Exception as e:  # the supervisor retries; just report it
-            log.warning("vehicle: %s request failed: %s", r.value, e)
-            self.publish("event", {"kind": "request_failed", "request": r.value,
-                                   "reason": str(e)})
-
-    async def drain(self, timeout_s: float = 3.0) -> None:
-        if self._request_tasks:
-            await asyncio.wait(list(self._request_tasks), timeout=timeout_s)
-
-
-# ---------------------------------------------------------------------------- sources
-async def paced(revs: Iterator[Revolution], speed: float,
-                stop: asyncio.Event) -> AsyncIterator[Revolution]:
-    """Yield revolutions at their recorded pace × ``speed`` (0 = as fast as possible)."""
-    t0_rec: float | None = None
-    t0 = time.monotonic()
-    for rev in revs:
-        if stop.is_set():
-            return
-        if t0_rec is None:
-            t0_rec = rev.t
-        if speed > 0:
-            delay = (rev.t - t0_rec) / speed - (time.monotonic() - t0)
-            if delay > 0:
-                await asyncio.sleep(delay)
-        else:
-            await asyncio.sleep(0)
-        yield rev
-
-
+# ---------------------------------------------------------------------------- tasks
 class _GatherGroup:
     """``asyncio.TaskGroup`` for Python 3.10 (the Jetson's Python): same use, first error wins."""
 
@@ -437,6 +210,7 @@ class Summary:
     revolutions: int
     commands: int
     safety_events: int
+    transitions: int
     latency_ms_p50: float
     latency_ms_p99: float
     policy_commands: int
@@ -449,23 +223,12 @@ class Summary:
     cpu_s: float
     wall_s: float
     max_rss_mb: float
+    interrupted: bool = False  # stopped by SIGINT (Ctrl-C)
     events: list[dict] = field(default_factory=list)
 
     def as_json_dict(self) -> dict[str, Any]:
         d = {k: v for k, v in vars(self).items() if k != "events"}
         return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in d.items()}
-
-
-class VirtualClock:
-    """Dry-run time when replaying as fast as possible (``speed=0``): it follows the
-    recording's own timestamps, so timers (stale LiDAR, stop/hover times, the simulated
-    pilot) behave as in real time and the run is deterministic."""
-
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def __call__(self) -> float:
-        return self.now
 
 
 class Daemon:
@@ -489,6 +252,12 @@ class Daemon:
         self.sink: VehicleSink | None = None
         self._aborted = False
         self._last_status = 0.0
+        self.interrupted = False
+        self.total: int | None = None  # revolutions the dry-run will replay
+        self.recording_ended = False
+        self._lidar_errors = RepeatLimiter()
+        self._lidar_down = False
+        self._last_vehicle_pub = -math.inf
 
     # -------------------------------------------------------------- side channels
     def _open_side_channels(self) -> None:
@@ -521,6 +290,9 @@ class Daemon:
         every = self.cfg.telemetry.scan_every
         t0_rec: float | None = None
         async for rev in self._revolutions():
+            if self.stats.revolutions == 0:
+                # READY=1 means the LiDAR is up (as the policy and the vehicle link already are)
+                self.notifier.ready(f"LiDAR up: {self._lidar_name()}")
             if self.virtual:
                 t0_rec = rev.t if t0_rec is None else t0_rec
                 await self._advance_virtual(rev.t - t0_rec)
@@ -533,7 +305,17 @@ class Daemon:
             if (self.opts.max_revolutions is not None
                     and self.stats.revolutions >= self.opts.max_revolutions):
                 break
+        else:
+            if self.opts.dry_run and not self.stop.is_set():
+                self.recording_ended = True
+                log.info("dry-run: the recording ended after %d revolutions",
+                         self.stats.revolutions)
         self.stop.set()
+
+    def _lidar_name(self) -> str:
+        if self.opts.dry_run:
+            return f"replay of {self.opts.replay or SAMPLE_RECORDING}"
+        return self.cfg.lidar.port
 
     async def _check_abort(self, now: float) -> None:
         """Telemetry's abort flag (set only when abort is enabled there) → supervisor stop."""
@@ -549,7 +331,7 @@ class Daemon:
         clock = self.clock
         while clock.now + TICK_S <= target:
             clock.now += TICK_S
-            await self.sink.apply(self.pipeline.on_vehicle(self.vehicle._advance()))
+            await self._on_vehicle_state(self.vehicle._advance())
             await self.sink.apply(self.pipeline.on_tick(clock.now))
             await self._check_abort(clock.now)
         clock.now = max(clock.now, target)
@@ -597,25 +379,44 @@ class Daemon:
                                mode="typical" if lc.mode == "auto" else lc.mode)
             try:
                 async for scan in lidar.scans(reconnect=True):
+                    self._lidar_up(lc.port)
                     yield from_scan(scan)
                     if self.stop.is_set():
                         return
             except (RPLidarError, OSError) as e:
                 assert self.sink is not None
+                self._lidar_down = True
+                self._lidar_errors.log(
+                    log, logging.ERROR, "lidar",
+                    "LiDAR on %s is not delivering scans: %s; the policy will not fly until it "
+                    "does (retrying every %g s)", lc.port, e, LIDAR_RETRY_S)
                 await self.sink.apply(self.pipeline.on_lidar_fault(time.monotonic(),
                                                                    f"LiDAR driver: {e}"))
-                await asyncio.sleep(1.0)
+                await asyncio.sleep(LIDAR_RETRY_S)
             finally:
                 with contextlib.suppress(Exception):
                     await lidar.close()
 
+    def _lidar_up(self, port: str) -> None:
+        """Report the end of a LiDAR outage."""
+        if self._lidar_down:
+            self._lidar_down = False
+            self._lidar_errors.end("lidar")
+            log.warning("LiDAR on %s is delivering scans again", port)
+
     async def _vehicle_task(self) -> None:
         assert self.sink is not None
         async for state in self.vehicle.states():
-            d = self.pipeline.on_vehicle(state)
-            await self.sink.apply(d)
+            await self._on_vehicle_state(state)
             if self.stop.is_set():
                 return
+
+    async def _on_vehicle_state(self, state: VehicleState) -> None:
+        assert self.sink is not None
+        await self.sink.apply(self.pipeline.on_vehicle(state))
+        if state.t - self._last_vehicle_pub >= VEHICLE_PUBLISH_S:
+            self._last_vehicle_pub = state.t
+            self.publish("vehicle", state)
 
     async def _ticker(self) -> None:
         assert self.sink is not None
@@ -640,7 +441,8 @@ class Daemon:
     def _stats_dict(self) -> dict[str, Any]:
         s = self.stats
         d = {"revolutions": s.revolutions, "commands": s.commands,
-             "safety_events": s.safety_events, "latency_ms_p50": s.latency(50),
+             "safety_events": s.safety_events, "transitions": s.transitions,
+             "latency_ms_p50": s.latency(50),
              "latency_ms_p99": s.latency(99), "nearest_m": s.nearest_m}
         d.update(self.policy.timing())
         d.update(self.pipeline.supervisor.snapshot())
@@ -650,10 +452,12 @@ class Daemon:
         s, snap = self.stats, self.pipeline.supervisor.snapshot()
         v = s.last_velocity
         cmd = f"{v.forward:+.2f} {v.left:+.2f} {v.up:+.2f}" if v else "—"
+        rev = f"rev {s.revolutions:4d}" + ("" if self.total is None else f"/{self.total}")
+        end = " | recording ended" if self.recording_ended else ""
         return (f"flightd{' dry-run' if self.opts.dry_run else ''} | {snap['state']:<12} | "
-                f"mode {snap['flight_mode']:<8} | rev {s.revolutions:4d} | cmd {cmd} m/s | "
+                f"mode {snap['flight_mode']:<8} | {rev} | cmd {cmd} m/s | "
                 f"nearest {s.nearest_m:5.2f} m | dist {snap['distance_m']:5.1f} m | "
-                f"lat p50 {s.latency(50):.2f} ms")
+                f"safety events {s.safety_events} | lat p50 {s.latency(50):.2f} ms{end}")
 
     def _print_status(self) -> None:
         out = self.opts.status
@@ -676,6 +480,9 @@ class Daemon:
         self._open_side_channels()
         if self.opts.dry_run:
             self.vehicle = DryRunVehicle(self.cfg, clock=self.clock)
+            self.total = count_revolutions(self.opts.replay or SAMPLE_RECORDING, self.opts.topic)
+            if self.opts.max_revolutions is not None:
+                self.total = min(self.total, self.opts.max_revolutions)
         else:
             try:
                 from flightd.vehicle import Vehicle, VehicleConnectError, VehicleError
@@ -694,8 +501,7 @@ class Daemon:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                loop.add_signal_handler(sig, self.stop.set)
-        self.notifier.ready()
+                loop.add_signal_handler(sig, self._on_signal, sig)
         try:
             async with task_group() as tg:
                 tasks = [tg.create_task(self._lidar_task())]
@@ -723,6 +529,13 @@ class Daemon:
                     self.opts.status.write("\n")
         return self._summary(time.monotonic() - t0, time.process_time() - cpu0)
 
+    def _on_signal(self, sig: signal.Signals) -> None:
+        """SIGTERM is the service's normal stop; SIGINT (Ctrl-C) is an interruption."""
+        if sig == signal.SIGINT:
+            self.interrupted = True
+            log.warning("interrupted (Ctrl-C): stopping")
+        self.stop.set()
+
     async def _shutdown(self) -> None:
         sup = self.pipeline.supervisor
         if (not self.opts.dry_run and self.vehicle is not None
@@ -744,6 +557,7 @@ class Daemon:
         rss_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         return Summary(
             revolutions=s.revolutions, commands=s.commands, safety_events=s.safety_events,
+            transitions=s.transitions, interrupted=self.interrupted,
             latency_ms_p50=s.latency(50), latency_ms_p99=s.latency(99),
             policy_commands=s.policy_commands, requests=s.requests,
             policy_failures=s.policy_failures, lidar_faults=s.lidar_faults,

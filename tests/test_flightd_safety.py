@@ -33,8 +33,8 @@ from flightd.safety import (
     State,
     Supervisor,
     Tick,
-    VehicleUpdate,
 )
+from flightd.vehicle_state import VehicleState, at_origin
 
 ALT = 2.0  # default target altitude
 
@@ -65,10 +65,15 @@ def test_an_offboard_right_after_the_hover_stream_starts_is_pxs_own_not_the_pilo
     assert sup.handle(fly(4.0, "OFFBOARD")).state == State.ENGAGED
 
 
-def fly(t: float, mode: str = "POSCTL", **kw) -> VehicleUpdate:
+def fly(t: float, mode: str = "POSCTL", **kw) -> VehicleState:
     base = {"armed": True, "in_air": True, "down_m": -ALT, "health_ok": True}
     base.update(kw)
-    return VehicleUpdate(t=t, flight_mode=mode, **base)
+    return update(t=t, flight_mode=mode, **base)
+
+
+def update(t: float, **kw) -> VehicleState:
+    """A vehicle state: link up, healthy, at the origin, unless ``kw`` says otherwise."""
+    return at_origin(t, **kw)
 
 
 def engaged(cfg=None, **kw) -> tuple[Supervisor, float]:
@@ -124,7 +129,7 @@ def test_fence_shapes_with_margin() -> None:
 # ----------------------------------------------------------------------------- pilot mode
 def test_idle_until_armed_and_in_air_then_hover_stream() -> None:
     sup = Supervisor(defaults())
-    d = sup.handle(VehicleUpdate(t=0.0, armed=False, in_air=False, flight_mode="POSCTL"))
+    d = sup.handle(update(t=0.0, armed=False, in_air=False, flight_mode="POSCTL"))
     assert d.state == State.IDLE and d.command == Command.NONE and d.velocity is None
     d = sup.handle(fly(0.1))
     assert d.state == State.STANDBY and d.command == Command.HOVER and d.velocity.is_zero()
@@ -361,7 +366,7 @@ def test_faults_hover_then_hold(event, kind) -> None:
 
 @pytest.mark.parametrize("event", [
     LinkLost(1.1),
-    VehicleUpdate(t=1.1, connected=False),
+    update(t=1.1, connected=False),
     Tick(2.2),  # no vehicle state for > 1 s
 ])
 def test_link_lost_stops_commanding(event) -> None:
@@ -393,7 +398,7 @@ def test_abort_stops_and_never_engages_again() -> None:
 
 def test_landing_in_offboard_goes_idle() -> None:
     sup, _t = engaged()
-    d = sup.handle(VehicleUpdate(t=1.1, armed=True, in_air=False, flight_mode="OFFBOARD"))
+    d = sup.handle(update(t=1.1, armed=True, in_air=False, flight_mode="OFFBOARD"))
     assert d.state == State.IDLE and d.command == Command.NONE
 
 
@@ -423,7 +428,7 @@ ENGAGED_SEEN = [0]  # policy commands seen by the property test (it must not be 
 
 
 class SupervisorMachine(RuleBasedStateMachine):
-    """Random event sequences; a simple model checks the safety properties of issue 4 §4."""
+    """Random event sequences; a simple model checks the supervisor's safety rules."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -502,6 +507,14 @@ class SupervisorMachine(RuleBasedStateMachine):
             assert self.flying and self.link
 
     # -- rules
+    def _tick_unless_rare(self, dt: float, dice: int) -> bool:
+        """Step ``dt``; unless ``dice`` is 0, just tick (so faults are rarer than normal
+        flight and engagements happen) and say so."""
+        self._step(dt)
+        if dice:
+            self._apply(Tick(self.t))
+        return bool(dice)
+
     def _vehicle(self, dt, armed, in_air, mode, dn, de, down, yaw, health) -> None:
         self._step(dt)
         in_air = in_air and armed
@@ -514,7 +527,7 @@ class SupervisorMachine(RuleBasedStateMachine):
             self.may_engage = True
         self.link, self.mode, self.flying = True, mode, armed and in_air
         self.last_vehicle_t = self.t
-        self._apply(VehicleUpdate(t=self.t, armed=armed, in_air=in_air, flight_mode=mode,
+        self._apply(update(t=self.t, armed=armed, in_air=in_air, flight_mode=mode,
                                   north_m=self.pos[0], east_m=self.pos[1], down_m=down,
                                   yaw_deg=yaw, health_ok=health))
 
@@ -558,18 +571,14 @@ class SupervisorMachine(RuleBasedStateMachine):
 
     @rule(dt=st.floats(0.0, 0.4), dice=st.integers(0, 5))
     def disconnect(self, dt, dice) -> None:
-        self._step(dt)
-        if dice:  # make faults rarer than normal flight so that engagements happen
-            self._apply(Tick(self.t))
+        if self._tick_unless_rare(dt, dice):
             return
         self.link = False
-        self._apply(VehicleUpdate(t=self.t, connected=False))
+        self._apply(update(t=self.t, connected=False))
 
     @rule(dt=st.floats(0.0, 0.4), dice=st.integers(0, 5))
     def link_lost(self, dt, dice) -> None:
-        self._step(dt)
-        if dice:  # make faults rarer than normal flight so that engagements happen
-            self._apply(Tick(self.t))
+        if self._tick_unless_rare(dt, dice):
             return
         self.link = False
         self._apply(LinkLost(self.t))
@@ -589,17 +598,13 @@ class SupervisorMachine(RuleBasedStateMachine):
 
     @rule(dt=st.floats(0.0, 0.4), dice=st.integers(0, 5))
     def lidar_fault(self, dt, dice) -> None:
-        self._step(dt)
-        if dice:  # make faults rarer than normal flight so that engagements happen
-            self._apply(Tick(self.t))
+        if self._tick_unless_rare(dt, dice):
             return
         self._apply(LidarFault(self.t))
 
     @rule(dt=st.floats(0.0, 0.4), dice=st.integers(0, 5))
     def policy_failure(self, dt, dice) -> None:
-        self._step(dt)
-        if dice:  # make faults rarer than normal flight so that engagements happen
-            self._apply(Tick(self.t))
+        if self._tick_unless_rare(dt, dice):
             return
         self._apply(PolicyFailure(self.t))
 
@@ -610,9 +615,7 @@ class SupervisorMachine(RuleBasedStateMachine):
 
     @rule(dt=st.floats(0.0, 0.4), dice=st.integers(0, 20))
     def abort(self, dt, dice) -> None:
-        self._step(dt)
-        if dice:  # rare: an abort latches for the rest of the run
-            self._apply(Tick(self.t))
+        if self._tick_unless_rare(dt, dice):  # rare: an abort latches for the rest of the run
             return
         self.aborted = True
         self._apply(AbortRequest(self.t))
@@ -637,3 +640,31 @@ def test_property_machine_is_not_vacuous() -> None:
     if ENGAGED_SEEN[0] == 0:
         TestSupervisorProperties().runTest()
     assert ENGAGED_SEEN[0] > 0
+
+
+def test_the_table_holds_every_state_change() -> None:
+    from flightd.safety import Trigger, transition_table
+
+    pilot, auto = transition_table(auto=False), transition_table(auto=True)
+    assert (State.STANDBY, Trigger.AUTO_READY) not in pilot
+    assert auto[State.STANDBY, Trigger.AUTO_READY].to == State.ENGAGING
+    for state in (State.ENGAGED, State.STOPPING, State.HANDING_BACK):
+        assert auto[state, Trigger.MODE_LEFT].to == State.LOCKED_OUT  # auto never takes back
+        assert pilot[state, Trigger.MODE_LEFT].to is None  # pilot: standby or idle
+    assert all((x, Trigger.LINK_DOWN) in pilot for x in State if x != State.LOCKED_OUT)
+    assert not any(x == State.LOCKED_OUT and r.to not in (None, State.LOCKED_OUT)
+                   for (x, _), r in auto.items())
+
+
+def test_the_supervisor_reads_no_clock(monkeypatch) -> None:
+    import time
+
+    def no_clock() -> float:
+        raise AssertionError("the supervisor read a clock")
+
+    for name in ("time", "monotonic", "perf_counter", "monotonic_ns", "time_ns"):
+        monkeypatch.setattr(time, name, no_clock)
+    sup, t = engaged()
+    sup.handle(PolicyOutput(t + 0.1, 1.0, 0.0))
+    states = [sup.handle(fly(t + 0.1 * k, "OFFBOARD")).state for k in range(1, 60)]
+    assert states[-1] == State.HANDING_BACK and State.STOPPING in states  # stale LiDAR
