@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
-from vehicle_helpers import free_udp_port, wait_state
+from testlib import free_udp_port, wait_state
 
 from flightd.control import limit_acceleration
 from forestsim.sitl.px4 import PX4_SIH_RESPONSE, PX4_SIH_STOCK_RESPONSE, Px4Model, VirtualPX4

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_flightd_policy import write_model
+from testlib import write_model
 
 from flightd.app import (
     Daemon,

@@ -8,8 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from test_flightd_policy import write_model
-from test_flightd_replay import LASERSCAN, TS, laserscan
+from testlib import LASERSCAN, TS, laserscan, write_model
 
 from flightd.contract import PolicyContract
 

@@ -5,42 +5,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import onnx
 import pytest
-from onnx import TensorProto, helper, numpy_helper
+from testlib import write_model
 
 from flightd.config import SHIPPED_POLICY
 from flightd.contract import PREFIX, PolicyContract
 from flightd.perception import PerceptionConfig
 from flightd.policy import Policy, PolicyError, PolicyFailure
-
-
-def write_model(path: Path, contract: PolicyContract | None, *, n_in: int | None = None,
-                bias: tuple[float, float] = (0.2, -0.1), scale_out: float = 1.0,
-                meta: dict[str, str] | None = None, add_nan: bool = False) -> Path:
-    """obs (batch, n) → action = tanh(obs·0 + bias)·scale_out (optionally + obs·NaN)."""
-    c = contract or PolicyContract()
-    n = n_in or c.n_beams
-    w = np.zeros((n, 2), dtype=np.float32)
-    if add_nan:
-        w[:] = np.nan
-    nodes = [helper.make_node("MatMul", ["obs", "W"], ["xw"]),
-             helper.make_node("Add", ["xw", "b"], ["z"]),
-             helper.make_node("Tanh", ["z"], ["t"]),
-             helper.make_node("Mul", ["t", "s"], ["action"])]
-    graph = helper.make_graph(
-        nodes, "g", [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["batch", n])],
-        [helper.make_tensor_value_info("action", TensorProto.FLOAT, ["batch", 2])],
-        initializer=[numpy_helper.from_array(w, "W"),
-                     numpy_helper.from_array(np.array(bias, dtype=np.float32), "b"),
-                     numpy_helper.from_array(np.array(scale_out, dtype=np.float32), "s")])
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    props = meta if meta is not None else (contract.to_metadata() if contract else {})
-    if props:
-        helper.set_model_props(model, props)
-    onnx.save(model, str(path))
-    return path
 
 
 def test_shipped_policy_loads_and_acts() -> None:

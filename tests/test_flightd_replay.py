@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 import pytest
-from rosbags.typesys import Stores, get_typestore
+from testlib import TS, laserscan
 
 from flightd.app import SAMPLE_RECORDING
 from flightd.perception import PerceptionConfig, scan_to_ranges
@@ -21,22 +20,7 @@ from flightd.replay import (
     replay_capture,
 )
 
-TS = get_typestore(Stores.ROS2_HUMBLE)
 N = 360
-
-
-def laserscan(t: float, ranges: np.ndarray, angle_min: float = -math.pi,
-              range_min: float = 0.15, range_max: float = 12.0):
-    Time = TS.types["builtin_interfaces/msg/Time"]
-    Header = TS.types["std_msgs/msg/Header"]
-    LaserScan = TS.types[LASERSCAN]
-    sec = int(t)
-    return LaserScan(
-        header=Header(stamp=Time(sec=sec, nanosec=round((t - sec) * 1e9)), frame_id="laser"),
-        angle_min=angle_min, angle_max=angle_min + 2 * math.pi * (N - 1) / N,
-        angle_increment=2 * math.pi / N, time_increment=0.0, scan_time=0.1,
-        range_min=range_min, range_max=range_max,
-        ranges=np.asarray(ranges, dtype=np.float32), intensities=np.zeros(0, dtype=np.float32))
 
 
 def obstacle_ranges(k: int) -> np.ndarray:

@@ -8,7 +8,7 @@ import math
 import time
 
 import pytest
-from vehicle_helpers import free_udp_port, wait_state
+from testlib import free_udp_port, wait_state
 
 from flightd.vehicle import Vehicle, VehicleCommandError, VehicleConnectError, VehicleError
 from forestsim.sitl.px4 import Px4Process

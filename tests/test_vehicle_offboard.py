@@ -9,7 +9,7 @@ import math
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
-from vehicle_helpers import free_udp_port, wait_state
+from testlib import free_udp_port, wait_state
 
 from flightd.vehicle import Vehicle
 from forestsim.sitl.px4 import Px4Process
