@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import subprocess
 import sys
 import threading
@@ -13,15 +12,10 @@ import time
 
 import numpy as np
 import pytest
+from testlib import free_tcp_port
 
 from flightd.monitor import MonitorState, nearest_obstacle
 from flightd.telemetry import Telemetry, TelemetryConfig, scan_payload
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_dashboard_fold():
@@ -109,6 +103,18 @@ def publish_for(drone: Telemetry, seconds: float, stop: threading.Event) -> None
         time.sleep(0.05)
 
 
+def stop_all(proc: subprocess.Popen, stop: threading.Event, drone: Telemetry,
+             publisher: threading.Thread | None = None) -> None:
+    """Stop the publishing, kill the monitor if it still runs, close the drone's session."""
+    stop.set()
+    if proc.poll() is None:
+        proc.kill()
+        proc.communicate()
+    if publisher is not None:
+        publisher.join(5)
+    drone.close()
+
+
 def test_monitor_records_an_mcap_that_reads_back(tmp_path):
     from mcap.reader import make_reader
     from rosbags.typesys import Stores, get_typestore
@@ -123,11 +129,7 @@ def test_monitor_records_an_mcap_that_reads_back(tmp_path):
         publish_for(drone, 2.5, stop)
         stdout, stderr = proc.communicate(timeout=30)
     finally:
-        stop.set()
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-        drone.close()
+        stop_all(proc, stop, drone)
     assert proc.returncode == 0, stderr
     summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["by_kind"]["scan"] >= 10 and summary["by_kind"]["event"] == 1
@@ -176,12 +178,7 @@ def test_monitor_once_exits_after_first_sample_and_bad_usage_is_status_2(tmp_pat
         pub.start()
         stdout, stderr = proc.communicate(timeout=30)
     finally:
-        stop.set()
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-        pub.join(5)
-        drone.close()
+        stop_all(proc, stop, drone, pub)
     assert proc.returncode == 0, stderr
     assert json.loads(stdout.strip().splitlines()[-1])["samples"] == 1
 

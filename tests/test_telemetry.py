@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import threading
 import time
 
 import numpy as np
 import pytest
-import zenoh
+from testlib import free_tcp_port, wait_for
+from testlib import zenoh_peer as laptop_session
 
 from flightd.telemetry import (
     KINDS,
@@ -22,31 +22,6 @@ from flightd.telemetry import (
     encode_sample,
     scan_payload,
 )
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def laptop_session(port: int) -> zenoh.Session:
-    cfg = {
-        "mode": "peer",
-        "listen": {"endpoints": []},
-        "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-    }
-    return zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
-
-
-def wait_for(pred, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 @pytest.fixture

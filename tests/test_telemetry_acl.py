@@ -3,42 +3,15 @@ stations get telemetry, a laptop's abort is dropped, the safety pilot's abort ge
 
 from __future__ import annotations
 
-import json
-import socket
 import time
 from pathlib import Path
 
-import zenoh
+from testlib import free_tcp_port, wait_for
+from testlib import zenoh_peer as ground_station
 
 from flightd.telemetry import Telemetry, TelemetryConfig
 
 CONFIG = Path(__file__).resolve().parents[1] / "systemd" / "flightd-zenoh.json5"
-
-
-def free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(pred, timeout=10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
-
-
-def ground_station(port: int, user: str, password: str) -> zenoh.Session:
-    cfg = {
-        "mode": "peer",
-        "listen": {"endpoints": []},
-        "connect": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {"user": user, "password": password}}},
-    }
-    return zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
 
 
 def test_only_the_safety_pilot_can_abort(tmp_path):
