@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import hashlib
 import math
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 import pytest
+from testlib import place_trees as clear_forest
 
 from forestsim.config import (
     EstimateConfig,
@@ -26,7 +26,6 @@ from forestsim.config import (
     px4_estimate,
     realistic_sensor,
 )
-from forestsim.forest import PAD_XY
 from forestsim.world import BatchWorld
 
 CFG = WorldConfig(observe_velocity=True)
@@ -34,26 +33,6 @@ DT = CFG.drone.dt_s
 VMAX = CFG.drone.max_speed_m_s
 DV = CFG.drone.max_acc_m_s2 * DT  # the speed gained per physics step at the acceleration limit
 NB = 360  # beams before the velocity inputs
-
-
-def clear_forest(w: BatchWorld, i: int, trees=()) -> None:
-    """World ``i``'s forest → ``trees`` (x, y, r); the drone at rest at the origin; take a
-    revolution there (the observation and the per-step collision list)."""
-    g = w.grid
-    w.tree_xy[i] = PAD_XY
-    w.tree_r[i] = 0.0
-    used: dict[int, int] = defaultdict(int)
-    for x, y, r in trees:
-        ix, iy = g.cell_of(np.array([x]), np.array([y]))
-        c = int(ix[0] * g.ny + iy[0])
-        w.tree_xy[i, c, used[c]] = (x, y)
-        w.tree_r[i, c, used[c]] = r
-        used[c] += 1
-    w.pos[i] = 0.0
-    w.vel[i] = 0.0
-    w.vcmd[i] = 0.0
-    w.hist[i] = 0.0
-    w._scan(np.array([i]))
 
 
 def world(cfg: WorldConfig, seed: int = 1, trees=()) -> BatchWorld:

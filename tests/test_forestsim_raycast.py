@@ -7,12 +7,12 @@ upside-down sensor)."""
 from __future__ import annotations
 
 import math
-from collections import defaultdict
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from testlib import place_trees
 
 from flightd.perception import PerceptionConfig
 from forestsim import kernel
@@ -172,22 +172,6 @@ def test_padding_trees_are_never_hit():
 
 
 # ----------------------------------------------------------------------------- in the world
-def place_trees(world: BatchWorld, i: int, trees, pos=(0.0, 0.0)) -> None:
-    g = world.grid
-    world.tree_xy[i] = PAD_XY
-    world.tree_r[i] = 0.0
-    used: dict[int, int] = defaultdict(int)
-    for x, y, r in trees:
-        ix, iy = g.cell_of(np.array([x]), np.array([y]))
-        c = int(ix[0] * g.ny + iy[0])
-        world.tree_xy[i, c, used[c]] = (x, y)
-        world.tree_r[i, c, used[c]] = r
-        used[c] += 1
-    world.pos[i] = pos
-    world.hist[i] = pos
-    world._scan(np.array([i]))
-
-
 def test_world_revolution_matches_hand_reference_in_sensor_convention():
     """Default sensor: sample j is at clockwise angle j, i.e. body CCW −j; metres; 0 for
     no return (beyond 16 m)."""

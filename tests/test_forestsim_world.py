@@ -3,25 +3,24 @@
 Every expected value is computed here by hand from the paper / ``forestsim.config``'s
 docstring, never by calling the code under test, so a wrong sign, a per-axis limit or a
 missing ½·a·dt² term fails a test. Worlds with hand-placed trees are built with
-:func:`place_trees`, which refreshes the per-revolution near-tree list the per-step
+:func:`testlib.place_trees`, which refreshes the per-revolution near-tree list the per-step
 collision test uses (``world._scan``).
 """
 
 from __future__ import annotations
 
 import math
-from collections import defaultdict
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from testlib import place_trees
 
 import flightd.perception
 import forestsim.world
 from flightd.perception import scan_to_observation
 from forestsim.config import WorldConfig, realistic_sensor
-from forestsim.forest import PAD_XY
 from forestsim.world import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, BatchWorld
 
 CFG = WorldConfig()
@@ -32,30 +31,6 @@ R_BODY = CFG.drone.drone_radius_m
 
 
 # ----------------------------------------------------------------------------- helpers
-def place_trees(
-    world: BatchWorld, i: int, trees: list[tuple[float, float, float]],
-    pos: tuple[float, float] = (0.0, 0.0), vel: tuple[float, float] = (0.0, 0.0),
-) -> None:
-    """Replace world ``i``'s forest by ``trees`` (x, y, r), put the drone at ``pos`` with
-    velocity ``vel`` and take a revolution there (refreshes obs and the near-tree list)."""
-    g = world.grid
-    world.tree_xy[i] = PAD_XY
-    world.tree_r[i] = 0.0
-    used: dict[int, int] = defaultdict(int)
-    for x, y, r in trees:
-        ix, iy = g.cell_of(np.array([x]), np.array([y]))
-        c = int(ix[0] * g.ny + iy[0])
-        k = used[c]
-        used[c] += 1
-        world.tree_xy[i, c, k] = (x, y)
-        world.tree_r[i, c, k] = r
-    world.pos[i] = pos
-    world.vel[i] = vel
-    world.vcmd[i] = vel
-    world.hist[i] = pos
-    world._scan(np.array([i]))
-
-
 def make_world(cfg: WorldConfig = CFG, n: int = 1, trees=(), pos=(0.0, 0.0), vel=(0.0, 0.0)):
     w = BatchWorld(cfg, n)
     for i in range(n):
