@@ -36,6 +36,24 @@ def min_bark_gap(xy: np.ndarray, r: np.ndarray) -> float:
     return float((pdist(xy) - (r[i] + r[j])).min())
 
 
+def forest_params(max_count: int, max_gap: float) -> dict:
+    """Hypothesis strategies for a forest section: a seed, sorted (min, max) tree counts per
+    cell and radii, the bark-to-bark gap and the clear zone."""
+    return dict(
+        seed=st.integers(0, 2**32 - 1),
+        counts=st.tuples(st.integers(0, max_count), st.integers(0, max_count)).map(sorted),
+        radii=st.tuples(st.floats(0.05, 1.0), st.floats(0.05, 1.0)).map(sorted),
+        gap=st.floats(0.0, max_gap),
+        clear=st.floats(0.0, 10.0),
+    )
+
+
+def forest_cfg(counts, radii, gap: float, clear: float, **forest) -> WorldConfig:
+    """:data:`CFG` with the forest section drawn by :func:`forest_params` (+ ``forest``)."""
+    return CFG.with_(forest={"trees_per_cell": tuple(counts), "tree_radius_m": tuple(radii),
+                             "tree_min_gap_m": gap, "clear_zone_m": clear, **forest})
+
+
 def check_constraints(cfg: WorldConfig, seed: int) -> None:
     fc = cfg.forest
     f = generate_forest(cfg, np.random.default_rng(seed))
@@ -88,17 +106,9 @@ def test_default_forest_reaches_the_drawn_count_in_every_cell():
 
 
 @settings(max_examples=25, deadline=None)
-@given(
-    seed=st.integers(0, 2**32 - 1),
-    counts=st.tuples(st.integers(0, 120), st.integers(0, 120)).map(sorted),
-    radii=st.tuples(st.floats(0.05, 1.0), st.floats(0.05, 1.0)).map(sorted),
-    gap=st.floats(0.0, 2.0),
-    clear=st.floats(0.0, 10.0),
-)
+@given(**forest_params(max_count=120, max_gap=2.0))
 def test_constraints_hold_for_any_config(seed, counts, radii, gap, clear):
-    cfg = CFG.with_(forest={"trees_per_cell": tuple(counts), "tree_radius_m": tuple(radii),
-                            "tree_min_gap_m": gap, "clear_zone_m": clear})
-    check_constraints(cfg, seed)
+    check_constraints(forest_cfg(counts, radii, gap, clear), seed)
 
 
 def test_dense_request_is_not_padded_with_duplicates():
@@ -322,20 +332,11 @@ def test_early_stop_changes_nothing_in_the_normal_regime():
 
 @needs_numba
 @settings(max_examples=30, deadline=None)
-@given(
-    seed=st.integers(0, 2**32 - 1),
-    counts=st.tuples(st.integers(0, 80), st.integers(0, 80)).map(sorted),
-    radii=st.tuples(st.floats(0.05, 1.0), st.floats(0.05, 1.0)).map(sorted),
-    gap=st.floats(0.0, 3.0),
-    clear=st.floats(0.0, 10.0),
-    tries=st.integers(1, 300),
-    cell=st.sampled_from([4.0, 8.0, 16.0]),
-)
+@given(**forest_params(max_count=80, max_gap=3.0),
+       tries=st.integers(1, 300), cell=st.sampled_from([4.0, 8.0, 16.0]))
 def test_compiled_equals_reference_for_any_config(seed, counts, radii, gap, clear, tries,
                                                   cell):
-    cfg = CFG.with_(forest={"trees_per_cell": tuple(counts), "tree_radius_m": tuple(radii),
-                            "tree_min_gap_m": gap, "clear_zone_m": clear,
-                            "max_tries": tries, "cell_size_m": cell})
+    cfg = forest_cfg(counts, radii, gap, clear, max_tries=tries, cell_size_m=cell)
     assert_same_as_reference(cfg, [seed])
 
 

@@ -106,6 +106,16 @@ def load_params(path: Path) -> dict[str, Param]:
     return out
 
 
+def assert_refused(path: Path, text: str | bytes, match: str) -> None:
+    """:func:`load_params` refuses ``path`` holding ``text`` with an error matching ``match``."""
+    if isinstance(text, bytes):
+        path.write_bytes(text)
+    else:
+        path.write_text(text)
+    with pytest.raises(ParamFileError, match=match):
+        load_params(path)
+
+
 def f32(x: float) -> float:
     return struct.unpack("<f", struct.pack("<f", x))[0]
 
@@ -149,27 +159,16 @@ def test_both_files_parse_as_qgroundcontrol_parameter_files(field, sitl):
     ("x\t1\tCOM_OF_LOSS_T\t1.0\t9", "must be integers"),
 ])
 def test_the_loader_refuses_what_qgroundcontrol_would_misread(tmp_path, row, message):
-    p = tmp_path / "bad.params"
-    p.write_text(f"{HEADER}\n#\n{COLUMNS}\n{row}\n")
-    with pytest.raises(ParamFileError, match=message):
-        load_params(p)
+    assert_refused(tmp_path / "bad.params", f"{HEADER}\n#\n{COLUMNS}\n{row}\n", message)
 
 
 def test_the_loader_refuses_a_file_without_qgroundcontrols_frame(tmp_path):
     p = tmp_path / "bad.params"
     row = "1\t1\tCOM_OF_LOSS_T\t1.0\t9"
-    p.write_bytes(f"{HEADER}\r\n{COLUMNS}\r\n{row}\r\n".encode())
-    with pytest.raises(ParamFileError, match="carriage returns"):
-        load_params(p)
-    p.write_text(f"# parameters\n{COLUMNS}\n{row}\n")
-    with pytest.raises(ParamFileError, match="first line"):
-        load_params(p)
-    p.write_text(f"{HEADER}\n{row}\n")
-    with pytest.raises(ParamFileError, match="no '# Vehicle-Id"):
-        load_params(p)
-    p.write_text(f"{HEADER}\n{COLUMNS}\n")
-    with pytest.raises(ParamFileError, match="no parameter rows"):
-        load_params(p)
+    assert_refused(p, f"{HEADER}\r\n{COLUMNS}\r\n{row}\r\n".encode(), "carriage returns")
+    assert_refused(p, f"# parameters\n{COLUMNS}\n{row}\n", "first line")
+    assert_refused(p, f"{HEADER}\n{row}\n", "no '# Vehicle-Id")
+    assert_refused(p, f"{HEADER}\n{COLUMNS}\n", "no parameter rows")
     p.write_text(f"{HEADER}\n{COLUMNS}\n{row}\n")
     assert load_params(p)["COM_OF_LOSS_T"] == Param(1, 1, "COM_OF_LOSS_T", 1.0, REAL32, 3)
 
