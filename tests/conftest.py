@@ -1,4 +1,4 @@
-"""Fixtures shared by the test files."""
+"""Fixtures shared by the test files (the plain functions they share are in testlib.py)."""
 
 from __future__ import annotations
 

@@ -3,7 +3,7 @@
 import warnings
 
 import numpy as np
-import perception_v0 as v0  # the session-2 implementation, frozen (tests/)
+import perception_v0 as v0  # the per-scan reference implementation, frozen
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -113,8 +113,8 @@ def test_bad_config_is_refused_with_a_message():
         scan_to_ranges(np.zeros(3), np.zeros(4), PerceptionConfig())
 
 
-# ---------------------------------------------------------------- reference (session 2)
-# The implementations as they were before the batch speed-up: tests/perception_v0.py.
+# ---------------------------------------------------------------- reference
+# The per-scan reference implementations, frozen: tests/perception_v0.py.
 # The fast code must agree with them bit for bit; see the hypothesis tests below.
 
 # ------------------------------------------------ fast implementation == reference
