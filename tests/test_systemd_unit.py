@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 
-UNIT = Path(__file__).resolve().parents[1] / "systemd" / "flightd.service"
+ROOT = Path(__file__).resolve().parents[1]
+UNIT = ROOT / "systemd" / "flightd.service"
 ANALYZE = shutil.which("systemd-analyze")
 needs_analyze = pytest.mark.skipif(
     ANALYZE is None,
@@ -60,6 +61,21 @@ def test_unit_has_the_required_service_settings():
     assert "PrivateNetwork" not in d  # MAVLink over UDP and Zenoh need the network
     assert "PrivateUsers" not in d  # would map dialout to nobody and lose the serial ports
     assert d["NoNewPrivileges"] == ["yes"] and d["ProtectSystem"] == ["strict"]
+
+
+def test_documentation_is_a_page_the_install_puts_beside_the_daemon():
+    """Documentation= names a file that ``pip install`` (pyproject's data-files) writes into
+    the venv ExecStart runs from, so ``systemctl help flightd`` opens it on the drone."""
+    tomllib = pytest.importorskip("tomllib")
+    d = directives(UNIT.read_text())
+    (doc,) = d["Documentation"]
+    venv = Path(d["ExecStart"][0].split()[0]).parents[1]
+    data_files = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "data-files"]
+    installed = {f"file://{venv / target / Path(src).name}": ROOT / src
+                 for target, srcs in data_files.items() for src in srcs}
+    assert doc in installed, (doc, sorted(installed))
+    assert installed[doc].is_file()
 
 
 @needs_analyze
