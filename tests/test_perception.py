@@ -369,7 +369,7 @@ def test_angles_a_hair_below_a_multiple_of_360_wrap_exactly():
 
 
 def test_empty_batch_gives_an_empty_observation():
-    # (the session-2 code raised numpy's reshape error on zero rows)
+    # (the per-scan reference, tests/perception_v0.py, raises numpy's reshape error here)
     obs = scan_to_observation(np.zeros((0, 360)), np.zeros((0, 360)), PerceptionConfig())
     assert obs.shape == (0, 360) and obs.dtype == np.float32
 
