@@ -10,7 +10,7 @@ through :class:`forestsim.vecenv.ForestVecEnv`, so resets are included in the ra
 
 Peer figures (the original code is not installed here): ≈ 1.8 k env-steps/s on one
 core with random actions and a median ``reset()`` of 0.13 s, measured on this machine
-type — ``shared/reference/original_sim.md`` ("Raw speed" and "reset()").
+type with the original simulator (github.com/vision-agh/python_drone_game_laser_scan).
 
 Two figures per row: the default **one thread** (what a PPO run gets: the learner has the
 other core), and **all cores** (``ForestVecEnv(threads=True)``: the compiled world loop
@@ -39,9 +39,9 @@ from forestsim.config import WorldConfig, realistic_sensor
 from forestsim.vecenv import ForestVecEnv
 from forestsim.world import BatchWorld
 
-ORIGINAL_STEPS_PER_S = 1796.0  # original_sim.md, random actions, quiet, median of 3 × 20 s
-ORIGINAL_RESET_S = 0.13  # original_sim.md, median over seeds 0–29, quiet
-ORIGINAL_WITH_POLICY = 993.0  # original_sim.md, whole loop with SB3 predict, quiet
+ORIGINAL_STEPS_PER_S = 1796.0  # the original simulator, random actions, quiet, median of 3 × 20 s
+ORIGINAL_RESET_S = 0.13  # the original simulator, median over seeds 0–29, quiet
+ORIGINAL_WITH_POLICY = 993.0  # the original simulator, whole loop with SB3 predict, quiet
 
 
 def with_policy(episodes: int) -> tuple[float, float, float]:
@@ -122,7 +122,7 @@ def main() -> None:
     print(f"load average at start: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} "
           "(other jobs, e.g. a PPO training run, lower these figures)")
     print(f"peer: original simulator ≈ {ORIGINAL_STEPS_PER_S:.0f} env-steps/s, reset "
-          f"{ORIGINAL_RESET_S * 1e3:.0f} ms (shared/reference/original_sim.md, one core)\n")
+          f"{ORIGINAL_RESET_S * 1e3:.0f} ms (the original simulator, one core)\n")
 
     base = WorldConfig()
     configs = [

@@ -1,11 +1,12 @@
 """Cost of ``flightd.perception.scan_to_observation`` (revolution → observation) on batches,
-stage by stage, against the session-2 implementation ("v0") measured in the same run.
+stage by stage, against the per-scan reference implementation ("reference") measured in
+the same run.
 
 Why: the daemon runs this once per revolution (10 Hz, one row), but ``forestsim`` runs
 the very same code on every simulated revolution of a batch of worlds: 10–64 rows per
 call, up to thousands of calls per second. The simulator's budget is ≈ 10 µs per row at
-64 rows, with a low fixed cost per call. The peer "v0 (session-2 implementation)" is the
-code as it was before the batch speed-up, frozen in ``tests/perception_v0.py`` (one
+64 rows, with a low fixed cost per call. The peer "reference" is the plain
+per-scan code, frozen in ``tests/perception_v0.py`` (one
 copy, shared with the tests); the two must agree bit for bit (checked here on the
 benchmark inputs as well, and by the hypothesis tests in ``tests/test_perception.py``).
 
@@ -45,7 +46,7 @@ from flightd.perception import (
     scan_to_observation,
 )
 
-# ----------------------------------------------------- v0 (session-2 implementation)
+# ----------------------------------------------------- the per-scan reference
 # the frozen copy the bit-identity tests use (tests/perception_v0.py), not a second one
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import perception_v0 as v0

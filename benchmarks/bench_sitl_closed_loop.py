@@ -17,7 +17,7 @@ revolution → MAVSDK latency from its ``--json`` summary.
 
     python benchmarks/bench_sitl_closed_loop.py                 # 50 forests, 30 m (≈ 40 min)
     python benchmarks/bench_sitl_closed_loop.py --n 3 --goal 15 # a quick look
-    python benchmarks/bench_sitl_closed_loop.py --policy /tmp/trained.onnx --json out.json
+    python benchmarks/bench_sitl_closed_loop.py --policy trained.onnx --json out.json
 
 Real time: each SITL flight takes as long as the flight (≈ goal / speed + 10 s start-up).
 """

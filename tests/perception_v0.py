@@ -1,4 +1,4 @@
-"""flightd.perception as it was in session 2, before the batch speed-up — frozen.
+"""The per-scan reference implementation of flightd.perception (one scan at a time) — frozen.
 
 The fast code must agree with it bit for bit (``tests/test_perception.py``), and
 ``benchmarks/bench_perception.py`` times it as its peer "v0". Copied verbatim, one copy
