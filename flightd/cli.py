@@ -118,8 +118,8 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(str(e), EXIT_USAGE)
     except AppError as e:
         return _fail(str(e), EXIT_RUNTIME)
-    except KeyboardInterrupt:
-        return EXIT_INTERRUPT
+    except KeyboardInterrupt:  # before the daemon's own handler was installed
+        return _fail("interrupted (Ctrl-C) while starting up", EXIT_INTERRUPT)
     except Exception as e:  # last resort: still one line, with the type for bug reports
         if args.log_level == "DEBUG":
             raise

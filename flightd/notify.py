@@ -6,9 +6,9 @@ to test with a fake socket. Outside systemd (no ``NOTIFY_SOCKET``, e.g. ``--dry-
 every call is a cheap no-op, so the daemon never needs to know how it was started.
 
 Usage in the daemon: ``ready()`` once the LiDAR, the policy and the vehicle link are up;
-``watchdog()`` from the event loop every :func:`watchdog_interval_s` seconds *only while the
-loop is healthy* (a stalled loop then gets the service restarted); ``status(text)`` for
-``systemctl status``; ``stopping()`` on shutdown.
+``watchdog()`` from the event loop at least every :func:`watchdog_interval_s` seconds (the
+daemon's ticker pings once a second) *only while the loop runs* (a stalled loop then gets
+the service restarted); ``status(text)`` for ``systemctl status``; ``stopping()`` on shutdown.
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ class Notifier:
         return self.notify(msg)
 
     def watchdog(self) -> bool:
-        """Ping the watchdog (call at :func:`watchdog_interval_s`, only while healthy)."""
+        """Ping the watchdog (at least every :func:`watchdog_interval_s`, from the event loop)."""
         return self.notify("WATCHDOG=1")
 
     def status(self, text: str) -> bool:
