@@ -1,10 +1,10 @@
-"""How well the privileged DAgger expert flies, myopic vs planned (``forestsim.expert``).
+"""How well the privileged DAgger expert flies, myopic vs planned (``forestsim.learn.expert``).
 
 Flies ``expert_actions`` itself (it knows the trees) through N held-out forests of the
 training world (``configs/ppo.yaml`` with the velocity input, shield off: the expert's own
 flying) and prints success at 30 m and the outcome counts, for the myopic expert (progress
 along +x, what DAgger uses) and the planned one (progress on the forest's cost-to-go map,
-``forestsim.planner``). No peers: the original simulator has no expert.
+``forestsim.learn.planner``). No peers: the original simulator has no expert.
 
     python benchmarks/bench_expert.py [--n 100] [--margin 0.5] [--horizon 2.0]
 """
@@ -18,10 +18,10 @@ import numpy as np
 
 
 def fly(n: int, margin: float, horizon: float, planned: bool, seed: int) -> dict:
-    from forestsim.env import EVAL_DOMAIN
-    from forestsim.expert import Planner, expert_actions
-    from forestsim.train import DEFAULT_CONFIG, TrainConfig
-    from forestsim.world import OUTCOMES, RUNNING, BatchWorld
+    from forestsim.learn.env import EVAL_DOMAIN
+    from forestsim.learn.expert import Planner, expert_actions
+    from forestsim.learn.train import DEFAULT_CONFIG, TrainConfig
+    from forestsim.sim.world import OUTCOMES, RUNNING, BatchWorld
 
     cfg = TrainConfig.load(DEFAULT_CONFIG, ["world.shield=null"]).world_config()
     w = BatchWorld(cfg, n)

@@ -6,7 +6,7 @@ With ``action_repeat=5`` one decision is 5 physics steps; both rates are printed
 Actions are uniform random in [-1, 1]² (like the original's measurement, which keeps
 the drone near the start) and, separately, "forward" (vx = 1 with random vy, so the
 drone flies into the forest, sees more trunks and ends episodes); episodes auto-reset
-through :class:`forestsim.vecenv.ForestVecEnv`, so resets are included in the rate.
+through :class:`forestsim.learn.vecenv.ForestVecEnv`, so resets are included in the rate.
 
 Peer figures (the original code is not installed here): ≈ 1.8 k env-steps/s on one
 core with random actions and a median ``reset()`` of 0.13 s, measured on this machine
@@ -35,9 +35,9 @@ import warnings
 import numpy as np
 
 from flightd.config import SHIPPED_POLICY
-from forestsim.config import WorldConfig, realistic_sensor
-from forestsim.vecenv import ForestVecEnv
-from forestsim.world import BatchWorld
+from forestsim.learn.vecenv import ForestVecEnv
+from forestsim.sim.config import WorldConfig, realistic_sensor
+from forestsim.sim.world import BatchWorld
 
 ORIGINAL_STEPS_PER_S = 1796.0  # the original simulator, random actions, quiet, median of 3 × 20 s
 ORIGINAL_RESET_S = 0.13  # the original simulator, median over seeds 0–29, quiet

@@ -13,7 +13,7 @@ benchmark inputs as well, and by the hypothesis tests in ``tests/test_perception
 Inputs: by default synthetic revolutions like the simulator's at the RPLIDAR's angular
 step (360 samples, angles in [0, 360) with a random phase and ±0.15° jitter, about 30 %
 zero distances: open-sky sectors plus 2 % random dropouts); ``--forestsim`` uses real
-revolutions from ``forestsim.world.BatchWorld`` with the realistic sensor instead.
+revolutions from ``forestsim.sim.world.BatchWorld`` with the realistic sensor instead.
 
 Stages: ``frames`` (``lidar_cw_to_body_ccw_deg``), ``bin_min``, ``fill_invalid``,
 ``normalise``, and ``total`` (the whole ``scan_to_observation``, which also does the
@@ -76,8 +76,8 @@ def forestsim_revolutions(rows: int) -> tuple[np.ndarray, np.ndarray]:
     """The revolutions of ``rows`` freshly reset forestsim worlds (realistic sensor)."""
     import dataclasses
 
-    from forestsim.config import WorldConfig, realistic_sensor
-    from forestsim.world import BatchWorld
+    from forestsim.sim.config import WorldConfig, realistic_sensor
+    from forestsim.sim.world import BatchWorld
 
     world = BatchWorld(dataclasses.replace(WorldConfig(), sensor=realistic_sensor()), rows)
     world.reset_envs(np.arange(rows), list(range(rows)))

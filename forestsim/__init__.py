@@ -9,6 +9,6 @@ try:  # registration only needs gymnasium; the env module loads lazily on make()
     import gymnasium as _gym
 
     if "forestsim/Forest-v0" not in _gym.registry:
-        _gym.register(id="forestsim/Forest-v0", entry_point="forestsim.env:ForestEnv")
+        _gym.register(id="forestsim/Forest-v0", entry_point="forestsim.learn.env:ForestEnv")
 except ImportError:  # pragma: no cover - the drone install has no gymnasium
     pass

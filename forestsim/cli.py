@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from flightd import overrides
-from forestsim.compiled import announce_compile
 from forestsim.runs import run_meta, world_for
+from forestsim.sim.compiled import announce_compile
 
 
 class UserError(Exception):
@@ -19,7 +19,7 @@ class UserError(Exception):
 
 
 def cmd_train(a: argparse.Namespace) -> int:
-    from forestsim.train import DEFAULT_CONFIG, TrainConfig, train
+    from forestsim.learn.train import DEFAULT_CONFIG, TrainConfig, train
 
     if a.resume:
         run = Path(a.resume)
@@ -50,8 +50,8 @@ def _fresh_run_dir(path: str, resumable: bool) -> Path:
 
 
 def cmd_imitate(a: argparse.Namespace) -> int:
-    from forestsim.imitation import ImitationConfig, imitate
-    from forestsim.train import DEFAULT_CONFIG, TrainConfig
+    from forestsim.learn.imitation import ImitationConfig, imitate
+    from forestsim.learn.train import DEFAULT_CONFIG, TrainConfig
 
     cfg = TrainConfig.load(a.config or DEFAULT_CONFIG, a.set)
     icfg = overrides.apply_to_dataclass(ImitationConfig(), a.imitation, flag="--imitation",
@@ -89,8 +89,8 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
 
 
 def cmd_export(a: argparse.Namespace) -> int:
-    from forestsim.export import export_onnx, max_abs_difference
-    from forestsim.train import TrainConfig
+    from forestsim.learn.export import export_onnx, max_abs_difference
+    from forestsim.learn.train import TrainConfig
 
     ckpts = [Path(c) for c in a.checkpoint]
     for c in ckpts:
@@ -116,7 +116,7 @@ def cmd_export(a: argparse.Namespace) -> int:
 
 def _reshield(a: argparse.Namespace, files: list[Path]) -> int:
     """``forestsim export POLICY.onnx --out NEW.onnx --shield-set ...``: one more shield."""
-    from forestsim.export import reshield_onnx
+    from forestsim.learn.export import reshield_onnx
 
     if len(files) != 1:
         raise UserError("an exported .onnx policy is re-shielded alone (one file, no .zip)")
@@ -127,17 +127,17 @@ def _reshield(a: argparse.Namespace, files: list[Path]) -> int:
 
 
 def _shield(a: argparse.Namespace):
-    from forestsim.shield import ShieldConfig
+    from forestsim.sim.shield import ShieldConfig
 
     return overrides.apply_to_dataclass(ShieldConfig(), a.shield_set, flag="--shield-set",
                                         what="shield parameter")
 
 
 def cmd_render(a: argparse.Namespace) -> int:
-    from forestsim.env import EVAL_DOMAIN
-    from forestsim.render import render_frame, save_flight_png, save_gif
+    from forestsim.learn.env import EVAL_DOMAIN
     from forestsim.runs import load_policy
-    from forestsim.world import OUTCOMES, RUNNING, BatchWorld
+    from forestsim.sim.render import render_frame, save_flight_png, save_gif
+    from forestsim.sim.world import OUTCOMES, RUNNING, BatchWorld
 
     world_cfg = world_for(a.policy, a.world or [], a.clean_sensor)
     act = load_policy(a.policy)
@@ -160,7 +160,7 @@ def cmd_render(a: argparse.Namespace) -> int:
         frames.append(render_frame(w, 0, np.array(path), dpi=60))
         save_gif(a.out, frames)
     else:
-        from forestsim.render import _rays
+        from forestsim.sim.render import _rays
 
         save_flight_png(a.out, xy, r, np.array(path), outcome, world_cfg.task.goal_x_m,
                         title=f"{Path(a.policy).name}: forest {a.seed}/{a.episode} — {outcome}, "
@@ -207,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "exported .onnx policy, to append one more shield (--shield-set)")
     x.add_argument("--out", required=True)
     x.add_argument("--shield", action="store_true",
-                   help="append the velocity shield (forestsim.shield) to the exported graph")
+                   help="append the velocity shield (forestsim.sim.shield) to the exported graph")
     x.add_argument("--shield-set", action="append", metavar="KEY=VALUE",
                    help="shield parameter (implies --shield), e.g. reaction_s=0.6")
     x.set_defaults(func=cmd_export)

@@ -20,10 +20,10 @@ from dataclasses import replace
 
 import numpy as np
 
-from forestsim.config import WorldConfig
-from forestsim.env import EVAL_DOMAIN
+from forestsim.learn.env import EVAL_DOMAIN
 from forestsim.runs import ActFn
-from forestsim.world import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, BatchWorld
+from forestsim.sim.config import WorldConfig
+from forestsim.sim.world import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, BatchWorld
 
 
 def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:

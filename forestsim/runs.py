@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from flightd import overrides
-from forestsim.config import SensorConfig, WorldConfig
+from forestsim.sim.config import SensorConfig, WorldConfig
 
 ActFn = Callable[[np.ndarray], np.ndarray]
 

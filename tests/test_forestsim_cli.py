@@ -170,7 +170,7 @@ def test_ctrl_c_in_train_saves_latest_zip_and_resume_continues(tmp_path):
 
 @pytest.mark.slow
 def test_a_cold_compile_cache_is_announced_once(tmp_path):
-    from forestsim.compiled import COMPILE_NOTICE
+    from forestsim.sim.compiled import COMPILE_NOTICE
 
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
     args = [sys.executable, "-m", "forestsim.cli", "evaluate", str(POLICY), "--episodes", "1"]

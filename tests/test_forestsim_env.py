@@ -1,4 +1,4 @@
-"""forestsim.env: Gymnasium registration and checkers, SB3 VecEnv conventions, seeding."""
+"""forestsim.learn.env: Gymnasium registration and checkers, SB3 VecEnv conventions, seeding."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 from stable_baselines3.common.vec_env import VecNormalize
 
 import forestsim  # noqa: F401  (registers forestsim/Forest-v0)
-from forestsim.config import WorldConfig, realistic_sensor
-from forestsim.env import ENV_ID, TRAIN_DOMAIN, ForestEnv
-from forestsim.vecenv import ForestVecEnv
-from forestsim.world import BatchWorld
+from forestsim.learn.env import ENV_ID, TRAIN_DOMAIN, ForestEnv
+from forestsim.learn.vecenv import ForestVecEnv
+from forestsim.sim.config import WorldConfig, realistic_sensor
+from forestsim.sim.world import BatchWorld
 
 REALISTIC = WorldConfig().with_(sensor=vars(realistic_sensor()))
 

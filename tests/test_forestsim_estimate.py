@@ -19,14 +19,14 @@ import numpy as np
 import pytest
 from testlib import place_trees as clear_forest
 
-from forestsim.config import (
+from forestsim.sim.config import (
     EstimateConfig,
     WorldConfig,
     estimate_from_dict,
     px4_estimate,
     realistic_sensor,
 )
-from forestsim.world import BatchWorld
+from forestsim.sim.world import BatchWorld
 
 CFG = WorldConfig(observe_velocity=True)
 DT = CFG.drone.dt_s

@@ -1,4 +1,4 @@
-"""forestsim.forest: the paper's forest constraints, checked over all trees of a world.
+"""forestsim.sim.forest: the paper's forest constraints, checked over all trees of a world.
 
 Counts per cell, radii, bark-to-bark gap across *all* pairs (including pairs that
 straddle a cell border), the clear zone around the start, trees inside the cell they are
@@ -15,9 +15,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.distance import pdist
 
-from forestsim import forest as forest_mod
-from forestsim.config import WorldConfig
-from forestsim.forest import (
+from forestsim.sim import forest as forest_mod
+from forestsim.sim.config import WorldConfig
+from forestsim.sim.forest import (
     HAVE_COMPILED_FOREST,
     PAD_XY,
     Forest,
@@ -25,7 +25,7 @@ from forestsim.forest import (
     generate_forest,
     generate_forest_reference,
 )
-from forestsim.world import BatchWorld
+from forestsim.sim.world import BatchWorld
 
 CFG = WorldConfig()
 
@@ -168,7 +168,7 @@ def sequential_reference(cfg: WorldConfig, seed: int) -> tuple[np.ndarray, np.nd
     n_cand = int(min(fc.max_tries, max(4 * target, 60)))
     u = rng.random((g.n_cells, n_cand, 3))
     kept: list[tuple[float, float, float]] = []
-    # cells in four passes of non-adjacent cells, as forestsim.forest documents
+    # cells in four passes of non-adjacent cells, as forestsim.sim.forest documents
     order = sorted(range(g.n_cells), key=lambda c: ((c // g.ny) % 2 * 2 + (c % g.ny) % 2, c))
     for c in order:
         ix, iy = divmod(c, g.ny)

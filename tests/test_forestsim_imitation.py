@@ -5,10 +5,10 @@ import json
 import numpy as np
 import onnx
 
-from forestsim.config import WorldConfig
-from forestsim.env import EVAL_DOMAIN
-from forestsim.expert import CANDIDATES, expert_actions
-from forestsim.world import COLLISION, RUNNING, BatchWorld
+from forestsim.learn.env import EVAL_DOMAIN
+from forestsim.learn.expert import CANDIDATES, expert_actions
+from forestsim.sim.config import WorldConfig
+from forestsim.sim.world import COLLISION, RUNNING, BatchWorld
 
 
 def test_expert_flies_forward_without_collisions():
@@ -39,9 +39,9 @@ def test_expert_stops_or_turns_for_a_trunk_dead_ahead():
 
 
 def test_dagger_round_trip_writes_a_student_that_exports(tmp_path):
-    from forestsim.export import export_onnx, max_abs_difference
-    from forestsim.imitation import ImitationConfig, imitate
-    from forestsim.train import DEFAULT_CONFIG, TrainConfig
+    from forestsim.learn.export import export_onnx, max_abs_difference
+    from forestsim.learn.imitation import ImitationConfig, imitate
+    from forestsim.learn.train import DEFAULT_CONFIG, TrainConfig
 
     tc = TrainConfig.load(DEFAULT_CONFIG, ["world.observe_velocity=true",
                                            "world.critic_state=true"])

@@ -10,7 +10,7 @@ import pytest
 
 from flightd.contract import PolicyContract
 from flightd.policy import Policy
-from forestsim.export import max_abs_difference
+from forestsim.learn.export import max_abs_difference
 
 TINY = [
     "total_timesteps=2048", "n_envs=4", "n_steps=128", "batch_size=256", "n_epochs=2",
@@ -89,10 +89,10 @@ def test_asymmetric_critic_actor_ignores_privileged_inputs(tmp_path):
     import torch
     from stable_baselines3 import PPO
 
-    from forestsim.config import WorldConfig
-    from forestsim.export import actor_module, export_onnx
-    from forestsim.networks import AsymmetricActorCriticPolicy
-    from forestsim.vecenv import ForestVecEnv
+    from forestsim.learn.export import actor_module, export_onnx
+    from forestsim.learn.networks import AsymmetricActorCriticPolicy
+    from forestsim.learn.vecenv import ForestVecEnv
+    from forestsim.sim.config import WorldConfig
 
     world = WorldConfig(observe_velocity=True, critic_state=True, action_repeat=5)
     venv = ForestVecEnv(2, world, seed=0)

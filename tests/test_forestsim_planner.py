@@ -1,4 +1,4 @@
-"""forestsim.planner (the expert's cost-to-go map), the planned expert, and the "px4"
+"""forestsim.learn.planner (the expert's cost-to-go map), the planned expert, and the "px4"
 vehicle model that mirrors flightd's command limiter followed by PX4's tracking lag."""
 
 from __future__ import annotations
@@ -8,11 +8,11 @@ import math
 import numpy as np
 
 from flightd.control import limit_acceleration, limit_speed
-from forestsim.config import DroneConfig, WorldConfig
-from forestsim.env import EVAL_DOMAIN
-from forestsim.expert import Planner, expert_actions
-from forestsim.planner import PlanConfig, clearance_grid, plan
-from forestsim.world import COLLISION, RUNNING, SUCCESS, BatchWorld
+from forestsim.learn.env import EVAL_DOMAIN
+from forestsim.learn.expert import Planner, expert_actions
+from forestsim.learn.planner import PlanConfig, clearance_grid, plan
+from forestsim.sim.config import DroneConfig, WorldConfig
+from forestsim.sim.world import COLLISION, RUNNING, SUCCESS, BatchWorld
 
 BODY = 0.2
 

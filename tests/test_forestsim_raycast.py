@@ -1,4 +1,4 @@
-"""forestsim.raycast: the interval-pruned cast equals brute force and a hand-written
+"""forestsim.sim.raycast: the interval-pruned cast equals brute force and a hand-written
 reference, at every angle (exactly 0/90/180/270° included), across the 0/360 seam, from
 origins touching or inside a trunk, beyond range, and inside the world with every sensor
 realism switch on (jitter, random phase, per-revolution timing, mounting error,
@@ -15,11 +15,11 @@ from hypothesis import strategies as st
 from testlib import place_trees
 
 from flightd.perception import PerceptionConfig
-from forestsim import kernel
-from forestsim.config import WorldConfig, realistic_sensor
-from forestsim.forest import PAD_XY
-from forestsim.raycast import HAVE_COMPILED_CAST, cast_brute, cast_intervals, cast_linear
-from forestsim.world import BatchWorld
+from forestsim.sim import kernel
+from forestsim.sim.config import WorldConfig, realistic_sensor
+from forestsim.sim.forest import PAD_XY
+from forestsim.sim.raycast import HAVE_COMPILED_CAST, cast_brute, cast_intervals, cast_linear
+from forestsim.sim.world import BatchWorld
 
 M = 360
 RES = 360.0 / M
@@ -191,7 +191,7 @@ def test_world_revolution_matches_hand_reference_in_sensor_convention():
 
 class CheckedWorld(BatchWorld):
     """A world that checks every revolution it takes (the compiled step's, in
-    ``forestsim.kernel``): recomputed from the state at that moment, its exact ranges must
+    ``forestsim.sim.kernel``): recomputed from the state at that moment, its exact ranges must
     equal brute force on the same rays *and* the numpy reference (``cast_intervals``), its
     sample origins must lie within the move radius, and the revolution the world reports
     must be those ranges through the sensor model."""
@@ -302,7 +302,7 @@ def test_mount_yaw_error_is_drawn_per_episode(mount):
 def test_bearing_approximation_is_within_the_cast_slack():
     """The compiled cast finds a trunk's beams from a polynomial atan2; the interval's slack
     must cover its error with room to spare, at every angle incl. the axes and octants."""
-    from forestsim.raycast import ANGLE_SLACK_DEG, _atan2_approx
+    from forestsim.sim.raycast import ANGLE_SLACK_DEG, _atan2_approx
 
     a = np.concatenate([np.linspace(-np.pi, np.pi, 200_001),
                         np.arange(-8, 9) * np.pi / 4])

@@ -1,4 +1,4 @@
-"""forestsim.shield: the velocity shield exported after the learned actor."""
+"""forestsim.sim.shield: the velocity shield exported after the learned actor."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from forestsim.shield import ShieldConfig, beam_units, shield_module, shield_numpy
+from forestsim.sim.shield import ShieldConfig, beam_units, shield_module, shield_numpy
 
 CFG = ShieldConfig()
 H = 8.0  # half range: obs = (r − 8) / 8
@@ -109,10 +109,10 @@ def test_exported_shielded_policy_matches_torch_and_records_its_parameters(tmp_p
     import onnxruntime as ort
     from stable_baselines3 import PPO
 
-    from forestsim.config import WorldConfig
-    from forestsim.export import export_onnx, max_abs_difference
-    from forestsim.vecenv import ForestVecEnv
-    from forestsim.world import BatchWorld
+    from forestsim.learn.export import export_onnx, max_abs_difference
+    from forestsim.learn.vecenv import ForestVecEnv
+    from forestsim.sim.config import WorldConfig
+    from forestsim.sim.world import BatchWorld
 
     world = WorldConfig(action_repeat=5, observe_velocity=True)
     model = PPO("MlpPolicy", ForestVecEnv(2, world, seed=0), device="cpu", seed=0)
@@ -146,9 +146,9 @@ def test_beam_units_follow_the_body_ccw_convention():
 
 @pytest.mark.parametrize("vehicle", ["paper", "px4"])
 def test_a_shielded_world_stops_short_of_a_trunk_the_agent_flies_straight_at(vehicle):
-    from forestsim.config import DroneConfig, WorldConfig
-    from forestsim.forest import PAD_XY
-    from forestsim.world import COLLISION, BatchWorld
+    from forestsim.sim.config import DroneConfig, WorldConfig
+    from forestsim.sim.forest import PAD_XY
+    from forestsim.sim.world import COLLISION, BatchWorld
 
     def fly(shield):
         cfg = WorldConfig(action_repeat=5, observe_velocity=True, shield=shield,
@@ -176,9 +176,9 @@ def test_exporting_a_shielded_training_run_moves_the_shield_into_the_graph(tmp_p
     import onnxruntime as ort
     from stable_baselines3 import PPO
 
-    from forestsim.config import WorldConfig
-    from forestsim.export import export_onnx
-    from forestsim.vecenv import ForestVecEnv
+    from forestsim.learn.export import export_onnx
+    from forestsim.learn.vecenv import ForestVecEnv
+    from forestsim.sim.config import WorldConfig
 
     world = WorldConfig(action_repeat=5, observe_velocity=True, shield=ShieldConfig())
     assert WorldConfig.from_dict(world.to_dict()) == world
@@ -207,7 +207,7 @@ def test_a_reshielded_onnx_policy_is_the_old_one_then_the_new_shield(tmp_path):
     import onnxruntime as ort
 
     from flightd.policy import Policy
-    from forestsim.export import reshield_onnx
+    from forestsim.learn.export import reshield_onnx
 
     src = "policies/forest_v2.onnx"
     cfg = ShieldConfig(standoff_m=0.4, repel_gain_per_s=2.0)

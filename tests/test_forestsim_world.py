@@ -1,6 +1,6 @@
-"""forestsim.world: kinematics (paper eqs. 1–3), rewards, termination, tunnelling, observation.
+"""forestsim.sim.world: kinematics (paper eqs. 1–3), rewards, termination, tunnelling, observation.
 
-Every expected value is computed here by hand from the paper / ``forestsim.config``'s
+Every expected value is computed here by hand from the paper / ``forestsim.sim.config``'s
 docstring, never by calling the code under test, so a wrong sign, a per-axis limit or a
 missing ½·a·dt² term fails a test. Worlds with hand-placed trees are built with
 :func:`testlib.place_trees`, which refreshes the per-revolution near-tree list the per-step
@@ -18,10 +18,10 @@ from hypothesis import strategies as st
 from testlib import place_trees
 
 import flightd.perception
-import forestsim.world
+import forestsim.sim.world
 from flightd.perception import scan_to_observation
-from forestsim.config import WorldConfig, realistic_sensor
-from forestsim.world import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, BatchWorld
+from forestsim.sim.config import WorldConfig, realistic_sensor
+from forestsim.sim.world import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, BatchWorld
 
 CFG = WorldConfig()
 DT = CFG.drone.dt_s
@@ -413,7 +413,7 @@ def test_no_tunnelling_at_max_speed_through_random_forests():
 
 # ----------------------------------------------------------------------------- observation
 def test_observation_is_flightd_perception_of_last_revolution():
-    assert forestsim.world.scan_to_observation is flightd.perception.scan_to_observation
+    assert forestsim.sim.world.scan_to_observation is flightd.perception.scan_to_observation
     cfg = CFG.with_(sensor=vars(realistic_sensor()))
     w = BatchWorld(cfg, 3)
     for i in range(3):
@@ -477,8 +477,8 @@ def test_rejects_too_fast_for_the_near_tree_list():
 
 
 def test_domain_randomised_lag_and_delay_are_per_episode_and_seeded():
-    from forestsim.config import DroneConfig, WorldConfig
-    from forestsim.world import BatchWorld
+    from forestsim.sim.config import DroneConfig, WorldConfig
+    from forestsim.sim.world import BatchWorld
 
     cfg = WorldConfig(drone=DroneConfig(velocity_tau_range_s=(0.1, 0.4), max_action_delay_steps=3),
                       action_repeat=5)
@@ -495,8 +495,8 @@ def test_domain_randomised_lag_and_delay_are_per_episode_and_seeded():
 
 
 def test_action_delay_holds_the_previous_command_for_the_delay():
-    from forestsim.config import DroneConfig, WorldConfig
-    from forestsim.world import BatchWorld
+    from forestsim.sim.config import DroneConfig, WorldConfig
+    from forestsim.sim.world import BatchWorld
 
     cfg = WorldConfig(drone=DroneConfig(max_action_delay_steps=5), action_repeat=5)
     w = BatchWorld(cfg, 1)
@@ -554,7 +554,7 @@ def test_range_noise_is_gaussian_with_the_configured_std_and_dropouts_at_their_r
     tails (Kolmogorov–Smirnov), and the dropout share ≈ dropout_prob."""
     from scipy import stats
 
-    from forestsim import kernel
+    from forestsim.sim import kernel
 
     std, drop = 0.05, 0.1
     cfg = CFG.with_(sensor={"noise_std_m": std, "dropout_prob": drop})
@@ -587,7 +587,7 @@ def test_normal_quantile_matches_scipy():
     exact quantile, centre and tails, and symmetric."""
     from scipy import stats
 
-    from forestsim import kernel
+    from forestsim.sim import kernel
 
     u = np.concatenate([np.linspace(1e-9, 1 - 1e-9, 20001), [2**-33, 0.02425, 0.5, 0.97575]])
     got = np.array([kernel.normal_quantile(float(x)) for x in u])

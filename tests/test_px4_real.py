@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from forestsim.config import WorldConfig
+from forestsim.sim.config import WorldConfig
 from forestsim.sitl.demo import Flight
 from forestsim.sitl.pilot import PilotPlan
 from forestsim.sitl.real_px4 import PX4_DIR_ENV, Px4SitlError, RealPX4, find_px4, instance_ports

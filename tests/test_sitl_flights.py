@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from forestsim.config import WorldConfig
+from forestsim.sim.config import WorldConfig
 from forestsim.sitl.demo import Flight
 from forestsim.sitl.pilot import PilotPlan
 from forestsim.sitl.world import SitlOptions

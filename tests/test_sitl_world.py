@@ -12,11 +12,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from forestsim.config import WorldConfig
-from forestsim.env import EVAL_DOMAIN
+from forestsim.learn.env import EVAL_DOMAIN
+from forestsim.sim.config import WorldConfig
+from forestsim.sim.world import BatchWorld
 from forestsim.sitl.pilot import PilotPlan
 from forestsim.sitl.world import SitlOptions, SitlWorld, WorldControl, forest_for
-from forestsim.world import BatchWorld
 
 
 def test_forest_is_the_evaluation_forest():

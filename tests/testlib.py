@@ -22,7 +22,7 @@ from flightd.replay import LASERSCAN
 
 if TYPE_CHECKING:
     from flightd.vehicle import Vehicle
-    from forestsim.world import BatchWorld
+    from forestsim.sim.world import BatchWorld
 
 __all__ = ["LASERSCAN", "TS", "free_tcp_port", "free_udp_port", "laserscan", "place_trees",
            "wait_for", "wait_state", "write_model", "zenoh_peer"]
@@ -137,7 +137,7 @@ def place_trees(
 ) -> None:
     """Replace world ``i``'s forest by ``trees`` (x, y, r), put the drone at ``pos`` with
     velocity ``vel`` and take a revolution there (refreshes obs and the near-tree list)."""
-    from forestsim.forest import PAD_XY
+    from forestsim.sim.forest import PAD_XY
 
     g = world.grid
     world.tree_xy[i] = PAD_XY

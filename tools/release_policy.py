@@ -4,7 +4,7 @@
         [--episodes 1000]
 
 Several checkpoints make an ensemble (the mean of their actions); ``--shield`` appends the
-velocity shield (``forestsim.shield``) to the exported graph.
+velocity shield (``forestsim.sim.shield``) to the exported graph.
 
 The model card's evaluation table is written by ``forestsim.modelcard`` from a fresh
 evaluation of the exported ONNX file, never by hand.

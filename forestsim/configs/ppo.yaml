@@ -1,6 +1,6 @@
 # PPO training of the shipped forest policy (forestsim train). Every key is a field of
-# forestsim.train.TrainConfig; override any with --set key=value (world.* reaches into
-# forestsim.config.WorldConfig, e.g. --set world.task.goal_x_m=48).
+# forestsim.learn.train.TrainConfig; override any with --set key=value (world.* reaches into
+# forestsim.sim.config.WorldConfig, e.g. --set world.task.goal_x_m=48).
 total_timesteps: 2000000   # agent decisions at 10 Hz, all envs together (≈ 20 min here)
 n_envs: 32
 n_steps: 128               # per env per update -> 4096 decisions per PPO update
@@ -29,7 +29,7 @@ tensorboard: false
 progress_bar: true
 world:
   action_repeat: 5         # one decision per LiDAR revolution (10 Hz), like the daemon
-  sensor:                  # RPLIDAR-like realism (forestsim.config.realistic_sensor)
+  sensor:                  # RPLIDAR-like realism (forestsim.sim.config.realistic_sensor)
     noise_std_m: 0.02
     dropout_prob: 0.02
     angle_jitter_deg: 0.3
@@ -39,7 +39,7 @@ world:
   drone:
     velocity_tau_s: 0.15   # PX4-like velocity tracking lag
   observe_velocity: true   # the measured body velocity as two extra inputs (PX4's estimate)
-  # Shielded PPO: actions pass the velocity shield (forestsim.shield) in the loop, and the
+  # Shielded PPO: actions pass the velocity shield (forestsim.sim.shield) in the loop, and the
   # export puts it in the ONNX graph. Without it PPO reached only 20-30 % in 0.8 M
   # decisions; with it 92.3 % over 1000 held-out forests after 2 M decisions (20 min).
   shield: {}

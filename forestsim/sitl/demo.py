@@ -333,7 +333,7 @@ def fly(opts: SitlOptions, plan: PilotPlan | None = None, *, telemetry: bool | s
                               daemon_summary=f.daemon.summary(), daemon_exit=f.daemon.poll(),
                               latency_ms=lat)
         if render:
-            from forestsim.render import save_flight_png
+            from forestsim.sim.render import save_flight_png
 
             o = f.opts
             save_flight_png(render, f.world.trees_xy, f.world.trees_r, f.world.path_xy(),

@@ -7,7 +7,7 @@ evaluated on. This module is that "something"; nothing in flightd knows it is a 
 
 Pieces (all in one process, three light threads):
 
-* **forest** — ``forestsim.forest.generate_forest`` with the held-out evaluation seeds: forest
+* **forest** — ``forestsim.sim.forest.generate_forest`` with the held-out evaluation seeds: forest
   ``k`` of seed ``S`` comes from ``SeedSequence([EVAL_DOMAIN, S, k])``, split exactly as
   ``BatchWorld.reset_env`` splits it, and generated with the grid ``forestsim.evaluate``
   uses (goal ``max(48 m, goal)``) — so flight ``k`` here is forest ``k`` of
@@ -15,7 +15,7 @@ Pieces (all in one process, three light threads):
 * **vehicle** — :class:`ForestPX4`, a :class:`forestsim.sitl.px4.VirtualPX4` (PX4 modes,
   offboard rules, first-order velocity lag, scripted pilot) that can also crash.
 * **LiDAR** — ``rplidar_driver.emulator.Emulator`` on a pty; its ``range_fn`` casts every
-  sample exactly (``forestsim.raycast.cast_brute``) from the vehicle's pose *at the moment
+  sample exactly (``forestsim.sim.raycast.cast_brute``) from the vehicle's pose *at the moment
   the sample is generated*, so a revolution is swept along the flight like a real one.
 * **referee** — a 50 Hz loop: swept-disc collision (drone radius
   ``DroneConfig.drone_radius_m``), clearance, goal, out-of-bounds, timeout, the flight path.
@@ -54,9 +54,9 @@ from typing import Any
 import numpy as np
 
 from flightd.frames import lidar_cw_to_body_ccw_deg
-from forestsim.config import WorldConfig
-from forestsim.forest import generate_forest
-from forestsim.raycast import cast_brute
+from forestsim.sim.config import WorldConfig
+from forestsim.sim.forest import generate_forest
+from forestsim.sim.raycast import cast_brute
 from forestsim.sitl.px4 import VirtualPX4
 from rplidar_driver.emulator import PERSONALITIES, Emulator, Faults
 
@@ -89,7 +89,7 @@ def forest_for(cfg: WorldConfig, seed: int, episode: int) -> tuple[np.ndarray, n
     ``episode``: the same seed split as ``BatchWorld.reset_env`` and the same grid (evaluate
     runs every flight to at least 48 m, and the grid depends on the goal).
     """
-    from forestsim.env import EVAL_DOMAIN
+    from forestsim.learn.env import EVAL_DOMAIN
 
     run_cfg = replace(cfg, task=replace(cfg.task, goal_x_m=max(48.0, cfg.task.goal_x_m)))
     forest_ss, _noise_ss = np.random.SeedSequence([EVAL_DOMAIN, int(seed), int(episode)]).spawn(2)

@@ -1,4 +1,4 @@
-"""The compiled inner loops of :class:`forestsim.world.BatchWorld`: physics and revolutions.
+"""The compiled inner loops of :class:`forestsim.sim.world.BatchWorld`: physics and revolutions.
 
 Why compiled: a batch of 64 worlds is small arrays, so a numpy formulation pays for its
 ~100 array calls per physics step and ~60 per revolution, not for arithmetic. One loop
@@ -6,11 +6,11 @@ over the worlds, compiled by numba (``sim`` extra), does the same arithmetic wit
 per-call cost — and lets a revolution's random draws, sample origins, ray cast and range
 noise happen in one pass per world instead of in (S, M, 5) temporaries.
 
-What stays numpy, outside: clipping and shielding the actions (``forestsim.shield``), and
+What stays numpy, outside: clipping and shielding the actions (``forestsim.sim.shield``), and
 the revolution → observation step, which is ``flightd.perception`` — the code the drone
 runs — applied once per ``BatchWorld.step`` to every revolution the step produced.
 
-Physics per world and physics step (paper eqs. 1–3, forestsim.config's documented fixes):
+Physics per world and physics step (paper eqs. 1–3, forestsim.sim.config's documented fixes):
 vehicle model, swept-disc collision against the world's near trees, the four reward
 components, termination, and a revolution every ``steps_per_scan`` steps. Worlds are
 independent, so the world loop is a ``prange`` (used in parallel only when the caller asks
@@ -44,7 +44,7 @@ except ImportError as exc:  # pragma: no cover - numba is in the sim extra
     raise ImportError("forestsim needs numba (pip install -e '.[sim]')") from exc
 
 from flightd.control import lag_alpha
-from forestsim.raycast import _cast_world
+from forestsim.sim.raycast import _cast_world
 
 RUNNING, SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3, 4
 K_NEAR = 16  # trees kept per world for the per-step collision test
@@ -128,7 +128,7 @@ class State(NamedTuple):
 
 
 class Estimate(NamedTuple):
-    """The flight controller's estimate errors (``forestsim.config.EstimateConfig``): their
+    """The flight controller's estimate errors (``forestsim.sim.config.EstimateConfig``): their
     scalars and the batch's arrays. When they are off the physics loop gets ``None``
     instead and is compiled without them (``est is not None`` is decided at compile time),
     so they cost nothing — not even the call's unboxing of these arrays."""

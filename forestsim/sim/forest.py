@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from forestsim.config import WorldConfig
+from forestsim.sim.config import WorldConfig
 
 PAD_XY = 1.0e6  # padding trees sit far away with zero radius: never hit, never near
 

@@ -1,6 +1,6 @@
 """A global cost-to-go map of one forest, for the privileged expert.
 
-Why: a short-horizon expert (``forestsim.expert`` without a plan) only sees two seconds
+Why: a short-horizon expert (``forestsim.learn.expert`` without a plan) only sees two seconds
 ahead. In a dense patch every forward command looks unsafe and it hovers until the
 episode times out (``benchmarks/bench_expert.py``: 76 % success, every failure a
 timeout, over 100 held-out forests; the planned expert 100 %), and the students

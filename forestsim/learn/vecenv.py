@@ -1,4 +1,4 @@
-"""stable-baselines3's ``VecEnv`` over :class:`forestsim.world.BatchWorld`: N worlds stepped
+"""stable-baselines3's ``VecEnv`` over :class:`forestsim.sim.world.BatchWorld`: N worlds stepped
 in one numpy batch, with auto-reset (``terminal_observation`` and ``TimeLimit.truncated``
 in ``infos`` as SB3 expects) and per-episode ``episode`` stats like ``VecMonitor``."""
 
@@ -9,8 +9,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from forestsim.config import WorldConfig
-from forestsim.env import (
+from forestsim.learn.env import (
     ACTION_SPACE,
     TRAIN_DOMAIN,
     as_config,
@@ -18,7 +17,8 @@ from forestsim.env import (
     episode_info,
     observation_space,
 )
-from forestsim.world import RUNNING, BatchWorld
+from forestsim.sim.config import WorldConfig
+from forestsim.sim.world import RUNNING, BatchWorld
 
 
 class ForestVecEnv(VecEnv):

@@ -15,7 +15,7 @@ def cache_is_cold() -> bool:
     try:
         from numba.core.caching import FunctionCache
 
-        from forestsim import kernel
+        from forestsim.sim import kernel
 
         for fn in (kernel.advance, kernel.scan_worlds):
             cache = fn._cache

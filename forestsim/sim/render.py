@@ -17,7 +17,7 @@ from matplotlib.collections import LineCollection, PatchCollection
 from matplotlib.patches import Circle
 
 from flightd.perception import PerceptionConfig
-from forestsim.world import OUTCOMES, BatchWorld
+from forestsim.sim.world import OUTCOMES, BatchWorld
 
 OUTCOME_COLOURS = {"success": "tab:green", "collision": "tab:red", "out_of_bounds": "tab:orange",
                    "timeout": "tab:purple", "running": "tab:blue", "aborted": "tab:gray"}

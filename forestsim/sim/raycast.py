@@ -117,7 +117,7 @@ def cast_intervals(
 # The same interval-pruned cast, compiled (numba, part of the ``sim`` extra). Why: the
 # numpy version spends most of its time building (tree, beam) pair arrays; a compiled loop
 # walks each tree's beams in place. Same answer (tests compare both with brute force); the
-# numpy version stays the reference. The simulator's step (forestsim.kernel) needs numba.
+# numpy version stays the reference. The simulator's step (forestsim.sim.kernel) needs numba.
 try:
     import numba as _numba
 except ImportError:  # pragma: no cover - numba is in the sim extra
@@ -180,7 +180,7 @@ def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_d
     ``M`` samples (unit vectors ``ux``/``uy``, origins ``ox``/``oy`` when ``use_origins``
     else the point ``mx, my``). Writes ranges into ``out`` (M,), ``inf`` where nothing
     within ``range_max`` is hit. Shared by :func:`cast_linear` and the simulator's
-    compiled step (forestsim.kernel).
+    compiled step (forestsim.sim.kernel).
 
     Two passes: every tree's beam interval in a branch-free loop the compiler vectorises
     (most trees are out of range, and atan2 / asin are replaced by cheap bounds), then the

@@ -2,7 +2,7 @@
 
 The exported graph is ``obs (B, n_beams) float32 → action (B, 2) float32``: the policy
 MLP and action head (the Gaussian's mean), clipped to the action box [−1, 1], then —
-with ``--shield`` — the velocity shield of :mod:`forestsim.shield`: the action the drone
+with ``--shield`` — the velocity shield of :mod:`forestsim.sim.shield`: the action the drone
 flies. The policy contract (:class:`flightd.contract.PolicyContract`) is written into the
 model's ``metadata_props``, plus the full world and training configuration as JSON under
 ``forestsim.world`` / ``forestsim.train`` (and the shield under ``forestsim.shield``) for
@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from flightd.contract import PolicyContract
-from forestsim.config import WorldConfig
-from forestsim.shield import ShieldConfig, shield_module
+from forestsim.sim.config import WorldConfig
+from forestsim.sim.shield import ShieldConfig, shield_module
 
 
 def contract_for(world: WorldConfig, *, commit: str, seed: int, steps: int,
@@ -118,7 +118,7 @@ def load_actor(model_path: str | Path | list) -> tuple[Any, list[Any], int]:
 
 
 def with_shield(actor: Any, shield: ShieldConfig | None, world: WorldConfig, n_beams: int):
-    """The actor, followed by the velocity shield (:mod:`forestsim.shield`) if one is given."""
+    """The actor, followed by the velocity shield (:mod:`forestsim.sim.shield`) if one is given."""
     if shield is None:
         return actor
     return shield_module(actor, shield, n_beams, world.sensor.range_max_m / 2,

@@ -28,10 +28,10 @@ import numpy as np
 import yaml
 
 from flightd import overrides
-from forestsim.config import WorldConfig
 from forestsim.runs import pad_for_model, world_from_dict
+from forestsim.sim.config import WorldConfig
 
-DEFAULT_CONFIG = Path(__file__).with_name("configs") / "ppo.yaml"
+DEFAULT_CONFIG = Path(__file__).parents[1] / "configs" / "ppo.yaml"
 
 
 @dataclass
@@ -117,7 +117,7 @@ def git_commit() -> str:
 def policy_class(cfg: TrainConfig) -> Any:
     """SB3's MlpPolicy, or the asymmetric actor-critic when the critic gets extra state."""
     if cfg.world_config().critic_state:
-        from forestsim.networks import AsymmetricActorCriticPolicy
+        from forestsim.learn.networks import AsymmetricActorCriticPolicy
 
         return AsymmetricActorCriticPolicy
     return "MlpPolicy"
@@ -132,13 +132,13 @@ def policy_kwargs(cfg: TrainConfig) -> dict[str, Any]:
         "activation_fn": act, "log_std_init": cfg.log_std_init,
     }
     if cfg.world_config().critic_state:
-        from forestsim.world import BatchWorld
+        from forestsim.sim.world import BatchWorld
 
         if cfg.features != "mlp":
             raise ValueError("critic_state needs features='mlp'")
         kw["n_privileged"] = BatchWorld.N_CRITIC
     if cfg.features == "cnn":
-        from forestsim.networks import ScanCNN
+        from forestsim.learn.networks import ScanCNN
 
         kw["features_extractor_class"] = ScanCNN
         kw["features_extractor_kwargs"] = {"n_beams": 360}
@@ -160,7 +160,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
     from stable_baselines3.common.vec_env import VecNormalize
 
     from forestsim.evaluate import evaluate
-    from forestsim.vecenv import ForestVecEnv
+    from forestsim.learn.vecenv import ForestVecEnv
 
     torch.set_num_threads(cfg.torch_threads)
     world_cfg = cfg.world_config()

@@ -1,6 +1,6 @@
-"""The Gymnasium environment over :class:`forestsim.world.BatchWorld`:
+"""The Gymnasium environment over :class:`forestsim.sim.world.BatchWorld`:
 ``gymnasium.make("forestsim/Forest-v0", config=...)`` — one world, Gymnasium API, no
-stable-baselines3 needed (its batched ``VecEnv`` is :class:`forestsim.vecenv.ForestVecEnv`).
+stable-baselines3 needed (its batched ``VecEnv`` is :class:`forestsim.learn.vecenv.ForestVecEnv`).
 
 Seeds: every forest is drawn from a ``SeedSequence`` whose first word names its domain
 (:data:`TRAIN_DOMAIN` for training, :data:`EVAL_DOMAIN` for evaluation), so evaluation
@@ -15,8 +15,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from forestsim.config import WorldConfig
-from forestsim.world import OUTCOMES, BatchWorld
+from forestsim.sim.config import WorldConfig
+from forestsim.sim.world import OUTCOMES, BatchWorld
 
 TRAIN_DOMAIN = 0x7EA1
 EVAL_DOMAIN = 0xE7A1
@@ -89,7 +89,7 @@ class ForestEnv(gym.Env):
     ``task.max_time_s``. ``info["outcome"]`` names which.
 
     ## Arguments
-    ``config``: a :class:`forestsim.config.WorldConfig`, or a dict for
+    ``config``: a :class:`forestsim.sim.config.WorldConfig`, or a dict for
     :meth:`WorldConfig.from_dict`, or None for the defaults. ``render_mode``:
     ``"rgb_array"`` or None. ``reset(options={"forest_seed": s})`` flies a chosen forest.
     """
@@ -122,6 +122,6 @@ class ForestEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        from forestsim.render import render_frame
+        from forestsim.sim.render import render_frame
 
         return render_frame(self.world, 0, np.array(self._path))

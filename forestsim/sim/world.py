@@ -7,7 +7,7 @@ LiDAR revolution every ``scan_period_s``. The revolution is produced the way the
 sensor produces it — clockwise sensor angles, metres, 0 for "no return" — and turned
 into the observation by ``flightd.perception``, the same code the daemon flies with.
 The per-world loops (physics, collisions, rewards, revolutions) are compiled:
-:mod:`forestsim.kernel`; this class owns the arrays, resets and the numpy edges.
+:mod:`forestsim.sim.kernel`; this class owns the arrays, resets and the numpy edges.
 
 The drone keeps its heading along +x (the paper's drone does not yaw), so the body
 frame (REP 103 FLU) and the world frame coincide; actions are body (vx, vy). With
@@ -24,10 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from flightd.perception import PerceptionConfig, scan_to_observation
-from forestsim import kernel
-from forestsim.config import WorldConfig
-from forestsim.forest import PAD_XY, GridSpec, generate_forest
-from forestsim.kernel import (
+from forestsim.sim import kernel
+from forestsim.sim.config import WorldConfig
+from forestsim.sim.forest import PAD_XY, GridSpec, generate_forest
+from forestsim.sim.kernel import (
     COLLISION,
     K_NEAR,
     OUT_OF_BOUNDS,
@@ -35,7 +35,7 @@ from forestsim.kernel import (
     SUCCESS,
     TIMEOUT,
 )
-from forestsim.shield import shield_numpy
+from forestsim.sim.shield import shield_numpy
 
 OUTCOMES = {RUNNING: "running", SUCCESS: "success", COLLISION: "collision",
             OUT_OF_BOUNDS: "out_of_bounds", TIMEOUT: "timeout"}

@@ -38,7 +38,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from flightd.perception import PerceptionConfig
-from forestsim.shield import ShieldConfig
+from forestsim.sim.shield import ShieldConfig
 
 
 @dataclass(frozen=True)
@@ -167,11 +167,11 @@ class WorldConfig:
     observe_velocity: bool = False
     # Training only: give the *critic* the state the scan cannot show — progress along the
     # course, lateral offset (the −0.1·|y| term) and elapsed time — appended after the
-    # actor's inputs. The actor never sees them (forestsim.networks masks them out) and the
+    # actor's inputs. The actor never sees them (forestsim.learn.networks masks them out) and the
     # exported policy does not take them: an asymmetric actor-critic.
     critic_state: bool = False
     # Shielded training (Alshiekh et al., "Safe RL via shielding"): every action passes the
-    # velocity shield (forestsim.shield) before the vehicle sees it, so the agent learns
+    # velocity shield (forestsim.sim.shield) before the vehicle sees it, so the agent learns
     # with the layer it will fly with. Exporting such a run puts the shield in the ONNX
     # graph (and takes it out of the world written into the metadata, so an evaluation of
     # the file does not apply it twice).

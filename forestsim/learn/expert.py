@@ -2,7 +2,7 @@
 
 Why: PPO from scratch learns this task slowly (a memoryless MLP on a 360-beam scan with
 sluggish dynamics needs millions of decisions). A teacher that flies well, used for
-DAgger (``forestsim.imitation``), gives the student a dense, supervised signal, after
+DAgger (``forestsim.learn.imitation``), gives the student a dense, supervised signal, after
 which PPO fine-tunes on the paper's reward. The expert is never exported or flown; it
 only labels states.
 
@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from forestsim.planner import CostMap, PlanConfig, plan
-from forestsim.world import BatchWorld
+from forestsim.learn.planner import CostMap, PlanConfig, plan
+from forestsim.sim.world import BatchWorld
 
 
 def candidate_commands(n_dirs: int = 19, speeds: tuple[float, ...] = (0.35, 0.7, 1.0),
@@ -33,7 +33,7 @@ CANDIDATES = candidate_commands()
 
 
 class Planner:
-    """Cost-to-go maps (:mod:`forestsim.planner`) of the forests a batch is flying, made
+    """Cost-to-go maps (:mod:`forestsim.learn.planner`) of the forests a batch is flying, made
     once per episode: a world gets a new map when its forest changed."""
 
     def __init__(self, cfg: PlanConfig | None = None) -> None:

@@ -6,7 +6,7 @@ Read top to bottom:
    the student *is* a PPO policy: ``forestsim train --set init_from=...`` fine-tunes it
    and ``forestsim export`` exports it unchanged.
 2. Each round, fly ``n_envs`` training forests; at every decision the expert
-   (:mod:`forestsim.expert`, which knows the trees) labels the state, and the drone flies
+   (:mod:`forestsim.learn.expert`, which knows the trees) labels the state, and the drone flies
    the expert's command with probability ``beta`` (1 in round 0, halving each round) and
    the student's otherwise — DAgger, so the student learns to recover from its own
    mistakes, not just to imitate perfect flights.
@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from forestsim.learn.train import TrainConfig, git_commit
 from forestsim.runs import pad_for_model
-from forestsim.train import TrainConfig, git_commit
 
 
 @dataclass
@@ -58,12 +58,12 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
     import torch
     from stable_baselines3 import PPO
 
-    from forestsim.env import TRAIN_DOMAIN, env_observation
     from forestsim.evaluate import evaluate
-    from forestsim.expert import Planner, expert_actions
-    from forestsim.train import actor_parameters, policy_class, policy_kwargs
-    from forestsim.vecenv import ForestVecEnv
-    from forestsim.world import RUNNING
+    from forestsim.learn.env import TRAIN_DOMAIN, env_observation
+    from forestsim.learn.expert import Planner, expert_actions
+    from forestsim.learn.train import actor_parameters, policy_class, policy_kwargs
+    from forestsim.learn.vecenv import ForestVecEnv
+    from forestsim.sim.world import RUNNING
 
     torch.set_num_threads(train_cfg.torch_threads)
     run = Path(run_dir)
