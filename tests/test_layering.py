@@ -38,9 +38,13 @@ def _imports() -> dict[str, set[str]]:
     return edges
 
 
+def _within(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
+
+
 def _crossing(src: str, dst: str) -> list[tuple[str, str]]:
     return sorted((a, b) for a, bs in _imports().items() for b in bs
-                  if (a == src or a.startswith(src + ".")) and (b == dst or b.startswith(dst + ".")))
+                  if _within(a, src) and _within(b, dst))
 
 
 def test_the_layers_point_one_way():
@@ -62,9 +66,9 @@ def test_no_module_imports_in_a_circle():
             if m.startswith(n + "."):
                 continue  # a module importing its own package's __init__
             if n in path:
-                cycles.append(path[path.index(n):] + [n])
+                cycles.append([*path[path.index(n):], n])
             elif n not in done:
-                visit(n, path + [n])
+                visit(n, [*path, n])
         done.add(m)
 
     for m in sorted(edges):
