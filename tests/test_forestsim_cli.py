@@ -26,7 +26,9 @@ def forestsim(*args, timeout=300):
 
 
 def one_error_line(out) -> str:
-    lines = out.stderr.strip().splitlines()
+    # the one-time compile notice of a cold numba cache is not part of the error
+    lines = [ln for ln in out.stderr.strip().splitlines()
+             if not ln.startswith("forestsim: compiling the simulator")]
     assert out.returncode == 2, out.stderr[-2000:]
     assert len(lines) == 1 and lines[0].startswith("forestsim: error: "), out.stderr[-2000:]
     return lines[0]
@@ -142,6 +144,7 @@ def _interrupt_after(args, ready: str, wait_s: float, timeout_s: float = 240):
 
 @pytest.mark.slow
 def test_ctrl_c_in_evaluate_prints_the_episodes_flown_so_far():
+    assert forestsim("evaluate", str(POLICY), "--episodes", "1").returncode == 0  # compiled
     rc, out, err = _interrupt_after(["evaluate", str(POLICY), "--episodes", "100000",
                                      "--batch", "4", "--json"], "evaluating", 12.0)
     assert rc == 130, err[-2000:]
