@@ -6,7 +6,7 @@ Why: the daemon runs this once per revolution (10 Hz, one row), but ``forestsim`
 the very same code on every simulated revolution of a batch of worlds: 10–64 rows per
 call, up to thousands of calls per second. The simulator's budget is ≈ 10 µs per row at
 64 rows, with a low fixed cost per call. The peer "reference" is the plain
-per-scan code, frozen in ``tests/perception_v0.py`` (one
+per-scan code, frozen in ``tests/perception_reference.py`` (one
 copy, shared with the tests); the two must agree bit for bit (checked here on the
 benchmark inputs as well, and by the hypothesis tests in ``tests/test_perception.py``).
 
@@ -18,7 +18,7 @@ revolutions from ``forestsim.sim.world.BatchWorld`` with the realistic sensor in
 Stages: ``frames`` (``lidar_cw_to_body_ccw_deg``), ``bin_min``, ``fill_invalid``,
 ``normalise``, and ``total`` (the whole ``scan_to_observation``, which also does the
 validity mask and range clipping). Timing: best of ``--repeat`` rounds of a loop of
-≈ ``--round-ms`` each, new and v0 interleaved, so a noisy neighbour hurts both alike.
+≈ ``--round-ms`` each, new and reference interleaved, so a noisy neighbour hurts both alike.
 
 Run: ``python benchmarks/bench_perception.py [--rows 1 16 64] [--repeat 5] [--forestsim]``.
 Takes a few seconds. The machine is shared: the figures are a best case, the ratio is
@@ -47,9 +47,9 @@ from flightd.perception import (
 )
 
 # ----------------------------------------------------- the per-scan reference
-# the frozen copy the bit-identity tests use (tests/perception_v0.py), not a second one
+# the frozen copy the bit-identity tests use (tests/perception_reference.py), not a second one
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-import perception_v0 as v0
+import perception_reference as ref
 
 # ------------------------------------------------------------------------------ inputs
 
@@ -121,28 +121,28 @@ def minor_faults_per_call(fn: Callable[[], object], calls: int = 50) -> float:
 
 
 def stages(angle: np.ndarray, dist: np.ndarray, cfg: PerceptionConfig):
-    """(name, new, v0) callables per stage, on the intermediate arrays of this input."""
-    body = v0.lidar_cw_to_body_ccw_deg(angle, cfg.mount_yaw_deg, cfg.upside_down)
+    """(name, new, reference) callables per stage, on the intermediate arrays of this input."""
+    body = ref.lidar_cw_to_body_ccw_deg(angle, cfg.mount_yaw_deg, cfg.upside_down)
     valid = np.isfinite(dist) & (dist > 0.0)
     if cfg.blanked_sectors_deg:
-        valid &= ~v0.in_sectors(body, cfg.blanked_sectors_deg)
+        valid &= ~ref.in_sectors(body, cfg.blanked_sectors_deg)
     clipped = np.clip(np.where(valid, dist, 0.0), cfg.range_min_m, cfg.range_max_m)
-    binned = v0.bin_min(body, clipped, valid, cfg.n_beams)
+    binned = ref.bin_min(body, clipped, valid, cfg.n_beams)
     always = (in_sectors(np.arange(cfg.n_beams) * cfg.beam_width_deg, cfg.blanked_sectors_deg)
               if cfg.blanked_sectors_deg else None)
-    ranges = v0.fill_invalid(binned, cfg.range_max_m, cfg.max_fill_gap_beams, always)
+    ranges = ref.fill_invalid(binned, cfg.range_max_m, cfg.max_fill_gap_beams, always)
     m, u, g, r = cfg.mount_yaw_deg, cfg.upside_down, cfg.max_fill_gap_beams, cfg.range_max_m
     n = cfg.n_beams
     return [
         ("frames", lambda: lidar_cw_to_body_ccw_deg(angle, m, u),
-         lambda: v0.lidar_cw_to_body_ccw_deg(angle, m, u)),
+         lambda: ref.lidar_cw_to_body_ccw_deg(angle, m, u)),
         ("bin_min", lambda: bin_min(body, clipped, valid, n),
-         lambda: v0.bin_min(body, clipped, valid, n)),
+         lambda: ref.bin_min(body, clipped, valid, n)),
         ("fill_invalid", lambda: fill_invalid(binned, r, g, always),
-         lambda: v0.fill_invalid(binned, r, g, always)),
-        ("normalise", lambda: normalise(ranges, r), lambda: v0.normalise(ranges, r)),
+         lambda: ref.fill_invalid(binned, r, g, always)),
+        ("normalise", lambda: normalise(ranges, r), lambda: ref.normalise(ranges, r)),
         ("total", lambda: scan_to_observation(angle, dist, cfg),
-         lambda: v0.scan_to_observation(angle, dist, cfg)),
+         lambda: ref.scan_to_observation(angle, dist, cfg)),
     ]
 
 
@@ -161,16 +161,16 @@ def main() -> int:
     print(f"scan_to_observation, {args.beams} beams, {src} revolutions; best of "
           f"{args.repeat} rounds; numpy {np.__version__}")
     print(f"{'rows':>4}  {'stage':<13}{'new µs/call':>12}{'µs/row':>9}"
-          f"{'v0 µs/call':>12}{'µs/row':>9}{'v0/new':>8}")
+          f"{'ref µs/call':>12}{'µs/row':>9}{'ref/new':>8}")
     for rows in args.rows:
         if args.forestsim:
             angle, dist = forestsim_revolutions(rows)
         else:  # the first rows of one batch: the smaller batches are typical too
             angle, dist = synthetic_revolutions(max(rows, 64), args.samples, seed=0)
             angle, dist = angle[:rows], dist[:rows]
-        new, old = scan_to_observation(angle, dist, cfg), v0.scan_to_observation(angle, dist, cfg)
+        new, old = scan_to_observation(angle, dist, cfg), ref.scan_to_observation(angle, dist, cfg)
         if new.dtype != old.dtype or not np.array_equal(new.view(np.int32), old.view(np.int32)):
-            print(f"  {rows} rows: new and v0 observations DIFFER", file=sys.stderr)
+            print(f"  {rows} rows: new and reference observations DIFFER", file=sys.stderr)
             return 1
         zeros = float(np.mean(dist == 0.0))
         for name, f_new, f_old in stages(angle, dist, cfg):
@@ -178,9 +178,9 @@ def main() -> int:
             print(f"{rows:>4}  {name:<13}{t_new:12.1f}{t_new / rows:9.2f}"
                   f"{t_old:12.1f}{t_old / rows:9.2f}{t_old / t_new:7.1f}x")
         faults = [minor_faults_per_call(lambda f=f, a=angle, d=dist: f(a, d, cfg))
-                  for f in (scan_to_observation, v0.scan_to_observation)]
-        print(f"      ({zeros:.0%} zero distances; observations identical to v0; minor page "
-              f"faults per call: new {faults[0]:.0f}, v0 {faults[1]:.0f})")
+                  for f in (scan_to_observation, ref.scan_to_observation)]
+        print(f"      ({zeros:.0%} zero distances; observations identical to the reference; "
+              f"minor page faults per call: new {faults[0]:.0f}, reference {faults[1]:.0f})")
     return 0
 
 

@@ -22,7 +22,7 @@ All functions accept a leading batch dimension: ``(..., samples)`` → ``(..., n
 
 Speed: the simulator calls this on batches of revolutions thousands of times a second, so
 the batch path avoids per-row Python work, ``np.mod`` and large temporaries, while giving
-the same bits as the plain reference in ``tests/perception_v0.py`` (policies were trained
+the same bits as the plain reference in ``tests/perception_reference.py`` (policies were trained
 on those bits).
 """
 

@@ -3,7 +3,7 @@
 import warnings
 
 import numpy as np
-import perception_v0 as v0  # the per-scan reference implementation, frozen
+import perception_reference as ref  # the per-scan reference implementation, frozen
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -114,7 +114,7 @@ def test_bad_config_is_refused_with_a_message():
 
 
 # ---------------------------------------------------------------- reference
-# The per-scan reference implementations, frozen: tests/perception_v0.py.
+# The per-scan reference implementations, frozen: tests/perception_reference.py.
 # The fast code must agree with them bit for bit; see the hypothesis tests below.
 
 # ------------------------------------------------ fast implementation == reference
@@ -210,9 +210,9 @@ def test_scan_to_observation_is_bit_identical_to_the_reference(
     ang, dist = _revolutions(rng, _lead(kind, rng), samples, n_beams, cfg, specials)
     ang0, dist0 = ang.copy(), dist.copy()
     ranges = scan_to_ranges(ang, dist, cfg)
-    assert _same_bits(ranges, v0.scan_to_ranges(ang, dist, cfg))
+    assert _same_bits(ranges, ref.scan_to_ranges(ang, dist, cfg))
     obs = scan_to_observation(ang, dist, cfg)
-    assert _same_bits(obs, v0.scan_to_observation(ang, dist, cfg))
+    assert _same_bits(obs, ref.scan_to_observation(ang, dist, cfg))
     assert _same_bits(ang, ang0) and _same_bits(dist, dist0)  # inputs untouched
 
 
@@ -226,7 +226,7 @@ def test_simulator_sized_batches_are_bit_identical_to_the_reference(seed, rows, 
                                                                               (rows, 360)), 360)
     dist = np.where(rng.random((rows, 360)) < 0.3, 0.0, rng.uniform(0.1, 20.0, (rows, 360)))
     assert _same_bits(scan_to_observation(ang, dist, cfg),
-                      v0.scan_to_observation(ang, dist, cfg))
+                      ref.scan_to_observation(ang, dist, cfg))
 
 
 @settings(max_examples=40, deadline=None)
@@ -241,7 +241,7 @@ def test_nan_and_inf_angles_land_where_they_always_did(seed, kind, n_beams):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # "invalid value encountered in cast"
         assert _same_bits(scan_to_observation(ang, dist, cfg),
-                          v0.scan_to_observation(ang, dist, cfg))
+                          ref.scan_to_observation(ang, dist, cfg))
 
 
 def test_bad_distances_raise_no_warning():
@@ -251,7 +251,7 @@ def test_bad_distances_raise_no_warning():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         obs = scan_to_observation(ang, dist, PerceptionConfig())
-    assert _same_bits(obs, v0.scan_to_observation(ang, dist, PerceptionConfig()))
+    assert _same_bits(obs, ref.scan_to_observation(ang, dist, PerceptionConfig()))
 
 
 @settings(max_examples=100, deadline=None)
@@ -272,7 +272,7 @@ def test_bin_min_is_bit_identical_to_the_reference(seed, kind, samples, n_beams,
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # NaN minima warn in both
         assert _same_bits(bin_min(ang, dist, valid, n_beams),
-                          v0.bin_min(ang, dist, valid, n_beams))
+                          ref.bin_min(ang, dist, valid, n_beams))
 
 
 @settings(max_examples=150, deadline=None)
@@ -307,7 +307,7 @@ def test_fill_invalid_is_bit_identical_to_the_reference(seed, kind, n_beams, gap
     elif always == "rows":
         mask = rng.random((rows, n_beams)) < 0.3
     r0 = r.copy()
-    assert _same_bits(fill_invalid(r, 16.0, gap, mask), v0.fill_invalid(r, 16.0, gap, mask))
+    assert _same_bits(fill_invalid(r, 16.0, gap, mask), ref.fill_invalid(r, 16.0, gap, mask))
     assert _same_bits(r, r0)
 
 
@@ -317,9 +317,9 @@ def test_an_angle_whose_shifted_value_rounds_to_360_stays_in_beam_0(n_beams):
     body = np.array([360.0 - hw, np.nextafter(360.0 - hw, 0.0), np.nextafter(360.0 - hw, 400.0)])
     dist, valid = np.array([1.0, 2.0, 3.0]), np.ones(3, bool)
     assert _same_bits(bin_min(body, dist, valid, n_beams),
-                      v0.bin_min(body, dist, valid, n_beams))
+                      ref.bin_min(body, dist, valid, n_beams))
     cfg = PerceptionConfig(n_beams=n_beams, upside_down=True)  # body = sensor angle
-    assert _same_bits(scan_to_ranges(body, dist, cfg), v0.scan_to_ranges(body, dist, cfg))
+    assert _same_bits(scan_to_ranges(body, dist, cfg), ref.scan_to_ranges(body, dist, cfg))
 
 
 @settings(max_examples=60, deadline=None)
@@ -333,7 +333,7 @@ def test_normalise_is_bit_identical_to_the_reference(values, range_max, tile, se
     r = np.concatenate([np.tile(np.array(values, dtype=np.float64), tile), typical, tricky])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        assert _same_bits(normalise(r, range_max), v0.normalise(r, range_max))
+        assert _same_bits(normalise(r, range_max), ref.normalise(r, range_max))
 
 
 @settings(max_examples=100, deadline=None)
@@ -346,11 +346,11 @@ def test_angle_wrap_is_bit_identical_to_np_mod(values, tile, mount, upside_down)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # np.mod(inf) is invalid
         w = wrap_deg(a)
-        assert _same_bits(w, v0.wrap_deg(a))
+        assert _same_bits(w, ref.wrap_deg(a))
         assert _same_bits(lidar_cw_to_body_ccw_deg(a, mount, upside_down),
-                          v0.lidar_cw_to_body_ccw_deg(a, mount, upside_down))
+                          ref.lidar_cw_to_body_ccw_deg(a, mount, upside_down))
         for x in values[:5]:
-            assert _same_bits(wrap_deg(x), v0.wrap_deg(x))
+            assert _same_bits(wrap_deg(x), ref.wrap_deg(x))
     finite = np.isfinite(w)
     assert np.all((w[finite] >= 0.0) & (w[finite] < 360.0))
 
@@ -360,16 +360,16 @@ def test_angles_a_hair_below_a_multiple_of_360_wrap_exactly():
     k = np.arange(-3000, 3000) * 360.0
     a = np.concatenate([np.nextafter(k, -np.inf), np.nextafter(k, np.inf), k,
                         k - 1e-12, k + 1e-12, -np.geomspace(1e-320, 1e-6, 500)])
-    assert _same_bits(wrap_deg(a), v0.wrap_deg(a))
+    assert _same_bits(wrap_deg(a), ref.wrap_deg(a))
     rng = np.random.default_rng(0)
     for lo in (2.0**50, 2.0**51, 2.0**52, 2.0**53, 2.0**58):  # where floor(a/360)·360 rounds
         big = rng.uniform(lo, 2.0 * lo, 2000) * rng.choice([-1.0, 1.0], 2000)
-        assert _same_bits(wrap_deg(big), v0.wrap_deg(big))
-    assert _same_bits(in_sectors(a, ((350.0, 10.0),)), v0.in_sectors(a, ((350.0, 10.0),)))
+        assert _same_bits(wrap_deg(big), ref.wrap_deg(big))
+    assert _same_bits(in_sectors(a, ((350.0, 10.0),)), ref.in_sectors(a, ((350.0, 10.0),)))
 
 
 def test_empty_batch_gives_an_empty_observation():
-    # (the per-scan reference, tests/perception_v0.py, raises numpy's reshape error here)
+    # (the per-scan reference, tests/perception_reference.py, raises numpy's reshape error here)
     obs = scan_to_observation(np.zeros((0, 360)), np.zeros((0, 360)), PerceptionConfig())
     assert obs.shape == (0, 360) and obs.dtype == np.float32
 
@@ -379,5 +379,5 @@ def test_outputs_are_fresh_arrays():
     ang, dist = np.tile(np.arange(360.0), (4, 1)), np.full((4, 360), 5.0)
     first = scan_to_ranges(ang, dist, cfg)
     first[:] = -1.0  # must not leak into a cache or the next call
-    assert _same_bits(scan_to_ranges(ang, dist, cfg), v0.scan_to_ranges(ang, dist, cfg))
+    assert _same_bits(scan_to_ranges(ang, dist, cfg), ref.scan_to_ranges(ang, dist, cfg))
     assert not np.shares_memory(scan_to_observation(ang, dist, cfg), ang)

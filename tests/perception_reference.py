@@ -1,7 +1,7 @@
 """The per-scan reference implementation of flightd.perception (one scan at a time) — frozen.
 
 The fast code must agree with it bit for bit (``tests/test_perception.py``), and
-``benchmarks/bench_perception.py`` times it as its peer "v0". Copied verbatim, one copy
+``benchmarks/bench_perception.py`` times it as its peer "reference". Copied verbatim, one copy
 for both. Not part of the package: do not change it.
 """
 
