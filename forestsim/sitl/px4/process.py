@@ -15,6 +15,7 @@ import threading
 import time
 from dataclasses import asdict
 
+from flightd.overrides import OverrideError, parse_value, split
 from forestsim.sitl.px4.link import VirtualPX4
 from forestsim.sitl.px4.model import PX4_SIH_RESPONSE, PX4_SIH_STOCK_RESPONSE
 
@@ -262,14 +263,15 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     params: dict[str, float] = {}
     for item in args.param:
-        name, sep, value = item.partition("=")
         try:
-            if not sep:
-                raise ValueError
-            params[name.strip()] = float(value)
-        except ValueError:
+            name, raw = split(item, flag="--param")
+            value = parse_value(raw)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise OverrideError(item)
+        except OverrideError:
             print(f"error: --param {item!r}: expected NAME=NUMBER", file=sys.stderr)
             return 2
+        params[name] = float(value)
     try:
         vehicle = VirtualPX4(
             args.port,
