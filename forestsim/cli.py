@@ -13,6 +13,8 @@ from flightd import overrides
 from forestsim.runs import run_meta, world_for
 from forestsim.sim.compiled import announce_compile
 
+LOCAL_RAY = "local"  # ``--ray`` without a value: a Ray started here, on loopback
+
 
 class UserError(Exception):
     """A problem with the user's input: printed as one line, exit status 2."""
@@ -79,7 +81,16 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     print(f"evaluating {a.policy}: {a.episodes} episodes, seed {a.seed} (Ctrl-C prints the "
           "episodes flown so far)", file=sys.stderr, flush=True)
     try:
-        res, status = evaluate(act, world, episodes=a.episodes, seed=a.seed, batch=a.batch), 0
+        if a.ray is None:
+            res = evaluate(act, world, episodes=a.episodes, seed=a.seed, batch=a.batch)
+        else:
+            from forestsim.cluster.shards import evaluate_sharded
+
+            res = evaluate_sharded(a.policy, world, episodes=a.episodes, seed=a.seed,
+                                   batch=a.batch, shard=a.shard_size,
+                                   address=None if a.ray == LOCAL_RAY else a.ray,
+                                   num_cpus=a.workers)
+        status = 0
     except EvaluationInterrupted as e:
         res, status = e.result, 130
         print(f"forestsim: interrupted: {res['episodes']} of {a.episodes} episodes flown",
@@ -199,6 +210,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="world override, e.g. sensor.noise_std_m=0.05")
     e.add_argument("--clean-sensor", action="store_true", help="turn all sensor realism off")
     e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.add_argument("--ray", nargs="?", const=LOCAL_RAY, metavar="auto|ADDRESS",
+                   help="run the forests as Ray tasks in shards: alone, a local Ray started "
+                        "here; 'auto' or an address, that cluster (pip install 'flightd[cluster]')")
+    e.add_argument("--shard-size", type=int, default=None,
+                   help="--ray: forests per Ray task (default: forestsim.cluster.shards)")
+    e.add_argument("--workers", type=int, default=None,
+                   help="--ray without an address: CPUs of the local Ray (default: all)")
     e.set_defaults(func=cmd_evaluate)
 
     x = sub.add_parser("export", help="SB3 checkpoint(s) -> ONNX with the policy contract")
@@ -243,6 +261,10 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, FileNotFoundError, ValueError) as exc:
         return _fail(str(exc))
     except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] == "ray":
+            from forestsim.cluster import EXTRA
+
+            return _fail(f"--ray and sweep need Ray: pip install '{EXTRA}' ({exc})")
         if (exc.name or "").split(".")[0] not in SIM_MODULES:
             raise
         return _fail(f"this command needs the simulator: pip install 'flightd[sim]' "

@@ -63,15 +63,26 @@ def evaluate(
     return summarise(results, per_episode)
 
 
+def fly_episodes(act: ActFn, cfg: WorldConfig, seed: int, first: int, stop: int,
+                 batch: int = 50) -> list[dict]:
+    """The per-flight records of forests ``first … stop - 1`` of ``seed``: a shard of an
+    evaluation, whose :func:`summarise` with the other shards' equals the whole evaluation."""
+    results: list[dict] = []
+    if stop > first:
+        _fly(act, cfg, stop, seed, batch, results, first)
+    return results
+
+
 def _fly(act: ActFn, cfg: WorldConfig, episodes: int, seed: int, batch: int,
-         results: list[dict]) -> None:
-    """Fly the episodes in a batch of ``batch`` worlds; each ended flight is appended."""
+         results: list[dict], first: int = 0) -> None:
+    """Fly episodes ``first … episodes - 1`` in a batch of ``batch`` worlds; each ended
+    flight is appended."""
     goal = cfg.task.goal_x_m
     run_cfg = replace(cfg, task=replace(cfg.task, goal_x_m=max(48.0, goal)))
-    n_batch = min(batch, episodes)
+    n_batch = min(batch, episodes - first)
     world = BatchWorld(run_cfg, n_batch)
     world.milestone_x_m = goal
-    next_ep = 0
+    next_ep = first
     slot_ep = np.full(n_batch, -1)
     for i in range(n_batch):
         world.reset_env(i, np.random.SeedSequence([EVAL_DOMAIN, seed, next_ep]))
