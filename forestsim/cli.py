@@ -99,6 +99,17 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     return status
 
 
+def cmd_sweep(a: argparse.Namespace) -> int:
+    from forestsim.cluster.sweep import format_summary, run_sweep
+
+    announce_compile()
+    rows = run_sweep(a.sweep, a.out, resume=a.resume,
+                     address=None if a.ray == LOCAL_RAY else a.ray, num_cpus=a.workers)
+    print(format_summary(rows))
+    print(f"summary: {Path(a.out) / 'summary.csv'}, {Path(a.out) / 'summary.png'}")
+    return 0
+
+
 def cmd_export(a: argparse.Namespace) -> int:
     from forestsim.learn.export import export_onnx, max_abs_difference
     from forestsim.learn.train import TrainConfig
@@ -218,6 +229,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--workers", type=int, default=None,
                    help="--ray without an address: CPUs of the local Ray (default: all)")
     e.set_defaults(func=cmd_evaluate)
+
+    w = sub.add_parser("sweep", help="forestsim train trials on Ray Tune (grid/random, ASHA)")
+    w.add_argument("sweep", help="sweep YAML, e.g. forestsim/configs/sweep_example.yaml")
+    w.add_argument("--out", default="runs/sweep", help="trial run dirs, Tune records, summary")
+    w.add_argument("--resume", action="store_true", help="continue the interrupted sweep in --out")
+    w.add_argument("--ray", default=LOCAL_RAY, metavar="auto|ADDRESS",
+                   help="a running Ray cluster (default: a local Ray started here)")
+    w.add_argument("--workers", type=int, default=None,
+                   help="local Ray: CPUs (default: all); each trial takes cpus_per_trial")
+    w.set_defaults(func=cmd_sweep)
 
     x = sub.add_parser("export", help="SB3 checkpoint(s) -> ONNX with the policy contract")
     x.add_argument("checkpoint", nargs="+",
