@@ -16,6 +16,7 @@ from typing import Any
 # what ``pip install`` names in the one-line message when Ray is missing
 EXTRA = "flightd[cluster]"
 PACKAGES = ("rplidar_driver", "flightd", "forestsim")
+_SINGLE_MACHINE = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"  # read by Ray's processes as they start
 
 
 def require_ray(tune: bool = False) -> Any:
@@ -48,8 +49,13 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> Any:
     if ray.is_initialized():
         return ray
     if address is None:
-        # a local head reports nothing anywhere and listens on loopback only
+        # a local head reports nothing anywhere and listens on loopback only: Ray's
+        # single-machine mode (its default off Linux) binds every process to 127.0.0.1
         os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+        os.environ[_SINGLE_MACHINE] = "0"
+        from ray._private import ray_constants
+
+        ray_constants.ENABLE_RAY_CLUSTER = False
         ray.init(num_cpus=num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1",
                  configure_logging=False, log_to_driver=False)
     else:

@@ -251,7 +251,8 @@ def write_summary(rows: list[dict], out: Path) -> None:
     fig, ax = plt.subplots(figsize=(7, 1.2 + 0.35 * max(1, len(done))))
     for i, r in enumerate(done):
         rate = 100 * r["held_out_rate"]
-        ax.errorbar(rate, i, xerr=[[rate - 100 * r["ci95_low"]], [100 * r["ci95_high"] - rate]],
+        err = [[max(0.0, rate - 100 * r["ci95_low"])], [max(0.0, 100 * r["ci95_high"] - rate)]]
+        ax.errorbar(rate, i, xerr=err,
                     fmt="o", color="C0", capsize=3)
     ax.set_yticks(range(len(done)))
     ax.set_yticklabels([Path(r["run_dir"]).name for r in done], fontsize=7)
