@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -108,11 +109,12 @@ def main() -> int:
 
     a.shard = a.shard or SHARD_EPISODES
     world = world_for(str(POLICY))
+    load_before = os.getloadavg()[0]
     ref, serial_s = serial(world, a.episodes, a.seed)
     one = on_ray(world, a.episodes, a.seed, a.shard, workers=1)
     two = on_ray(world, a.episodes, a.seed, a.shard, workers=2)
     same = json.dumps(one["result"]) == json.dumps(ref) == json.dumps(two["result"])
-    per_forest = statistics.mean([one["per_forest_s"], two["per_forest_s"]])
+    per_forest = one["per_forest_s"]  # one worker alone: no competition for the cores
     proj = projection(per_forest, one["overhead_per_shard_s"], two["driver_shards_per_s"],
                       a.cores, [1, 2, 4, 8, 16, 64])
     report = {
@@ -124,15 +126,18 @@ def main() -> int:
         "overhead_at_this_shard": one["overhead_per_shard_s"]
         / (a.shard * per_forest + one["overhead_per_shard_s"]),
         "driver_shards_per_s": two["driver_shards_per_s"], **proj,
+        "load_average_1min": [load_before, os.getloadavg()[0]],
     }
     if a.json:
         print(json.dumps(report))
         return 0 if same else 1
-    print(f"{a.episodes} forests, shards of {a.shard}; same result all three ways: {same}")
+    print(f"{a.episodes} forests, shards of {a.shard}; same result all three ways: {same}; "
+          f"load average {load_before:.1f} before, {os.getloadavg()[0]:.1f} after "
+          f"({os.cpu_count()} cores)")
     print(f"  serial evaluator     {report['serial_forests_per_s']:7.1f} forests/s")
     print(f"  Ray, 1 worker        {report['ray1_forests_per_s']:7.1f} forests/s")
     print(f"  Ray, 2 workers       {report['ray2_forests_per_s']:7.1f} forests/s")
-    print(f"  per forest: {1e3 * per_forest:.1f} ms in a worker (shards of {a.shard}), "
+    print(f"  per forest: {1e3 * per_forest:.1f} ms in one worker (shards of {a.shard}), "
           f"{1e3 * serial_s / a.episodes:.1f} ms serial (batches of 50); Ray overhead per shard "
           f"{1e3 * report['overhead_per_shard_s']:.1f} ms "
           f"({100 * report['overhead_at_this_shard']:.1f} % at {a.shard} forests); "
