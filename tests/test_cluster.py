@@ -144,3 +144,29 @@ def test_a_bad_sweep_key_is_refused_before_ray_starts(tmp_path):
     spec.write_text("grid:\n  no_such_key: [1, 2]\n")
     with pytest.raises(ValueError, match="no_such_key"):
         run_sweep(spec, tmp_path / "out")
+
+
+def test_a_sweep_file_becomes_a_grid_and_random_search_over_set_keys(tmp_path):
+    pytest.importorskip("ray", reason="Ray is not installed (pip install 'flightd[cluster]')")
+    from ray.tune.search.sample import Float
+
+    from forestsim.cluster.sweep import SweepSpec, run_name, search_space
+
+    spec = tmp_path / "s.yaml"
+    spec.write_text("grid:\n  world.task.goal_x_m: [30, 48]\n"
+                    "random:\n  learning_rate: {loguniform: [1.0e-4, 1.0e-3]}\nseeds: [1, 2, 3]\n")
+    s = SweepSpec.load(spec)
+    space = search_space(s, s.base())
+    assert space["world.task.goal_x_m"] == {"grid_search": [30, 48]}
+    assert space["seed"] == {"grid_search": [1, 2, 3]}
+    assert isinstance(space["learning_rate"], Float)
+    assert space["_base"]["total_timesteps"] == 2_000_000  # configs/ppo.yaml's
+    name = run_name({"world.task.goal_x_m": 48, "seed": 2, "_base": {}}, "abc_00001")
+    assert name == "goal_x_m=48_seed=2_abc_00001"
+
+    spec.write_text("random:\n  learning_rate: {normal: [0, 1]}\n")
+    with pytest.raises(ValueError, match=r"random\.learning_rate must be one of"):
+        SweepSpec.load(spec)
+    spec.write_text("grid:\n  ent_coef: [0.0, {a: 1}]\n")
+    with pytest.raises(ValueError, match="ent_coef"):
+        SweepSpec.load(spec).base()
