@@ -90,7 +90,7 @@ set: [total_timesteps=256, n_envs=4, n_steps=64, batch_size=64, n_epochs=1, eval
       eval_episodes=2, checkpoint_every=256, progress_bar=false, world.task.max_time_s=3]
 grid:
   log_std_schedule: [[-0.5, -0.5], [-0.5, -1.5]]
-asha: null
+asha: {grace_evals: 2}    # no rung inside this budget: each trial reaches its held-out evaluation
 held_out_episodes: 3
 """
 

@@ -194,9 +194,11 @@ def run_sweep(spec_path: str | Path, out: str | Path, resume: bool = False,
         scheduler = None
         if spec.asha is not None:
             every = max(1, base.eval_every)
+            # beyond the last evaluation: ASHA stops a trial that reaches max_t, which
+            # would cut it off before its held-out evaluation
+            last = base.total_timesteps + base.n_envs * base.n_steps + every
             scheduler = ASHAScheduler(
-                time_attr="timesteps", metric="success_rate", mode="max",
-                max_t=max(base.total_timesteps, every),
+                time_attr="timesteps", metric="success_rate", mode="max", max_t=last,
                 grace_period=int(spec.asha.get("grace_evals", 1) * every),
                 reduction_factor=spec.asha.get("reduction_factor", 2))
         tuner = tune.Tuner(
@@ -228,7 +230,7 @@ def summary_rows(grid: Any) -> list[dict]:
         rows.append(row)
     rows.sort(key=lambda r: (r["held_out_rate"] is None,
                              -(r["held_out_rate"] or 0.0), -(r["ci95_low"] or 0.0),
-                             -(r["eval_success_rate"] or 0.0)))
+                             -(r["eval_success_rate"] or 0.0), r["run_dir"] or ""))
     for i, r in enumerate(rows, 1):
         r["rank"] = i
     return rows
