@@ -59,6 +59,10 @@ def connect(address: str | None = None, num_cpus: int | None = None) -> Any:
         ray.init(num_cpus=num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1",
                  configure_logging=False, log_to_driver=False)
     else:
-        ray.init(address=address, runtime_env=runtime_env(), include_dashboard=False,
-                 configure_logging=False, log_to_driver=False)
+        try:
+            ray.init(address=address, runtime_env=runtime_env(), include_dashboard=False,
+                     configure_logging=False, log_to_driver=False)
+        except (ConnectionError, RuntimeError) as e:
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+            raise ValueError(f"--ray {address}: no Ray cluster there ({first})") from None
     return ray

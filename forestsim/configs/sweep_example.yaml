@@ -1,7 +1,8 @@
 # forestsim sweep forestsim/configs/sweep_example.yaml --out runs/sweep_example
 # The exploration (entropy) schedule × seeds: PPO's Gaussian log σ fixed at -0.5, or annealed
 # linearly -0.5 -> -1.5 over the run (TrainConfig.log_std_schedule), two seeds each; a budget
-# small enough for a laptop (≈ 1 min per trial on one core).
+# small enough for two cores (4 trials ≈ 3.5 min, two at a time). One run here: fixed σ 92 % and
+# 81 % held-out (100 forests), the annealed σ 0 % at every evaluation, stopped by ASHA.
 config: null                 # base: forestsim/configs/ppo.yaml
 set:
   - total_timesteps=16384
