@@ -4,7 +4,9 @@ Ray task.
 Forest ``k``'s seed and noise stream depend only on ``(seed, k)`` (see
 :mod:`forestsim.evaluate`), so a shard flies its range of forests exactly as the serial
 evaluation does, and :func:`forestsim.evaluate.summarise` of all shards' flights is the
-serial result. The policy file travels through Ray's object store, so workers need no
+serial result — exactly for an ONNX policy; an SB3 ``.zip`` runs through torch, whose matrix
+products round differently with the batch size, so its figures can differ in the last digits
+(as the serial evaluation's do with another ``--batch``). The policy file travels through Ray's object store, so workers need no
 shared disk. A worker process that dies loses only its shard, which Ray runs again
 (``max_retries``); an exception in the shard's own code is not retried (it would fail again).
 """
