@@ -107,6 +107,10 @@ def cmd_sweep(a: argparse.Namespace) -> int:
                      address=None if a.ray == LOCAL_RAY else a.ray, num_cpus=a.workers)
     print(format_summary(rows))
     print(f"summary: {Path(a.out) / 'summary.csv'}, {Path(a.out) / 'summary.png'}")
+    if any(r["status"] == "interrupted" for r in rows):
+        print(f"forestsim: interrupted (continue with: forestsim sweep {a.sweep} --out {a.out} "
+              "--resume)", file=sys.stderr)
+        return 130
     return 0
 
 

@@ -6,9 +6,10 @@ Forest ``k``'s seed and noise stream depend only on ``(seed, k)`` (see
 evaluation does, and :func:`forestsim.evaluate.summarise` of all shards' flights is the
 serial result — exactly for an ONNX policy; an SB3 ``.zip`` runs through torch, whose matrix
 products round differently with the batch size, so its figures can differ in the last digits
-(as the serial evaluation's do with another ``--batch``). The policy file travels through Ray's object store, so workers need no
-shared disk. A worker process that dies loses only its shard, which Ray runs again
-(``max_retries``); an exception in the shard's own code is not retried (it would fail again).
+(as the serial evaluation's do with another ``--batch``). The policy file travels through
+Ray's object store, so workers need no shared disk. A worker process that dies loses only
+its shard, which Ray runs again (``max_retries``); an exception in the shard's own code is
+not retried (it would fail again).
 """
 
 from __future__ import annotations

@@ -206,20 +206,27 @@ def run_sweep(spec_path: str | Path, out: str | Path, resume: bool = False,
             tune_config=tune.TuneConfig(scheduler=scheduler, num_samples=spec.samples),
             run_config=tune.RunConfig(name=EXPERIMENT, storage_path=str(out), verbose=1))
     grid = tuner.fit()
-    rows = summary_rows(grid)
+    rows = summary_rows(grid, exp)
     write_summary(rows, out)
     return rows
 
 
-def summary_rows(grid: Any) -> list[dict]:
+def summary_rows(grid: Any, experiment: Path) -> list[dict]:
     """One row per trial, ranked: finished trials by held-out success (then the interval's
     lower end), then the trials ASHA stopped or that failed, by their last evaluation."""
+    # the trial states Tune saved tell ASHA's stop (TERMINATED) from the trials of an
+    # interrupted sweep (saved RUNNING or PENDING; the ResultGrid calls them terminated)
+    from ray.tune import ExperimentAnalysis
+
+    states = {t.path: t.status for t in ExperimentAnalysis(str(experiment)).trials}
     rows = []
     for r in grid:
+        state = states.get(r.path)
         m = r.metrics or {}
         row: dict[str, Any] = {k: json.dumps(v) for k, v in point(r.config).items()}
         held = "held_out_episodes" in m
-        status = "error" if r.error else ("finished" if held else "stopped early")
+        status = ("error" if r.error else "finished" if held
+                  else "stopped early" if state == "TERMINATED" else "interrupted")
         lo, hi = m["held_out_ci95"] if held else (None, None)
         row.update(status=status, timesteps=m.get("timesteps"),
                    eval_success_rate=m.get("success_rate"),
