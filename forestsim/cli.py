@@ -13,6 +13,8 @@ from flightd import overrides
 from forestsim.runs import run_meta, world_for
 from forestsim.sim.compiled import announce_compile
 
+LOCAL_RAY = "local"  # ``--ray`` without a value: a Ray started here, on loopback
+
 
 class UserError(Exception):
     """A problem with the user's input: printed as one line, exit status 2."""
@@ -79,13 +81,37 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
     print(f"evaluating {a.policy}: {a.episodes} episodes, seed {a.seed} (Ctrl-C prints the "
           "episodes flown so far)", file=sys.stderr, flush=True)
     try:
-        res, status = evaluate(act, world, episodes=a.episodes, seed=a.seed, batch=a.batch), 0
+        if a.ray is None:
+            res = evaluate(act, world, episodes=a.episodes, seed=a.seed, batch=a.batch)
+        else:
+            from forestsim.cluster.shards import evaluate_sharded
+
+            res = evaluate_sharded(a.policy, world, episodes=a.episodes, seed=a.seed,
+                                   batch=a.batch, shard=a.shard_size,
+                                   address=None if a.ray == LOCAL_RAY else a.ray,
+                                   num_cpus=a.workers)
+        status = 0
     except EvaluationInterrupted as e:
         res, status = e.result, 130
         print(f"forestsim: interrupted: {res['episodes']} of {a.episodes} episodes flown",
               file=sys.stderr)
     print(json.dumps(res) if a.json else format_table(res), flush=True)
     return status
+
+
+def cmd_sweep(a: argparse.Namespace) -> int:
+    from forestsim.cluster.sweep import format_summary, run_sweep
+
+    announce_compile()
+    rows = run_sweep(a.sweep, a.out, resume=a.resume,
+                     address=None if a.ray == LOCAL_RAY else a.ray, num_cpus=a.workers)
+    print(format_summary(rows))
+    print(f"summary: {Path(a.out) / 'summary.csv'}, {Path(a.out) / 'summary.png'}")
+    if any(r["status"] == "interrupted" for r in rows):
+        print(f"forestsim: interrupted (continue with: forestsim sweep {a.sweep} --out {a.out} "
+              "--resume)", file=sys.stderr)
+        return 130
+    return 0
 
 
 def cmd_export(a: argparse.Namespace) -> int:
@@ -199,7 +225,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help="world override, e.g. sensor.noise_std_m=0.05")
     e.add_argument("--clean-sensor", action="store_true", help="turn all sensor realism off")
     e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.add_argument("--ray", nargs="?", const=LOCAL_RAY, metavar="auto|ADDRESS",
+                   help="run the forests as Ray tasks in shards: alone, a local Ray started "
+                        "here; 'auto' or an address, that cluster (pip install 'flightd[cluster]')")
+    e.add_argument("--shard-size", type=int, default=None,
+                   help="--ray: forests per Ray task (default: forestsim.cluster.shards)")
+    e.add_argument("--workers", type=int, default=None,
+                   help="--ray without an address: CPUs of the local Ray (default: all)")
     e.set_defaults(func=cmd_evaluate)
+
+    w = sub.add_parser("sweep", help="forestsim train trials on Ray Tune (grid/random, ASHA)")
+    w.add_argument("sweep", help="sweep YAML, e.g. forestsim/configs/sweep_example.yaml")
+    w.add_argument("--out", default="runs/sweep", help="trial run dirs, Tune records, summary")
+    w.add_argument("--resume", action="store_true", help="continue the interrupted sweep in --out")
+    w.add_argument("--ray", default=LOCAL_RAY, metavar="auto|ADDRESS",
+                   help="a running Ray cluster (default: a local Ray started here)")
+    w.add_argument("--workers", type=int, default=None,
+                   help="local Ray: CPUs (default: all); each trial takes cpus_per_trial")
+    w.set_defaults(func=cmd_sweep)
 
     x = sub.add_parser("export", help="SB3 checkpoint(s) -> ONNX with the policy contract")
     x.add_argument("checkpoint", nargs="+",
@@ -243,6 +286,10 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, FileNotFoundError, ValueError) as exc:
         return _fail(str(exc))
     except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] == "ray":
+            from forestsim.cluster import EXTRA
+
+            return _fail(f"--ray and sweep need Ray: pip install '{EXTRA}' ({exc})")
         if (exc.name or "").split(".")[0] not in SIM_MODULES:
             raise
         return _fail(f"this command needs the simulator: pip install 'flightd[sim]' "
