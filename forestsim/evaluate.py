@@ -4,8 +4,9 @@ A policy is an ONNX file (the file the drone flies, run through the daemon's
 :class:`flightd.policy.Policy`, contract checked) or an SB3 checkpoint (``.zip``); see
 :func:`forestsim.runs.load_policy`. Forest ``k`` of an evaluation
 with seed ``S`` is drawn from ``SeedSequence([EVAL_DOMAIN, S, k])`` — a domain no
-training forest uses — so the same seed gives the same forests and the same result,
-whatever the batch size.
+training forest uses — so the same seed gives the same forests, and for an ONNX policy
+the same result whatever the batch size (an SB3 ``.zip``'s torch arithmetic rounds
+differently per batch size, in the last digits).
 
 Every flight runs to 48 m (or its end); "success" is the paper's criterion, reaching
 ``goal_x_m`` (30 m) without a collision, and ``success_rate_48m`` is the same flight
