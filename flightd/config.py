@@ -26,6 +26,7 @@ from typing import Any, Literal
 import yaml
 
 from flightd import overrides
+from flightd.obstacle import CollisionPreventionConfig
 from flightd.perception import PerceptionConfig
 from flightd.telemetry import TelemetryConfig
 
@@ -243,6 +244,8 @@ class Config:
     goal: GoalConfig = field(default_factory=GoalConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
+    collision_prevention: CollisionPreventionConfig = field(
+        default_factory=CollisionPreventionConfig)
 
     #: section → {field: where its value comes from}
     DERIVED: typing.ClassVar[dict[str, dict[str, str]]] = {

@@ -82,3 +82,7 @@ telemetry:                    # Zenoh; publish-only unless abort_enabled
   queue_size: 256             # publish queue; when full the oldest sample is dropped
   config_file: null           # optional full zenoh JSON5 config (TLS, users, access control)
   scan_every: 1               # publish every n-th scan
+
+collision_prevention:         # OBSTACLE_DISTANCE to PX4's collision prevention (CP_DIST > 0)
+  enabled: true               # sent at the revolution rate while the LiDAR runs, engaged or not
+  sector_deg: 5.0             # width of one sector; 360 / sector_deg of the 72 are used
