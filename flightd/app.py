@@ -15,6 +15,11 @@ The supervisor (:mod:`flightd.safety`) is pure; :class:`flightd.sink.VehicleSink
 only place where its decisions become vehicle calls. Mode requests run as background tasks so
 that a slow ``start_offboard`` (PX4 wants a 1 s stream first) never stalls the setpoint path.
 
+``--bridge`` runs only the LiDAR → ``OBSTACLE_DISTANCE`` feed (:mod:`flightd.obstacle`, for
+PX4's collision prevention) and telemetry: no policy, no supervisor decisions, no setpoint and
+no mode request ever reaches the vehicle. In a normal run the same feed runs alongside the
+policy, engaged or not, whenever ``collision_prevention.enabled``.
+
 ``--dry-run`` swaps the vehicle for :class:`flightd.dryrun.DryRunVehicle` — a simulated drone
 whose pilot switches to OFFBOARD once the hover stream has run a while — so the whole decision
 path runs and nothing is ever sent to a real vehicle. Other modules of the package
@@ -44,6 +49,7 @@ from flightd.config import Config
 from flightd.dryrun import SAMPLE_RECORDING, DryRunVehicle, VirtualClock, paced
 from flightd.frames import ned_velocity_to_body_flu
 from flightd.lograte import RepeatLimiter
+from flightd.obstacle import ObstacleDistance, revolution_to_obstacle_distance
 from flightd.perception import PerceptionError, normalise, scan_to_ranges
 from flightd.policy import Policy, PolicyFailure
 from flightd.replay import Revolution, count_revolutions, detect_format, open_replay
@@ -79,7 +85,8 @@ class AppError(RuntimeError):
 class Pipeline:
     """The synchronous core of one decision: revolution → observation → policy → supervisor."""
 
-    def __init__(self, cfg: Config, policy: Policy, supervisor: Supervisor | None = None) -> None:
+    def __init__(self, cfg: Config, policy: Policy | None,
+                 supervisor: Supervisor | None = None) -> None:
         self.cfg = cfg
         self.pcfg = cfg.perception_config()
         self.policy = policy
@@ -203,6 +210,7 @@ class RunOptions:
     max_revolutions: int | None = None
     status: TextIO | None = None  # where the live status line goes (None: silent)
     status_interval_s: float = 1.0
+    bridge: bool = False  # only the OBSTACLE_DISTANCE feed and telemetry: never commands
 
 
 @dataclass
@@ -224,6 +232,7 @@ class Summary:
     wall_s: float
     max_rss_mb: float
     interrupted: bool = False  # stopped by SIGINT (Ctrl-C)
+    obstacle_messages: int = 0  # OBSTACLE_DISTANCE messages handed to MAVSDK
     events: list[dict] = field(default_factory=list)
 
     def as_json_dict(self) -> dict[str, Any]:
@@ -238,10 +247,11 @@ class Daemon:
         self.virtual = opts.dry_run and opts.speed == 0
         self.clock: Callable[[], float] = VirtualClock() if self.virtual else time.monotonic
         self.stop = asyncio.Event()
-        self.policy = Policy(cfg.policy.resolved_path, cfg.perception_config(),
-                             max_speed_m_s=cfg.vehicle.max_speed_m_s,
-                             max_acc_m_s2=cfg.vehicle.max_acc_m_s2,
-                             scan_rate_hz=cfg.lidar.scan_rate_hz)
+        self.bridge = opts.bridge
+        self.policy = None if opts.bridge else Policy(
+            cfg.policy.resolved_path, cfg.perception_config(),
+            max_speed_m_s=cfg.vehicle.max_speed_m_s, max_acc_m_s2=cfg.vehicle.max_acc_m_s2,
+            scan_rate_hz=cfg.lidar.scan_rate_hz)
         self.pipeline = Pipeline(cfg, self.policy)
         if opts.dry_run:
             detect_format(opts.replay or SAMPLE_RECORDING)  # a bad path fails here, clearly
@@ -258,6 +268,9 @@ class Daemon:
         self._lidar_errors = RepeatLimiter()
         self._lidar_down = False
         self._last_vehicle_pub = -math.inf
+        self.obstacles: ObstacleDistance | None = None  # the last revolution's sectors
+        self.obstacle_messages = 0
+        self._obstacle_errors = RepeatLimiter()
 
     # -------------------------------------------------------------- side channels
     def _open_side_channels(self) -> None:
@@ -286,7 +299,6 @@ class Daemon:
 
     # -------------------------------------------------------------- tasks
     async def _lidar_task(self) -> None:
-        assert self.sink is not None
         every = self.cfg.telemetry.scan_every
         t0_rec: float | None = None
         async for rev in self._revolutions():
@@ -297,9 +309,13 @@ class Daemon:
                 t0_rec = rev.t if t0_rec is None else t0_rec
                 await self._advance_virtual(rev.t - t0_rec)
             t_rev = time.perf_counter()
-            decisions = self.pipeline.on_revolution(rev, self.clock())
-            for i, d in enumerate(decisions):
-                await self.sink.apply(d, t_rev=t_rev if i == len(decisions) - 1 else None)
+            if self.sink is not None:
+                decisions = self.pipeline.on_revolution(rev, self.clock())
+                for i, d in enumerate(decisions):
+                    await self.sink.apply(d, t_rev=t_rev if i == len(decisions) - 1 else None)
+            else:
+                self._bridge_revolution(rev)
+            await self._feed_obstacles(rev)
             if self.stats.revolutions % every == 0 and self.pipeline.last_ranges is not None:
                 self._publish_scan(rev.t)
             if (self.opts.max_revolutions is not None
@@ -311,6 +327,37 @@ class Daemon:
                 log.info("dry-run: the recording ended after %d revolutions",
                          self.stats.revolutions)
         self.stop.set()
+
+    def _bridge_revolution(self, rev: Revolution) -> None:
+        """Bridge mode: the revolution's ranges for telemetry and the status line only."""
+        self.stats.revolutions += 1
+        try:
+            ranges = scan_to_ranges(rev.angle_cw_deg, rev.distance_m, self.pipeline.pcfg)
+        except PerceptionError:
+            self.stats.lidar_faults += 1
+            return
+        self.pipeline.last_ranges = ranges
+        self.stats.nearest_m = float(np.min(ranges))
+
+    async def _feed_obstacles(self, rev: Revolution) -> None:
+        """One OBSTACLE_DISTANCE per revolution; none without revolutions, so PX4's own
+        timeout decides what a stale LiDAR means."""
+        cp = self.cfg.collision_prevention
+        if not cp.enabled or len(rev.distance_m) == 0:
+            return
+        self.obstacles = od = revolution_to_obstacle_distance(
+            rev.angle_cw_deg, rev.distance_m, self.pipeline.pcfg, cp,
+            time_usec=int(time.monotonic() * 1e6))
+        if self.opts.dry_run:
+            return
+        from flightd.vehicle import VehicleError
+
+        try:
+            await self.vehicle.send_obstacle_distance(od.as_fields())
+        except VehicleError as e:
+            self._obstacle_errors.log(log, logging.WARNING, "obstacle", "%s", e)
+            return
+        self.obstacle_messages += 1
 
     def _lidar_name(self) -> str:
         if self.opts.dry_run:
@@ -345,10 +392,15 @@ class Daemon:
         except ImportError:
             return
         n = r.shape[0]
-        self.publish("scan", scan_payload(r.astype(np.float32), 0.0, 2 * math.pi / n,
-                                          range_min_m=self.pcfg_range_min,
-                                          range_max_m=self.pcfg_range_max, t=t,
-                                          frame_id="base_link"))
+        payload = scan_payload(r.astype(np.float32), 0.0, 2 * math.pi / n,
+                               range_min_m=self.pcfg_range_min,
+                               range_max_m=self.pcfg_range_max, t=t, frame_id="base_link")
+        od = self.obstacles
+        if od is not None:  # what PX4's collision prevention is told (flightd-monitor shows it)
+            payload["obstacle_distance"] = {
+                k: od.as_fields()[k] for k in ("distances", "increment_f", "angle_offset",
+                                              "min_distance", "max_distance")}
+        self.publish("scan", payload)
 
     @property
     def pcfg_range_min(self) -> float:
@@ -384,14 +436,14 @@ class Daemon:
                     if self.stop.is_set():
                         return
             except (RPLidarError, OSError) as e:
-                assert self.sink is not None
                 self._lidar_down = True
                 self._lidar_errors.log(
                     log, logging.ERROR, "lidar",
                     "LiDAR on %s is not delivering scans: %s; the policy will not fly until it "
                     "does (retrying every %g s)", lc.port, e, LIDAR_RETRY_S)
-                await self.sink.apply(self.pipeline.on_lidar_fault(time.monotonic(),
-                                                                   f"LiDAR driver: {e}"))
+                if self.sink is not None:
+                    await self.sink.apply(self.pipeline.on_lidar_fault(time.monotonic(),
+                                                                       f"LiDAR driver: {e}"))
                 await asyncio.sleep(LIDAR_RETRY_S)
             finally:
                 with contextlib.suppress(Exception):
@@ -405,26 +457,25 @@ class Daemon:
             log.warning("LiDAR on %s is delivering scans again", port)
 
     async def _vehicle_task(self) -> None:
-        assert self.sink is not None
         async for state in self.vehicle.states():
             await self._on_vehicle_state(state)
             if self.stop.is_set():
                 return
 
     async def _on_vehicle_state(self, state: VehicleState) -> None:
-        assert self.sink is not None
-        await self.sink.apply(self.pipeline.on_vehicle(state))
+        if self.sink is not None:
+            await self.sink.apply(self.pipeline.on_vehicle(state))
         if state.t - self._last_vehicle_pub >= VEHICLE_PUBLISH_S:
             self._last_vehicle_pub = state.t
             self.publish("vehicle", state)
 
     async def _ticker(self) -> None:
-        assert self.sink is not None
         last_watchdog = 0.0
         while not self.stop.is_set():
             now = self.clock()
-            await self.sink.apply(self.pipeline.on_tick(now))
-            await self._check_abort(now)
+            if self.sink is not None:
+                await self.sink.apply(self.pipeline.on_tick(now))
+                await self._check_abort(now)
             if now - last_watchdog >= 1.0:
                 last_watchdog = now
                 self.notifier.watchdog()
@@ -443,8 +494,10 @@ class Daemon:
         d = {"revolutions": s.revolutions, "commands": s.commands,
              "safety_events": s.safety_events, "transitions": s.transitions,
              "latency_ms_p50": s.latency(50),
-             "latency_ms_p99": s.latency(99), "nearest_m": s.nearest_m}
-        d.update(self.policy.timing())
+             "latency_ms_p99": s.latency(99), "nearest_m": s.nearest_m,
+             "obstacle_messages": self.obstacle_messages}
+        if self.policy is not None:
+            d.update(self.policy.timing())
         d.update(self.pipeline.supervisor.snapshot())
         return d
 
@@ -454,7 +507,8 @@ class Daemon:
         cmd = f"{v.forward:+.2f} {v.left:+.2f} {v.up:+.2f}" if v else "—"
         rev = f"rev {s.revolutions:4d}" + ("" if self.total is None else f"/{self.total}")
         end = " | recording ended" if self.recording_ended else ""
-        return (f"flightd{' dry-run' if self.opts.dry_run else ''} | {snap['state']:<12} | "
+        state = "bridge" if self.bridge else snap["state"]
+        return (f"flightd{' dry-run' if self.opts.dry_run else ''} | {state:<12} | "
                 f"mode {snap['flight_mode']:<8} | {rev} | cmd {cmd} m/s | "
                 f"nearest {s.nearest_m:5.2f} m | dist {snap['distance_m']:5.1f} m | "
                 f"safety events {s.safety_events} | lat p50 {s.latency(50):.2f} ms{end}")
@@ -497,7 +551,8 @@ class Daemon:
                 await self.vehicle.wait_healthy(self.cfg.vehicle.health_timeout_s)
             except VehicleError as e:
                 log.warning("vehicle not healthy yet (%s): engagement is refused until it is", e)
-        self.sink = VehicleSink(self.vehicle, self.stats, self.publish, self.clock)
+        if not self.bridge:
+            self.sink = VehicleSink(self.vehicle, self.stats, self.publish, self.clock)
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -563,8 +618,9 @@ class Daemon:
             policy_failures=s.policy_failures, lidar_faults=s.lidar_faults,
             final_state=sup.state.value,
             distance_m=sup.distance_along() if math.isfinite(sup.distance_along()) else 0.0,
-            inference_ms_p50=self.policy.timing()["inference_ms_p50"], cpu_s=cpu, wall_s=wall,
-            max_rss_mb=rss_kb / 1024.0, events=[e.as_dict() for e in s.events])
+            inference_ms_p50=self.policy.timing()["inference_ms_p50"] if self.policy else 0.0,
+            cpu_s=cpu, wall_s=wall, max_rss_mb=rss_kb / 1024.0,
+            obstacle_messages=self.obstacle_messages, events=[e.as_dict() for e in s.events])
 
 
 def run(cfg: Config, opts: RunOptions) -> Summary:

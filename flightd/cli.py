@@ -4,6 +4,7 @@
 
     flightd --config /etc/flightd/flightd.yaml          # fly (systemd runs this)
     flightd --dry-run                                    # replay the shipped sample, no vehicle
+    flightd --bridge                                     # only LiDAR → PX4 collision prevention
     flightd --dry-run --replay flight.bag --json         # a ROS bag / MCAP / RPLCAP capture
     flightd --dry-run --set vehicle.max_speed_m_s=0.5    # any config key, parsed as YAML
 
@@ -38,6 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--dry-run", action="store_true",
                     help="never command a vehicle: replay a recording through the policy and the "
                          "supervisor against a simulated drone whose pilot engages OFFBOARD")
+    ap.add_argument("--bridge", action="store_true",
+                    help="collision prevention only: send the LiDAR to PX4 as OBSTACLE_DISTANCE "
+                         "and publish telemetry; no policy, never commands the vehicle")
     ap.add_argument("--replay", type=Path, metavar="FILE",
                     help="dry-run recording: RPLCAP capture, ROS 1/2 bag or MCAP "
                          "(default: the sample shipped in the package)")
@@ -96,10 +100,16 @@ def main(argv: list[str] | None = None) -> int:
         return _fail("--max-revolutions must be >= 1", EXIT_USAGE)
     if (args.replay or args.topic) and not args.dry_run:
         return _fail("--replay and --topic need --dry-run (a replay never flies)", EXIT_USAGE)
+    if args.bridge and (args.dry_run or args.policy or args.engagement):
+        return _fail("--bridge flies no policy: it takes no --dry-run, --policy or --engagement",
+                     EXIT_USAGE)
     try:
         cfg = load_config(args.config, overrides=_overrides(args))
     except ConfigError as e:
         return _fail(f"config error: {e}", EXIT_USAGE)
+    if args.bridge and not cfg.collision_prevention.enabled:
+        return _fail("--bridge sends only OBSTACLE_DISTANCE, but collision_prevention.enabled "
+                     "is false", EXIT_USAGE)
 
     from flightd.app import AppError, Daemon, RunOptions
     from flightd.policy import PolicyError
@@ -107,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
 
     opts = RunOptions(dry_run=args.dry_run, replay=args.replay, topic=args.topic,
                       speed=args.speed, telemetry=args.telemetry,
-                      max_revolutions=args.max_revolutions,
+                      max_revolutions=args.max_revolutions, bridge=args.bridge,
                       status=None if args.quiet else sys.stderr)
     import asyncio
 
@@ -127,6 +137,13 @@ def main(argv: list[str] | None = None) -> int:
                      "for the traceback)", EXIT_RUNTIME)
 
     s = summary
+    if args.bridge:
+        print(f"flightd bridge summary: {s.revolutions} revolutions, {s.obstacle_messages} "
+              f"OBSTACLE_DISTANCE messages, {s.commands} setpoints, {s.requests} mode requests")
+        if args.json:
+            print(json.dumps(s.as_json_dict()))
+        sys.stdout.flush()
+        return EXIT_INTERRUPT if s.interrupted else EXIT_OK
     print(f"flightd {'dry-run ' if args.dry_run else ''}summary: {s.revolutions} revolutions, "
           f"{s.commands} setpoints ({s.policy_commands} from the policy), {s.requests} mode "
           f"requests, {s.safety_events} safety events, final state {s.final_state}")

@@ -7,6 +7,8 @@ rest of flightd. It offers:
   snapshots (connection, arming, in-air, flight mode, local NED position/velocity, yaw, health);
 * :meth:`Vehicle.set_velocity_body_flu` — a body-frame velocity command in *our* convention
   (REP 103 FLU, CCW yaw rate), converted once with :func:`flightd.frames.flu_to_frd`;
+* :meth:`Vehicle.send_obstacle_distance` — MAVLink ``OBSTACLE_DISTANCE`` for PX4's collision
+  prevention, through MAVSDK's ``mavlink_direct`` plugin (MAVSDK has no API for it);
 * a handful of mode requests (offboard start/stop, hold, land, return) that raise
   :class:`VehicleCommandError` naming the refusal instead of returning result codes.
 
@@ -152,6 +154,7 @@ class Vehicle:
         self._tel: Any = None
         self._offboard: Any = None
         self._action: Any = None
+        self._direct: Any = None
         self._conn_handle: Any = None
         self._url = ""
         self._tasks: list[asyncio.Task] = []
@@ -182,6 +185,7 @@ class Vehicle:
         check_udpin_free(url)
         from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
         from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
         from mavsdk.asyncio.plugins.offboard import OffboardAsync
         from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
@@ -206,6 +210,7 @@ class Vehicle:
         self._tel = TelemetryAsync(system)
         self._offboard = OffboardAsync(system)
         self._action = ActionAsync(system)
+        self._direct = MavlinkDirectAsync(system)
         self._mavsdk_connected = True
         self._last_rx = time.monotonic()
         self._update(connected=True)
@@ -318,6 +323,25 @@ class Vehicle:
             self._stream_since = time.monotonic()
         self._last_setpoint = (forward, left, up, yaw_rate_ccw_deg_s)
 
+    async def send_obstacle_distance(self, fields: dict[str, Any]) -> None:
+        """Send one ``OBSTACLE_DISTANCE`` (``fields``: MAVLink field names, e.g.
+        :meth:`flightd.obstacle.ObstacleDistance.as_fields`). Raises :class:`VehicleError`
+        when MAVSDK refuses it."""
+        self._require()
+        import json
+
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectError, MavlinkMessage
+
+        # the message has no target: 0 = broadcast; the sender ids are MAVSDK's own
+        msg = MavlinkMessage(message_name="OBSTACLE_DISTANCE", system_id=0, component_id=0,
+                             target_system_id=0, target_component_id=0,
+                             fields_json=json.dumps(fields))
+        try:
+            await self._direct.send_message(msg)
+        except MavlinkDirectError as exc:
+            raise VehicleError(
+                f"OBSTACLE_DISTANCE refused by MAVSDK: {_result_name(exc)}") from None
+
     async def start_offboard(self) -> None:
         """Request OFFBOARD. Sends a hover setpoint first if none is streaming, and waits until
         the stream is ``min_stream_s`` old (PX4's rule). Raises :class:`VehicleCommandError`."""
@@ -377,7 +401,7 @@ class Vehicle:
             m, self._mavsdk = self._mavsdk, None
             with contextlib.suppress(Exception):
                 m.destroy()
-        self._system = self._tel = self._offboard = self._action = None
+        self._system = self._tel = self._offboard = self._action = self._direct = None
 
     async def __aenter__(self) -> Vehicle:
         return self

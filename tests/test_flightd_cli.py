@@ -40,7 +40,8 @@ def test_set_values_are_yaml_and_shorthands_stay_strings() -> None:
     ("vehicle..x=3", "expected KEY=VALUE"),
     ("vehicle.nope=1", "command line (--set): vehicle.nope: unknown key (known keys here: "
                        "altitude_gain_per_s, engagement,"),
-    ("nonsense=1", "nonsense: unknown key (known keys here: geofence, goal, lidar,"),
+    ("nonsense=1", "nonsense: unknown key (known keys here: collision_prevention, geofence, "
+                   "goal, lidar,"),
     ("vehicle_id.x=1", "vehicle_id: must be a string"),
     ("vehicle.max_speed_m_s=fast", "command line (--set): vehicle.max_speed_m_s: must be a finite"),
 ])

@@ -134,6 +134,12 @@ class VirtualPX4:
         with self._lock:
             return list(self.model.statustexts)
 
+    def obstacle_distances(self, since: float | None = None) -> list[tuple[float, Any]]:
+        """Received OBSTACLE_DISTANCE messages (pymavlink-decoded, receive-time stamped)."""
+        with self._lock:
+            msgs = list(self.model.obstacle_distances)
+        return msgs if since is None else [m for m in msgs if m[0] > since]
+
     def received_counts(self) -> dict[str, int]:
         with self._lock:
             return dict(self.model.received)

@@ -37,6 +37,8 @@ class MavlinkIO:
             self._on_setpoint(msg, now)
         elif name in ("COMMAND_LONG", "COMMAND_INT"):
             out.extend(self._on_command(msg))
+        elif name == "OBSTACLE_DISTANCE":
+            self.obstacle_distances.append((now, msg))
         elif name == "SET_MODE":
             mode = mode_from_custom(msg.custom_mode)
             if mode is not None:

@@ -145,6 +145,8 @@ class Px4Model(MavlinkIO):
         self.mode_log: list[ModeChange] = [ModeChange(now, self.mode, False, "boot")]
         self.statustexts: list[tuple[float, str]] = []
         self.received: dict[str, int] = {}
+        #: (receive time, OBSTACLE_DISTANCE) as decoded by pymavlink, the newest last
+        self.obstacle_distances: deque[tuple[float, object]] = deque(maxlen=max_log)
         self.gcs_heartbeat_t: float | None = None
         self.dll_triggered = False
         self.gf_breached = False
