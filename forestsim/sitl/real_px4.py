@@ -208,6 +208,7 @@ class RealPX4:
         self._acks: dict[int, tuple[float, int]] = {}
         self._param_values: dict[str, tuple[float, int]] = {}
         self._sticks_until = 0.0
+        self._held_stick = (0, 0)  # (pitch, roll) MANUAL_CONTROL units the pilot holds
         self._rc_override = False
         # the daemon's link (relay)
         self.link_up = True
@@ -215,6 +216,7 @@ class RealPX4:
         self._commands: list[tuple[float, int]] = []  # COMMAND_LONG/INT ids flightd sent
         self._px4_acks: list[tuple[float, int, int]] = []  # PX4's COMMAND_ACKs to flightd
         self._setpoints: list[Setpoint] = []
+        self._obstacles: list[tuple[float, object]] = []  # OBSTACLE_DISTANCE flightd sent
         self._counts: Counter[str] = Counter()
         self._daemon_addr: tuple[str, int] = ("127.0.0.1", self.port)
         self._mav_gcs = mavlink.MAVLink(None, srcSystem=_GCS_SYSID, srcComponent=_GCS_COMPID)
@@ -475,6 +477,19 @@ class RealPX4:
             return action
         return f"refused: unknown action {action!r}"
 
+    def hold_stick(self, forward: float, right: float = 0.0) -> None:
+        """The pilot holds the right stick (fractions of full deflection, −1…1: forward
+        = pitch, right = roll) until the next call; (0, 0) centres it."""
+        with self._lock:
+            self._held_stick = (round(1000 * max(-1.0, min(1.0, forward))),
+                                round(1000 * max(-1.0, min(1.0, right))))
+
+    def obstacle_distances(self, since: float | None = None) -> list[tuple[float, object]]:
+        """(relay receive time, pymavlink message) of every OBSTACLE_DISTANCE flightd sent."""
+        with self._lock:
+            msgs = list(self._obstacles)
+        return msgs if since is None else [m for m in msgs if m[0] > since]
+
     def run_script(self, script: str | list[PilotStep]) -> None:
         """Start a pilot script now (``forestsim.sitl.px4.parse_script``'s language). ``arm``
         is repeated every second until PX4 accepts it (its pre-flight checks take a few s)."""
@@ -526,9 +541,11 @@ class RealPX4:
             if now >= next_rc:
                 next_rc = now + 0.05
                 with self._lock:
-                    x = _STICK if now < self._sticks_until else 0
+                    x, y = self._held_stick
+                    if now < self._sticks_until:
+                        x = _STICK
                 if self.sysid is not None:
-                    self._send_gcs(self._mav_gcs.manual_control_encode(self._sys(), x, 0, 500, 0,
+                    self._send_gcs(self._mav_gcs.manual_control_encode(self._sys(), x, y, 500, 0,
                                                                        0))
             if now >= next_script:
                 next_script = now + 0.05
@@ -690,6 +707,8 @@ class RealPX4:
                                                     m.yaw_rate, m.get_srcSystem()))
                 elif ty in ("COMMAND_LONG", "COMMAND_INT"):
                     self._commands.append((now, m.command))
+                elif ty == "OBSTACLE_DISTANCE":
+                    self._obstacles.append((now, m))
         return forward
 
     def _log_from_px4(self, data: bytes) -> None:
