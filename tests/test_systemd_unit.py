@@ -1,4 +1,5 @@
-"""systemd/flightd.service: clean `systemd-analyze verify` and offline security exposure <= 2.0.
+"""systemd/flightd.service and flightd-bridge.service: clean `systemd-analyze verify` and
+offline security exposure <= 2.0.
 
 Skipped (with the reason) where systemd-analyze is not installed; CI installs it
 (`apt-get install -y systemd`). It needs no running systemd (not PID 1 is fine).
@@ -16,6 +17,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 UNIT = ROOT / "systemd" / "flightd.service"
+BRIDGE = ROOT / "systemd" / "flightd-bridge.service"
+units = pytest.mark.parametrize("unit", [UNIT, BRIDGE], ids=["flightd", "bridge"])
 ANALYZE = shutil.which("systemd-analyze")
 needs_analyze = pytest.mark.skipif(
     ANALYZE is None,
@@ -34,10 +37,10 @@ def directives(text: str) -> dict[str, list[str]]:
 
 
 @pytest.fixture
-def checkable_unit(tmp_path) -> Path:
+def checkable_unit(tmp_path, unit: Path) -> Path:
     """The unit with ExecStart pointed at an existing interpreter (verify checks that the
     binary exists; on the drone it is /opt/flightd/venv/bin/flightd)."""
-    text = UNIT.read_text()
+    text = unit.read_text()
     fixed, n = re.subn(
         r"^ExecStart=/opt/flightd/venv/bin/flightd ",
         f"ExecStart={sys.executable} -m flightd.cli ",
@@ -45,13 +48,14 @@ def checkable_unit(tmp_path) -> Path:
         flags=re.M,
     )
     assert n == 1, "ExecStart no longer points at /opt/flightd/venv/bin/flightd"
-    p = tmp_path / "flightd.service"
+    p = tmp_path / unit.name
     p.write_text(fixed)
     return p
 
 
-def test_unit_has_the_required_service_settings():
-    d = directives(UNIT.read_text())
+@units
+def test_unit_has_the_required_service_settings(unit):
+    d = directives(unit.read_text())
     assert d["Type"] == ["notify"]
     assert d["Restart"] == ["on-failure"]
     assert d["WatchdogSec"] and d["WatchdogSec"][0].endswith("s")
@@ -63,11 +67,12 @@ def test_unit_has_the_required_service_settings():
     assert d["NoNewPrivileges"] == ["yes"] and d["ProtectSystem"] == ["strict"]
 
 
-def test_documentation_is_a_page_the_install_puts_beside_the_daemon():
+@units
+def test_documentation_is_a_page_the_install_puts_beside_the_daemon(unit):
     """Documentation= names a file that ``pip install`` (pyproject's data-files) writes into
     the venv ExecStart runs from, so ``systemctl help flightd`` opens it on the drone."""
     tomllib = pytest.importorskip("tomllib")
-    d = directives(UNIT.read_text())
+    d = directives(unit.read_text())
     (doc,) = d["Documentation"]
     venv = Path(d["ExecStart"][0].split()[0]).parents[1]
     data_files = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
@@ -79,6 +84,7 @@ def test_documentation_is_a_page_the_install_puts_beside_the_daemon():
 
 
 @needs_analyze
+@units
 def test_systemd_analyze_verify_is_clean(checkable_unit):
     r = subprocess.run(
         [ANALYZE, "verify", "--man=no", str(checkable_unit)],
@@ -91,6 +97,7 @@ def test_systemd_analyze_verify_is_clean(checkable_unit):
 
 
 @needs_analyze
+@units
 def test_security_exposure_at_most_2(checkable_unit):
     r = subprocess.run(
         # --threshold is on the internal 0-100 scale: 20 = exposure 2.0
@@ -103,3 +110,13 @@ def test_security_exposure_at_most_2(checkable_unit):
     assert m, r.stdout + r.stderr
     assert float(m.group(1)) <= 2.0
     assert r.returncode == 0, r.stdout[-2000:]
+
+
+def test_bridge_unit_runs_the_bridge_and_excludes_the_daemon():
+    d = directives(BRIDGE.read_text())
+    assert d["ExecStart"][0].split()[1] == "--bridge"
+    assert d["Conflicts"] == ["flightd.service"]
+    # the rest is the daemon's unit: the same hardening
+    ours, theirs = directives(UNIT.read_text()), d
+    for k in ("CapabilityBoundingSet", "DeviceAllow", "IPAddressAllow", "RestrictAddressFamilies"):
+        assert ours[k] == theirs[k], k
