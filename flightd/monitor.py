@@ -2,7 +2,8 @@
 
 It subscribes to ``flightd/<vehicle-id>/**`` (see :mod:`flightd.telemetry` for the key space and
 payloads) and shows a live terminal dashboard — supervisor state, flight mode, distance flown,
-nearest obstacle, loop latency — with an optional live polar plot of the scan (``--plot``,
+nearest obstacle, the sectors sent to PX4's collision prevention, loop latency — with an
+optional live polar plot of the scan and those sectors (``--plot``,
 matplotlib) and an optional flight log (``--record FILE.mcap``) that Foxglove opens:
 
 * ``/scan``: ``sensor_msgs/msg/LaserScan``, ROS 2 CDR (schema ``ros2msg``) — the 3D panel shows
@@ -70,6 +71,8 @@ class MonitorState:
     events: list[str] = field(default_factory=list)
     last_stamp: float = math.nan
     last_scan: dict | None = None
+    #: the scan's OBSTACLE_DISTANCE sectors as sent to PX4 (``obstacle_distance`` of the scan)
+    obstacles: dict | None = None
     bad_samples: int = 0
 
     def apply(self, kind: str, env: dict) -> None:
@@ -119,6 +122,8 @@ class MonitorState:
         elif kind == "scan":
             self.last_scan = data
             self.nearest_m, self.nearest_bearing_deg = nearest_obstacle(data)
+            od = data.get("obstacle_distance")
+            self.obstacles = od if isinstance(od, dict) else None
 
 
 def _num(v: Any, default: float = math.nan) -> float:
@@ -138,6 +143,36 @@ def nearest_obstacle(scan: dict) -> tuple[float, float]:
     if best_i < 0:
         return math.nan, math.nan
     return best, math.degrees(a0 + inc * best_i) % 360.0
+
+
+#: OBSTACLE_DISTANCE's "unknown" (flightd.obstacle.UINT16_MAX; the monitor imports no numpy code)
+_UNKNOWN_CM = 65535
+
+
+def obstacle_sectors(od: dict) -> list[float]:
+    """The used sectors in metres, clockwise from the nose: ``inf`` = nothing within range,
+    ``nan`` = unknown (blanked)."""
+    d = od.get("distances") or []
+    inc = _num(od.get("increment_f"), 0.0)
+    n = round(360.0 / inc) if inc > 0 else 0
+    top = _num(od.get("max_distance"), math.inf)
+    out = []
+    for v in d[:n]:
+        if not isinstance(v, (int, float)) or v == _UNKNOWN_CM:
+            out.append(math.nan)
+        else:
+            out.append(math.inf if v > top else v / 100.0)
+    return out
+
+
+def sector_strip(sectors: list[float]) -> str:
+    """One character per sector, from the nose clockwise: ``#`` < 2 m, ``+`` < 5 m, ``-``
+    farther, ``.`` nothing within range, ``?`` unknown."""
+    def ch(r: float) -> str:
+        if math.isnan(r):
+            return "?"
+        return "#" if r < 2.0 else "+" if r < 5.0 else "-" if math.isfinite(r) else "."
+    return "".join(ch(r) for r in sectors)
 
 
 # --- MCAP flight log ------------------------------------------------------------------------------
@@ -243,6 +278,14 @@ def render_dashboard(st: MonitorState, vehicle_id: str, rate_hz: dict[str, float
     t.add_row(
         "nearest obstacle", f"{_fmt(st.nearest_m, ' m')} at {_fmt(st.nearest_bearing_deg, '°', 0)}"
     )
+    if st.obstacles:
+        sec = obstacle_sectors(st.obstacles)
+        finite = [(r, i) for i, r in enumerate(sec) if math.isfinite(r)]
+        inc = _num(st.obstacles.get("increment_f"), 0.0)
+        near = (f"nearest {min(finite)[0]:.2f} m at {min(finite)[1] * inc:.0f}° cw"
+                if finite else "nothing within range")
+        t.add_row("PX4 sectors", f"{near}, {sum(math.isnan(r) for r in sec)} unknown")
+        t.add_row("", sector_strip(sec))
     t.add_row(
         "loop latency",
         f"p50 {_fmt(st.latency_ms_p50, ' ms')}  p99 {_fmt(st.latency_ms_p99, ' ms')}",
@@ -266,6 +309,7 @@ class PolarPlot:
         self.ax = self.fig.add_subplot(projection="polar")
         self.ax.set_theta_zero_location("N")  # forward up, CCW positive like the body frame
         (self.line,) = self.ax.plot([], [], ".", markersize=3)
+        (self.sectors,) = self.ax.plot([], [], "-", linewidth=1)  # what PX4 is sent
 
     def update(self, scan: dict | None) -> None:
         if not scan:
@@ -275,6 +319,13 @@ class PolarPlot:
         th = [a0 + inc * i for i, r in enumerate(ranges) if isinstance(r, (int, float))]
         rr = [r for r in ranges if isinstance(r, (int, float))]
         self.line.set_data(th, rr)
+        od = scan.get("obstacle_distance")
+        if isinstance(od, dict):
+            inc = _num(od.get("increment_f"), 0.0)
+            sec = obstacle_sectors(od)
+            # clockwise sectors on the CCW plot; free and unknown sectors drawn at 0
+            self.sectors.set_data([-math.radians(i * inc) for i in range(len(sec))] + [0.0],
+                                  [r if math.isfinite(r) else 0.0 for r in [*sec, *sec[:1]]])
         self.ax.set_rmax(max([*rr, 1.0]))
         self._plt.pause(0.001)
 
