@@ -31,7 +31,7 @@ def _rows(speeds: list[float]) -> list[tuple[str, Approach]]:
             for v in speeds]
     rows += [
         ("feed, 45° to the row", Approach(bearing_deg=45.0)),
-        ("feed, LiDAR unplugged at 5 m", Approach(unplug_at_range_m=5.0)),
+        ("feed, LiDAR unplugged at 5 m", Approach(unplug_at_range_m=5.0, max_s=16.0)),
         ("no feed, CP_DIST 1.5 (no data)", Approach(feed=False)),
         ("no feed, collision prevention off", Approach(feed=False, cp_dist_m=-1.0)),
     ]

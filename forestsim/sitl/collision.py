@@ -134,9 +134,11 @@ def fly_stick(a: Approach, world: SitlWorld) -> dict[str, Any]:
         track.append((now, n, e))
         while track[0][0] < now - a.settle_s:
             track.pop(0)
-        if v_max > 0.5 and now - t0 > a.settle_s and math.hypot(
+        if outcome == "moving" and v_max > 0.5 and now - t0 > a.settle_s and math.hypot(
                 n - track[0][1], e - track[0][2]) < 0.15:
             outcome = "stopped"
+        # after an unplug, watch on until PX4 has switched to Hold by itself
+        if outcome == "stopped" and (t_unplug is None or px4.mode == "HOLD"):
             break
         time.sleep(0.02)
     px4.hold_stick(0.0, 0.0)
@@ -150,6 +152,10 @@ def fly_stick(a: Approach, world: SitlWorld) -> dict[str, Any]:
         "time_s": round(time.monotonic() - t0, 2),
         "obstacle_messages": len(px4.obstacle_distances()),
     }
+    gcs = [m for t, m in getattr(px4, "gcs_obstacle_distances", list)() if t > t0]
+    if gcs:  # what QGroundControl draws: PX4's fused map, on the ground-station link
+        out["gcs_obstacle_rate_hz"] = round(len(gcs) / (time.monotonic() - t0), 2)
+        out["gcs_min_cm"] = int(min(min(m.distances) for m in gcs))
     if t_unplug is not None:
         out["modes_after_unplug"] = mode_after_unplug
         out["last_message_after_unplug_s"] = round(max(

@@ -217,6 +217,7 @@ class RealPX4:
         self._px4_acks: list[tuple[float, int, int]] = []  # PX4's COMMAND_ACKs to flightd
         self._setpoints: list[Setpoint] = []
         self._obstacles: list[tuple[float, object]] = []  # OBSTACLE_DISTANCE flightd sent
+        self._gcs_obstacles: deque[tuple[float, object]] = deque(maxlen=10_000)
         self._counts: Counter[str] = Counter()
         self._daemon_addr: tuple[str, int] = ("127.0.0.1", self.port)
         self._mav_gcs = mavlink.MAVLink(None, srcSystem=_GCS_SYSID, srcComponent=_GCS_COMPID)
@@ -490,6 +491,11 @@ class RealPX4:
             msgs = list(self._obstacles)
         return msgs if since is None else [m for m in msgs if m[0] > since]
 
+    def gcs_obstacle_distances(self) -> list[tuple[float, object]]:
+        """(receive time, message) of every OBSTACLE_DISTANCE PX4 sent the ground station."""
+        with self._lock:
+            return list(self._gcs_obstacles)
+
     def run_script(self, script: str | list[PilotStep]) -> None:
         """Start a pilot script now (``forestsim.sitl.px4.parse_script``'s language). ``arm``
         is repeated every second until PX4 accepts it (its pre-flight checks take a few s)."""
@@ -573,6 +579,10 @@ class RealPX4:
 
     def _on_gcs_message(self, m, now: float) -> None:
         ty = m.get_type()
+        if ty == "OBSTACLE_DISTANCE":  # PX4's own fused map, as a ground station sees it
+            with self._lock:
+                self._gcs_obstacles.append((now, m))
+            return
         if ty == "HEARTBEAT":
             if m.get_srcComponent() != 1 or m.type == mavlink.MAV_TYPE_GCS:
                 return
