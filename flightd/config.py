@@ -264,6 +264,11 @@ class Config:
                <= g.max_altitude_m - g.margin_m, "vehicle.target_altitude_m",
                f"{self.vehicle.target_altitude_m} m is outside the geofence altitude band "
                f"[{g.min_altitude_m}, {g.max_altitude_m}] m shrunk by its margin {g.margin_m} m")
+        # PX4 drops OBSTACLE_DISTANCE older than 0.5 s: one per revolution must come sooner
+        _check(not self.collision_prevention.enabled or self.lidar.scan_rate_hz >= 2.5,
+               "lidar.scan_rate_hz", f"{self.lidar.scan_rate_hz} Hz is too slow for "
+               "collision_prevention (PX4 treats data older than 0.5 s as none): >= 2.5 Hz, "
+               "or collision_prevention.enabled: false")
 
     def _get(self, dotted: str) -> Any:
         obj: Any = self

@@ -127,3 +127,10 @@ def test_config_section_and_errors():
     for bad in ("7", "4", "0", "120"):
         with pytest.raises(ConfigError, match=r"collision_prevention\.sector_deg"):
             parse_config(f"collision_prevention:\n  sector_deg: {bad}\n")
+
+
+def test_a_revolution_rate_px4_would_drop_is_refused():
+    with pytest.raises(ConfigError, match=r"lidar\.scan_rate_hz: 2\.0 Hz is too slow"):
+        parse_config("lidar:\n  scan_rate_hz: 2.0\n")
+    cfg = parse_config("lidar:\n  scan_rate_hz: 2.0\ncollision_prevention:\n  enabled: false\n")
+    assert cfg.lidar.scan_rate_hz == 2.0
