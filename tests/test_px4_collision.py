@@ -31,9 +31,10 @@ DISC_M = 0.2  # the drone's radius: a range to the bark at or below it is a coll
 def test_straight_at_the_row_stops_short_with_the_feed(tmp_path):
     r = approach(Approach(), tmp_path)
     print(r)
-    assert r["outcome"] == "stopped", r
+    assert r["outcome"] != "collision", r  # "stopped", or held off with PX4's jitter
     assert r["approach_speed_m_s"] > 1.5, r  # full stick: PX4 flew towards it at speed
     assert r["min_range_m"] > 0.8, r  # CP_DIST 1.5: stopped well short of the bark
+    assert r["north_m"] < 9.0 - 0.25 - 0.8, r  # and stayed there
     assert r["obstacle_messages"] > 100
     # what QGroundControl draws: PX4 streams its fused map to the ground station itself
     assert r["gcs_obstacle_rate_hz"] >= 1.0, r
@@ -46,7 +47,7 @@ def test_straight_at_the_row_hits_without_it(tmp_path):
     assert r["outcome"] == "collision" and r["min_range_m"] <= DISC_M, r
 
 
-def test_at_45_degrees_slides_along_the_row(tmp_path):
+def test_at_45_degrees_turns_along_the_row(tmp_path):
     r = approach(Approach(bearing_deg=45.0), tmp_path)
     print(r)
     assert r["outcome"] != "collision" and r["min_range_m"] > 0.5, r

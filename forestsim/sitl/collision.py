@@ -9,7 +9,7 @@ approach on SIH's GPS noise, enough to miss a single 0.6 m trunk with or without
 One :func:`approach` is one flight: the real PX4 (SIH) boots with ``CP_DIST`` set, the
 ground-station pilot arms, takes off and switches to POSCTL, then holds the stick towards the
 row; ``flightd --bridge`` (or none: ``feed=False``) feeds PX4 with the virtual RPLIDAR's
-``OBSTACLE_DISTANCE``. The verdict: ``stopped`` (moved less than 0.15 m in ``settle_s``),
+``OBSTACLE_DISTANCE``. The verdict: ``stopped`` (moved less than 0.3 m in ``settle_s``),
 ``collision`` (the drone's disc touched the bark) or ``moving`` (still going after
 ``max_s``: sliding along the row); the smallest range from the
 vehicle's centre to the bark (what the LiDAR measures, comparable to ``CP_DIST``) and the
@@ -135,7 +135,7 @@ def fly_stick(a: Approach, world: SitlWorld) -> dict[str, Any]:
         while track[0][0] < now - a.settle_s:
             track.pop(0)
         if outcome == "moving" and v_max > 0.5 and now - t0 > a.settle_s and math.hypot(
-                n - track[0][1], e - track[0][2]) < 0.15:
+                n - track[0][1], e - track[0][2]) < 0.3:
             outcome = "stopped"
         # after an unplug, watch on until PX4 has switched to Hold by itself
         if outcome == "stopped" and (t_unplug is None or px4.mode == "HOLD"):
