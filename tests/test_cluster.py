@@ -16,6 +16,56 @@ ROOT = Path(__file__).resolve().parents[1]
 POLICY = ROOT / "policies" / "forest_v2.onnx"
 
 
+LONGER = """\
+set: [total_timesteps=2048, n_envs=4, n_steps=64, batch_size=64, n_epochs=1, eval_every=256,
+      eval_episodes=2, checkpoint_every=256, progress_bar=false, world.task.max_time_s=3]
+grid:
+  log_std_schedule: [[-0.5, -0.5]]
+asha: {grace_evals: 100}  # a sweep-file error, refused (see below); overridden here
+held_out_episodes: 2
+cpus_per_trial: 2
+"""
+
+
+@pytest.mark.slow
+def test_an_interrupted_sweep_resumes_where_its_trial_stopped(tmp_path):
+    # first in the file: its own Ray in a subprocess, before this module starts one in-process
+    pytest.importorskip("ray", reason="Ray is not installed (pip install 'flightd[cluster]')")
+    import signal
+    import time
+
+    spec, out = tmp_path / "sweep.yaml", tmp_path / "out"
+    spec.write_text(LONGER.replace("grace_evals: 100", "grace_evals: 10"))
+    cmd = [sys.executable, "-m", "forestsim.cli", "sweep", str(spec), "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    evals: list[Path] = []
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and proc.poll() is None:
+        evals = [e for e in out.glob("runs/*/evals.jsonl") if e.read_text().count("\n") >= 2]
+        if evals:
+            break
+        time.sleep(0.5)
+    assert evals, "no trial evaluated in time"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "--resume" in err
+    before = evals[0].read_text().splitlines()
+    assert 2 <= len(before) < 8  # 2048 / 256 evaluations when complete
+    again = subprocess.run([*cmd, "--resume"], cwd=ROOT, capture_output=True, text=True,
+                           timeout=300)
+    assert again.returncode == 0, again.stderr[-2000:]
+    after = evals[0].read_text().splitlines()
+    summary = (out / "summary.csv").read_text()
+    assert after[:len(before)] == before, summary
+    assert len(after) > len(before), (summary, again.stderr[-3000:])  # continued, not redone
+    steps = [json.loads(line)["timesteps"] for line in after]
+    assert steps == sorted(steps) and steps[-1] >= 2048
+    with open(out / "summary.csv") as f:
+        assert [r["status"] for r in csv.DictReader(f)] == ["finished"]
+
+
 @pytest.fixture(scope="module")
 def ray_local():
     ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'flightd[cluster]')")
@@ -143,6 +193,10 @@ def test_a_bad_sweep_key_is_refused_before_ray_starts(tmp_path):
     spec = tmp_path / "bad.yaml"
     spec.write_text("grid:\n  no_such_key: [1, 2]\n")
     with pytest.raises(ValueError, match="no_such_key"):
+        run_sweep(spec, tmp_path / "out")
+    # an ASHA grace period longer than the run: refused, not Tune's assertion
+    spec.write_text(LONGER)
+    with pytest.raises(ValueError, match="asha.grace_evals must be 1 to 10 .* not 100"):
         run_sweep(spec, tmp_path / "out")
 
 

@@ -15,6 +15,7 @@ A run directory holds ``config.yaml``, ``checkpoints/step_<n>.zip``, ``latest.zi
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -239,10 +240,15 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
             return True
 
         def _save(self, path: Path) -> None:
-            model.save(str(path))
-            model.save(str(run / "latest.zip"))
+            # written aside, then renamed: a run killed mid-save keeps its last good checkpoint
+            for target in (path, run / "latest.zip"):
+                tmp = target.with_name(target.stem + ".partial.zip")
+                model.save(str(tmp))
+                os.replace(tmp, target)
             if isinstance(venv, VecNormalize):
-                venv.save(str(run / "vecnormalize.pkl"))
+                tmp = run / "vecnormalize.partial.pkl"
+                venv.save(str(tmp))
+                os.replace(tmp, run / "vecnormalize.pkl")
 
         def _evaluate(self, n: int) -> None:
             def act_fn(obs: np.ndarray) -> np.ndarray:
