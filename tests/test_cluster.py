@@ -196,7 +196,7 @@ def test_a_bad_sweep_key_is_refused_before_ray_starts(tmp_path):
         run_sweep(spec, tmp_path / "out")
     # an ASHA grace period longer than the run: refused, not Tune's assertion
     spec.write_text(LONGER)
-    with pytest.raises(ValueError, match="asha.grace_evals must be 1 to 10 .* not 100"):
+    with pytest.raises(ValueError, match=r"asha\.grace_evals must be 1 to 10 .* not 100"):
         run_sweep(spec, tmp_path / "out")
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import time
 
-import pytest
+import testlib
 
 from forestsim.sitl.collision import (
     Approach,
@@ -15,16 +15,9 @@ from forestsim.sitl.collision import (
     nearest_trunk_bearing_deg,
 )
 from forestsim.sitl.pilot import PilotPlan
-from forestsim.sitl.real_px4 import Px4SitlError, find_px4
 from forestsim.sitl.world import SitlOptions
 
-try:
-    find_px4()
-    NO_PX4 = ""
-except Px4SitlError as e:
-    NO_PX4 = str(e)
-
-pytestmark = pytest.mark.skipif(bool(NO_PX4), reason=f"no PX4 SITL: {NO_PX4}")
+pytestmark = testlib.needs_px4()
 DISC_M = 0.2  # the drone's radius: a range to the bark at or below it is a collision
 
 

@@ -14,6 +14,7 @@ import os
 import time
 
 import pytest
+import testlib
 
 from forestsim.sim.config import WorldConfig
 from forestsim.sitl.demo import Flight
@@ -21,13 +22,7 @@ from forestsim.sitl.pilot import PilotPlan
 from forestsim.sitl.real_px4 import PX4_DIR_ENV, Px4SitlError, RealPX4, find_px4, instance_ports
 from forestsim.sitl.world import SitlOptions, free_udp_port
 
-try:
-    find_px4()
-    NO_PX4 = ""
-except Px4SitlError as e:
-    NO_PX4 = str(e)
-
-needs_px4 = pytest.mark.skipif(bool(NO_PX4), reason=f"no PX4 SITL: {NO_PX4}")
+needs_px4 = testlib.needs_px4()
 
 SPARSE = WorldConfig().with_(forest={"trees_per_cell": (8, 12)})
 SLACK_S = 0.7  # scheduling slack on a loaded 2-core machine, on top of a deadline

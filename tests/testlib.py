@@ -45,6 +45,20 @@ def free_udp_port() -> int:
     return _free_port(socket.SOCK_DGRAM)
 
 
+def needs_px4():
+    """The real-PX4 tests' skip marker: a clear reason where no PX4 SITL is found."""
+    import pytest
+
+    from forestsim.sitl.real_px4 import Px4SitlError, find_px4
+
+    try:
+        find_px4()
+        missing = ""
+    except Px4SitlError as e:
+        missing = str(e)
+    return pytest.mark.skipif(bool(missing), reason=f"no PX4 SITL: {missing}")
+
+
 def wait_for(pred, timeout: float = 10.0) -> bool:
     """Poll ``pred()`` every 20 ms until it is true (→ True) or ``timeout`` s pass (→ False)."""
     deadline = time.monotonic() + timeout
