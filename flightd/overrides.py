@@ -7,6 +7,7 @@ item and, where a key is unknown, list the known ones.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import types
 import typing
@@ -50,7 +51,7 @@ def apply_to_dict(data: Mapping[str, Any], items: Iterable[str] | None, *,
                   flag: str = "--set") -> dict[str, Any]:
     """A deep copy of ``data`` with each override set at its dotted path (YAML-typed);
     missing intermediate mappings are created. The caller validates the result."""
-    out = _deep_copy(data)
+    out = copy.deepcopy(dict(data))
     for key, raw in parse(items, flag=flag).items():
         node = out
         parts = key.split(".")
@@ -115,11 +116,6 @@ def _typed(value: Any, hint: Any, where: str) -> Any:
             return float(value) if o is float else value
     names = " or ".join(o.__name__ for o in options if o is not type(None))
     raise OverrideError(f"{where}: expected {names}, got {value!r}")
-
-
-def _deep_copy(data: Mapping[str, Any]) -> dict[str, Any]:
-    return {k: _deep_copy(v) if isinstance(v, Mapping) else
-            (list(v) if isinstance(v, list) else v) for k, v in data.items()}
 
 
 __all__ = ["OverrideError", "apply_to_dataclass", "apply_to_dict", "parse", "parse_value",

@@ -184,13 +184,18 @@ def run_sweep(spec_path: str | Path, out: str | Path, resume: bool = False,
         raise ValueError(f"cannot resume: {out} holds no sweep")
     if not resume and exp.exists():
         raise ValueError(f"{out} already holds a sweep: choose another --out, or --resume")
-    if spec.asha is not None:  # refused before Ray starts
+    asha = None
+    if spec.asha is not None:  # checked before Ray starts
         every = max(1, base.eval_every)
-        n_evals = (base.total_timesteps + base.n_envs * base.n_steps) // every + 1
-        if not 1 <= spec.asha.get("grace_evals", 1) <= n_evals:
-            raise ValueError(f"{spec_path}: asha.grace_evals must be 1 to {n_evals} for this "
-                             f"budget (total_timesteps / eval_every), not "
-                             f"{spec.asha.get('grace_evals')}")
+        # max_t beyond the last evaluation: ASHA stops a trial that reaches max_t, which
+        # would cut it off before its held-out evaluation
+        last = base.total_timesteps + base.n_envs * base.n_steps + every
+        grace_evals = spec.asha.get("grace_evals", 1)
+        if not 1 <= grace_evals <= last // every:
+            raise ValueError(f"{spec_path}: asha.grace_evals must be 1 to {last // every} for "
+                             f"this budget (total_timesteps / eval_every), not {grace_evals}")
+        asha = {"max_t": last, "grace_period": int(grace_evals * every),
+                "reduction_factor": spec.asha.get("reduction_factor", 2)}
     space = search_space(spec, base)
     space["_out"] = str(out)
     connect(address, num_cpus)
@@ -198,17 +203,8 @@ def run_sweep(spec_path: str | Path, out: str | Path, resume: bool = False,
     if resume:
         tuner = tune.Tuner.restore(str(exp), trainable, resume_errored=True, param_space=space)
     else:
-        scheduler = None
-        if spec.asha is not None:
-            every = max(1, base.eval_every)
-            # beyond the last evaluation: ASHA stops a trial that reaches max_t, which
-            # would cut it off before its held-out evaluation
-            last = base.total_timesteps + base.n_envs * base.n_steps + every
-            grace = int(spec.asha.get("grace_evals", 1) * every)
-            scheduler = ASHAScheduler(
-                time_attr="timesteps", metric="success_rate", mode="max", max_t=last,
-                grace_period=grace,
-                reduction_factor=spec.asha.get("reduction_factor", 2))
+        scheduler = (ASHAScheduler(time_attr="timesteps", metric="success_rate", mode="max",
+                                   **asha) if asha else None)
         tuner = tune.Tuner(
             trainable, param_space=space,
             tune_config=tune.TuneConfig(scheduler=scheduler, num_samples=spec.samples),
