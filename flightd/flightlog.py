@@ -1,0 +1,249 @@
+"""The flight log: the MCAP file flightd's onboard recorder writes, and how it is read back.
+
+One file per flight. Every message is JSON with a ``jsonschema`` schema, so Foxglove opens the
+file without set-up and a person can read any message in its raw-message panel; the scan is
+also written as ``foxglove.LaserScan`` so the 3D panel draws it. Topics (:data:`TOPICS`):
+
+* ``/lidar/revolution`` — each LiDAR revolution as received: RPLIDAR clockwise angles (deg),
+  distances (m, 0 = no return), qualities where the driver reports them, and its time;
+* ``/scan`` — the policy's binned ranges as ``foxglove.LaserScan`` (frame ``base_link``, angles
+  counter-clockwise from forward, REP 103);
+* ``/policy/observation`` — the observation the policy saw (and the body velocity it was given);
+* ``/policy/output`` — the policy's raw output and the velocity it means (m/s, body FLU);
+* ``/command/limited`` — the supervisor's command after the speed/acceleration/altitude limits;
+* ``/command/sent`` — each setpoint handed to the vehicle, with revolution → setpoint latency;
+* ``/safety/state`` and ``/safety/event`` — the supervisor's state and its events;
+* ``/vehicle/state`` — :class:`flightd.vehicle_state.VehicleState`, field for field.
+
+Every payload carries ``t``, the daemon's monotonic clock (s); the MCAP log time is that clock
+moved onto the wall clock at the start of the file. Metadata records: ``flightd.flight``
+(format, start time, what started the file), ``flightd.config`` (the resolved config as YAML) and
+``flightd.policy`` (the policy file's path, SHA-256 and contract).
+
+A file is written in chunks flushed about once a second (:class:`FlightLogWriter`), and
+:func:`read_flight` reads it front to back without its index, so a file cut short by a power
+loss still opens: everything up to the last complete chunk comes back.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+FORMAT = "flightd.flight/1"
+PROFILE = ""  # plain MCAP (JSON messages), not the ros1/ros2 profiles
+LIBRARY = "flightd"
+
+
+class FlightLogError(ValueError):
+    """A flight log that cannot be read (missing, not MCAP, not a flightd flight log)."""
+
+
+def _obj(props: dict[str, Any], required: tuple[str, ...] = ("t",)) -> dict[str, Any]:
+    return {"type": "object", "properties": props, "required": list(required)}
+
+
+_NUM = {"type": "number"}
+_NUMS = {"type": "array", "items": {"type": "number"}}
+_STR = {"type": "string"}
+_VEL = {"forward": _NUM, "left": _NUM, "up": _NUM, "yaw_rate_ccw_deg_s": _NUM}
+_TIME = _obj({"sec": {"type": "integer"}, "nsec": {"type": "integer"}}, ("sec", "nsec"))
+_VEC3 = _obj({"x": _NUM, "y": _NUM, "z": _NUM}, ())
+_QUAT = _obj({"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}, ())
+
+#: topic → (schema name, JSON schema). The one list of what a flight log holds.
+TOPICS: dict[str, tuple[str, dict[str, Any]]] = {
+    "/lidar/revolution": ("flightd.LidarRevolution", _obj({
+        "t": _NUM, "angle_cw_deg": _NUMS, "distance_m": _NUMS, "quality": _NUMS})),
+    "/scan": ("foxglove.LaserScan", _obj({
+        "timestamp": _TIME, "frame_id": _STR,
+        "pose": _obj({"position": _VEC3, "orientation": _QUAT}, ()),
+        "start_angle": _NUM, "end_angle": _NUM, "ranges": _NUMS, "intensities": _NUMS,
+    }, ("timestamp", "frame_id", "ranges"))),
+    "/policy/observation": ("flightd.Observation", _obj({
+        "t": _NUM, "obs": _NUMS, "body_velocity": {"type": ["array", "null"]}})),
+    "/policy/output": ("flightd.PolicyOutput", _obj({
+        "t": _NUM, "raw": _NUMS, "forward": _NUM, "left": _NUM})),
+    "/command/limited": ("flightd.Command", _obj({"t": _NUM, "kind": _STR, **_VEL})),
+    "/command/sent": ("flightd.Command", _obj({
+        "t": _NUM, "kind": _STR, **_VEL, "latency_ms": {"type": ["number", "null"]}})),
+    "/safety/state": ("flightd.SafetyState", _obj({"t": _NUM, "state": _STR, "command": _STR})),
+    "/safety/event": ("flightd.SafetyEvent", _obj({
+        "t": _NUM, "kind": _STR, "from": _STR, "to": _STR, "reason": _STR})),
+    "/vehicle/state": ("flightd.VehicleState", _obj({
+        "t": _NUM, "connected": {"type": "boolean"}, "armed": {"type": "boolean"},
+        "in_air": {"type": "boolean"}, "flight_mode": _STR, "landed_state": _STR,
+        "north_m": _NUM, "east_m": _NUM, "down_m": _NUM, "vn": _NUM, "ve": _NUM, "vd": _NUM,
+        "yaw_deg": _NUM})),
+}
+
+META_FLIGHT = "flightd.flight"
+META_CONFIG = "flightd.config"
+META_POLICY = "flightd.policy"
+
+
+def _finite(x: Any) -> Any:
+    """JSON has no NaN/inf: they become null (a value not known yet)."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
+
+
+def encode(payload: dict[str, Any]) -> bytes:
+    """One message body: compact JSON, non-finite numbers as null."""
+    return json.dumps(_finite(payload), separators=(",", ":"), allow_nan=False).encode()
+
+
+class FlightLogWriter:
+    """Writes one flight log; not thread-safe (the recorder calls it from one thread).
+
+    ``write`` buffers into the current chunk; ``flush`` ends the chunk and writes it out, so
+    what was flushed survives a crash. ``close`` writes the index and summary."""
+
+    def __init__(self, path: str | Path, *, chunk_size: int = 4 << 20) -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self._fh: IO[bytes] = open(self.path, "xb")  # noqa: SIM115 - closed in close()
+        self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
+        self._w.start(profile=PROFILE, library=LIBRARY)
+        self._channels: dict[str, int] = {}
+        schemas: dict[str, int] = {}
+        for topic, (name, schema) in TOPICS.items():
+            if name not in schemas:
+                schemas[name] = self._w.register_schema(
+                    name, "jsonschema", json.dumps(schema).encode())
+            self._channels[topic] = self._w.register_channel(topic, "json", schemas[name])
+        self._seq: dict[str, int] = dict.fromkeys(TOPICS, 0)
+        self.messages = 0
+        self.closed = False
+
+    def metadata(self, name: str, values: dict[str, str]) -> None:
+        self._w.add_metadata(name, {k: str(v) for k, v in values.items()})
+
+    def write(self, topic: str, log_time_ns: int, payload: dict[str, Any] | bytes) -> None:
+        data = payload if isinstance(payload, bytes) else encode(payload)
+        self._seq[topic] += 1
+        self._w.add_message(self._channels[topic], log_time_ns, data, log_time_ns,
+                            self._seq[topic])
+        self.messages += 1
+
+    def flush(self) -> None:
+        self._w.flush()
+
+    def size(self) -> int:
+        return self._fh.tell()
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            try:
+                self._w.finish()
+            finally:
+                self._fh.close()
+
+
+# ---------------------------------------------------------------------------- reading
+@dataclass
+class Message:
+    topic: str
+    log_time_ns: int
+    data: dict[str, Any]
+
+
+@dataclass
+class FlightLog:
+    """A flight log read back: metadata, messages in file order, and whether it was cut short."""
+
+    path: Path
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    messages: list[Message] = field(default_factory=list)
+    truncated: bool = False  # the file ends inside a record, or without its footer
+
+    def topic(self, name: str) -> list[Message]:
+        return [m for m in self.messages if m.topic == name]
+
+
+def iter_records(path: str | Path) -> Iterator[tuple[str, Any]]:
+    """(kind, record) of an MCAP file front to back, chunks opened; ("truncated", None) last
+    where the file is cut short. Raises :class:`FlightLogError` for a file that is not MCAP."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Footer, Metadata, Schema
+    from mcap.records import Message as McapMessage
+    from mcap.stream_reader import StreamReader
+
+    p = Path(path)
+    if not p.is_file():
+        raise FlightLogError(f"{p}: flight log not found")
+    with open(p, "rb") as f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise FlightLogError(f"{p}: not an MCAP file")
+        f.seek(0)
+        ended = False
+        try:
+            for rec in StreamReader(f, validate_crcs=True).records:
+                if isinstance(rec, Schema):
+                    yield "schema", rec
+                elif isinstance(rec, Channel):
+                    yield "channel", rec
+                elif isinstance(rec, McapMessage):
+                    yield "message", rec
+                elif isinstance(rec, Metadata):
+                    yield "metadata", rec
+                elif isinstance(rec, Footer):
+                    ended = True
+        except (McapError, EOFError, ValueError, OSError, KeyError, IndexError):
+            ended = False  # a record cut in half: what came before it stands
+        except Exception as e:  # zstd and struct errors of a damaged chunk
+            if type(e).__module__.split(".")[0] not in ("zstandard", "struct", "lz4"):
+                raise
+            ended = False
+        if not ended:
+            yield "truncated", None
+
+
+def read_flight(path: str | Path) -> FlightLog:
+    """Read a flight log written by :class:`FlightLogWriter`, complete or cut short."""
+    log = FlightLog(Path(path))
+    topics: dict[int, str] = {}
+    for kind, rec in iter_records(path):
+        if kind == "channel":
+            topics[rec.id] = rec.topic
+        elif kind == "metadata":
+            log.metadata[rec.name] = dict(rec.metadata)
+        elif kind == "message":
+            topic = topics.get(rec.channel_id)
+            if topic is None:
+                continue
+            try:
+                data = json.loads(rec.data)
+            except ValueError:
+                continue  # a message of another encoding on a channel of another writer
+            log.messages.append(Message(topic, rec.log_time, data))
+        elif kind == "truncated":
+            log.truncated = True
+    if META_FLIGHT not in log.metadata and not any(m.topic in TOPICS for m in log.messages):
+        raise FlightLogError(f"{log.path}: not a flightd flight log (no {META_FLIGHT} metadata "
+                             "and none of its topics)")
+    return log
+
+
+def is_flight_log(path: str | Path) -> bool:
+    """True where ``path`` is an MCAP file whose first channels are a flight log's."""
+    try:
+        for kind, rec in iter_records(path):
+            if kind == "channel":
+                return rec.topic in TOPICS
+            if kind == "message":
+                return False
+    except FlightLogError:
+        return False
+    return False
