@@ -7,6 +7,22 @@ from pathlib import Path
 import pytest
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _state_home(tmp_path_factory):
+    """Daemons started by tests (and their subprocesses) keep flight recordings in a temp
+    dir, not in the user's ~/.local/state."""
+    import os
+
+    old = os.environ.get("XDG_STATE_HOME")
+    os.environ["XDG_STATE_HOME"] = str(tmp_path_factory.mktemp("state"))
+    os.environ.pop("STATE_DIRECTORY", None)
+    yield
+    if old is None:
+        os.environ.pop("XDG_STATE_HOME", None)
+    else:
+        os.environ["XDG_STATE_HOME"] = old
+
+
 @pytest.fixture
 def make_flight(tmp_path: Path):
     """Start SITL flights (``forestsim.sitl.demo.Flight``) in the test's temp dir; each is
