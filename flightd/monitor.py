@@ -4,7 +4,9 @@ It subscribes to ``flightd/<vehicle-id>/**`` (see :mod:`flightd.telemetry` for t
 payloads) and shows a live terminal dashboard — supervisor state, flight mode, distance flown,
 nearest obstacle, the sectors sent to PX4's collision prevention, loop latency — with an
 optional live polar plot of the scan and those sectors (``--plot``,
-matplotlib) and an optional flight log (``--record FILE.mcap``) that Foxglove opens:
+matplotlib), an optional flight log (``--record FILE.mcap``) that Foxglove opens, and an
+optional live Foxglove WebSocket server (``--foxglove [HOST:]PORT``, see
+:mod:`flightd.foxglove_live`). The log holds:
 
 * ``/scan``: ``sensor_msgs/msg/LaserScan``, ROS 2 CDR (schema ``ros2msg``) — the 3D panel shows
   it in frame ``laser``, and ``flightd --dry-run`` / rosbags can replay the same file;
@@ -17,6 +19,7 @@ Examples::
 
     flightd-monitor --connect tcp/192.168.1.20:7447
     flightd-monitor --connect tcp/192.168.1.20:7447 --record flight.mcap --plot
+    flightd-monitor --connect tcp/192.168.1.20:7447 --foxglove   # ws://127.0.0.1:8765
     flightd-monitor --listen tcp/127.0.0.1:7447 --duration 10 --json --no-dashboard
 """
 
@@ -364,6 +367,15 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--zenoh-config", metavar="FILE", help="zenoh JSON5 config (TLS, users)")
     ap.add_argument("--record", metavar="FILE.mcap", help="write a Foxglove-readable flight log")
     ap.add_argument("--plot", action="store_true", help="live polar plot of the scan (matplotlib)")
+    ap.add_argument(
+        "--foxglove",
+        nargs="?",
+        const="",
+        metavar="[HOST:]PORT",
+        help="serve the telemetry live to the Foxglove app as a Foxglove WebSocket server "
+        "(default 127.0.0.1:8765; 0.0.0.0:8765 for other machines; pip install "
+        "\"flightd[foxglove]\")",
+    )
     ap.add_argument("--once", action="store_true", help="exit after the first sample")
     ap.add_argument("--duration", type=float, default=0.0, help="exit after S seconds")
     ap.add_argument("--no-dashboard", action="store_true", help="no live terminal dashboard")
@@ -375,6 +387,13 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         ap.error(f"--duration {args.duration}: must be a finite number >= 0")
     if args.record and not args.record.endswith(".mcap"):
         ap.error(f"--record {args.record!r}: the file name must end in .mcap")
+    if args.foxglove is not None:
+        from flightd.foxglove_live import DEFAULT_HOST, DEFAULT_PORT, parse_endpoint
+
+        try:
+            args.foxglove = parse_endpoint(args.foxglove or f"{DEFAULT_HOST}:{DEFAULT_PORT}")
+        except ValueError as exc:
+            ap.error(f"--foxglove {args.foxglove!r}: {exc}")
     return args
 
 
@@ -394,9 +413,21 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:
         print(f"flightd-monitor: {exc}", file=sys.stderr)
         return 2
+    fox = None
+    if args.foxglove is not None:  # before zenoh: a missing extra or a busy port fails at once
+        from flightd.foxglove_live import FoxgloveLive, FoxgloveLiveError
+
+        try:
+            fox = FoxgloveLive(*args.foxglove)
+        except FoxgloveLiveError as exc:
+            print(f"flightd-monitor: {exc}", file=sys.stderr)
+            return 2
+        print(f"flightd-monitor: Foxglove WebSocket server on {fox.url}", file=sys.stderr)
     try:
         import zenoh
     except ImportError as exc:
+        if fox is not None:
+            fox.close()
         print(f"flightd-monitor: zenoh is not installed ({exc})", file=sys.stderr)
         return 1
 
@@ -417,6 +448,8 @@ def main(argv: list[str] | None = None) -> int:
             zcfg.insert_json5(key, json.dumps(value))
         session = zenoh.open(zcfg)
     except Exception as exc:
+        if fox is not None:
+            fox.close()
         print(f"flightd-monitor: cannot open zenoh session: {exc}", file=sys.stderr)
         return 1
 
@@ -424,13 +457,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.record:
         try:
             recorder = McapRecorder(args.record)
-        except ImportError as exc:
+        except (ImportError, OSError) as exc:
             session.close()
-            print(f"flightd-monitor: --record needs mcap and rosbags ({exc})", file=sys.stderr)
-            return 1
-        except OSError as exc:
-            session.close()
-            print(f"flightd-monitor: cannot write {args.record}: {exc}", file=sys.stderr)
+            if fox is not None:
+                fox.close()
+            why = (f"--record needs mcap and rosbags ({exc})" if isinstance(exc, ImportError)
+                   else f"cannot write {args.record}: {exc}")
+            print(f"flightd-monitor: {why}", file=sys.stderr)
             return 1
     plot = None
     if args.plot:
@@ -479,6 +512,8 @@ def main(argv: list[str] | None = None) -> int:
                 st.apply(kind, env)
                 if recorder is not None:
                     recorder.write(kind, env, recv_ns)
+                if fox is not None:
+                    fox.write(kind, env, recv_ns)
                 now = time.monotonic()
                 window.append((now, kind))
                 if args.once:
@@ -502,6 +537,8 @@ def main(argv: list[str] | None = None) -> int:
             live.stop()
         if recorder is not None:
             recorder.close()
+        if fox is not None:
+            fox.close()
         session.close()
     summary = {
         "samples": st.samples,
@@ -514,6 +551,8 @@ def main(argv: list[str] | None = None) -> int:
         "nearest_m": st.nearest_m if math.isfinite(st.nearest_m) else None,
         "recorded": str(recorder.path) if recorder else None,
         "recorded_counts": dict(recorder.counts) if recorder else None,
+        "foxglove": fox.url if fox else None,
+        "foxglove_counts": dict(fox.counts) if fox else None,
     }
     if st.samples == 0 and not hinted:
         print(no_samples_hint(tcfg), file=sys.stderr)
