@@ -145,8 +145,9 @@ class FoxgloveLive:
     def write(self, kind: str, env: dict, recv_ns: int) -> None:
         """Serve one decoded sample (``decode_sample`` output) of ``flightd/<id>/<kind>``."""
         data = env.get("data")
-        stamp = env.get("stamp")
-        stamp_s = float(stamp) if isinstance(stamp, (int, float)) else recv_ns / 1e9
+        stamp_s = _num(env.get("stamp"))
+        if not 0.0 <= stamp_s < 2.0**32:  # absent or unrepresentable: the receive time
+            stamp_s = recv_ns / 1e9
         ts = self._fm.Timestamp.from_epoch_secs(stamp_s)
         if kind == "scan" and isinstance(data, dict):
             self._write_scan(data, ts, recv_ns)
@@ -162,7 +163,8 @@ class FoxgloveLive:
 
     def _write_scan(self, scan: dict, ts: Any, recv_ns: int) -> None:
         fm = self._fm
-        ranges = [_num(r) for r in scan.get("ranges") or []]
+        raw = scan.get("ranges")
+        ranges = [_num(r) for r in raw] if isinstance(raw, list) else []
         a0, inc = _num(scan.get("angle_min"), 0.0), _num(scan.get("angle_increment"), 0.0)
         frame = str(scan.get("frame_id") or BODY_FRAME)
         self._scan.log(fm.LaserScan(timestamp=ts, frame_id=frame, start_angle=a0,
