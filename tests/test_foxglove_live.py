@@ -275,3 +275,30 @@ def test_parse_endpoint():
     for bad in ("", "host:", ":8765", "70000", "a:b:1"):
         with pytest.raises(ValueError):
             parse_endpoint(bad)
+
+
+def test_the_flag_defaults_to_the_usual_foxglove_port_on_this_machine():
+    from flightd.monitor import _parse
+
+    assert _parse([]).foxglove is None
+    assert _parse(["--foxglove"]).foxglove == ("127.0.0.1", 8765)
+    assert _parse(["--foxglove", "--json"]).foxglove == ("127.0.0.1", 8765)
+    assert _parse(["--foxglove", "0.0.0.0:9000"]).foxglove == ("0.0.0.0", 9000)
+
+
+def test_malformed_samples_are_served_not_fatal():
+    from flightd.foxglove_live import FoxgloveLive
+
+    live = FoxgloveLive("127.0.0.1", 0)
+    try:
+        now = time.time_ns()
+        live.write("scan", {"stamp": -5.0, "data": {"ranges": 3}}, now)
+        live.write("scan", {"stamp": 1e30, "data": {"ranges": ["x", None, 2.0]}}, now)
+        live.write("scan", {"data": {"ranges": [1.0], "obstacle_distance": {"distances": "x"}}},
+                   now)
+        live.write("vehicle", {"data": {"north_m": "a", "yaw_deg": None}}, now)
+        live.write("event", {"data": "not a dict"}, now)
+        assert live.counts == {"scan": 3, "vehicle": 1, "event": 1}  # no track without a position
+    finally:
+        live.close()
+        live.close()  # idempotent
