@@ -199,6 +199,7 @@ class FoxgloveLive:
         if all(math.isfinite(x) for x in (vn, ve, vd, yaw)):
             fwd, left = ned_velocity_to_body_flu(vn, ve, yaw)
             v = {**v, "velocity_flu": {"forward": fwd, "left": left, "up": -vd}}
+        # an unknown altitude is drawn on the ground plane rather than dropping the position
         n, e, d = _num(v.get("north_m")), _num(v.get("east_m")), _num(v.get("down_m"), 0.0)
         if not (math.isfinite(n) and math.isfinite(e) and math.isfinite(d)):
             return v
