@@ -153,8 +153,17 @@ def main(argv: list[str] | None = None) -> int:
     for e in s.events:
         print(f"  event t+{e['t'] - (s.events[0]['t']):6.2f} s  {e['kind']:<16} "
               f"{e['from']} → {e['to']}: {e['reason']}")
+    comparison = {}
+    if args.dry_run and args.replay and args.policy and not s.interrupted:
+        from flightd.compare import CompareError, compare_replay  # a flight log: open loop
+
+        try:
+            comparison = compare_replay(args.replay, cfg.policy.resolved_path, sys.stdout,
+                                        max_revolutions=args.max_revolutions)
+        except CompareError as e:
+            return _fail(str(e), EXIT_USAGE)
     if args.json:
-        print(json.dumps(s.as_json_dict()))
+        print(json.dumps(s.as_json_dict() | comparison))
     sys.stdout.flush()
     if s.interrupted:
         return _fail("interrupted (Ctrl-C); the summary above is of what ran", EXIT_INTERRUPT)
