@@ -34,6 +34,9 @@ THRESHOLD_M_S = 0.2
 #: The recorder stamps a revolution, its observation and its output with one clock reading;
 #: the tolerance only absorbs rounding, far below a revolution period (0.1 s).
 MATCH_TOLERANCE_S = 1e-3
+#: Largest difference between a rebuilt and the recorded observation that counts as the same
+#: (both are float32 from the same code; JSON carries them exactly).
+OBS_TOLERANCE = 1e-6
 #: Segments printed in full; the rest are counted.
 PRINT_SEGMENTS = 20
 
@@ -60,6 +63,9 @@ class Comparison:
     t_start: float | None = None  # daemon clock (s) of the flight log's first message
     skipped: int = 0  # revolutions on which the recorded policy did not act
     failed: int = 0  # revolutions on which the other policy could not act
+    # compared revolutions whose rebuilt observation is not the recorded one: then the flight
+    # was not flown with the recorded perception config, and the comparison is not like for like
+    rebuilt_differs: int = 0
 
     def dv(self) -> np.ndarray:
         """|Δv| (m/s) of each compared revolution."""
@@ -83,6 +89,7 @@ class Comparison:
             "threshold_m_s": self.threshold_m_s,
             "skipped": self.skipped,
             "failed": self.failed,
+            "rebuilt_differs": self.rebuilt_differs,
         }
 
     def segment_means(self, seg: tuple[float, float, float]
@@ -175,6 +182,14 @@ def _velocity(obs: dict[str, Any] | None) -> tuple[float, float] | None:
     return float(v[0]), float(v[1])
 
 
+def _same_obs(obs: np.ndarray, recorded: Any) -> bool:
+    try:
+        rec = np.asarray([math.nan if v is None else v for v in recorded], dtype=np.float64)
+    except (TypeError, ValueError):
+        return False
+    return rec.shape == obs.shape and bool(np.all(np.abs(rec - obs) <= OBS_TOLERANCE))
+
+
 def _segments(t: list[float], dv: list[float | None], threshold: float
               ) -> list[tuple[float, float, float]]:
     """Runs of consecutive revolutions that were compared and differ (``None``: not
@@ -235,9 +250,12 @@ def compare_flight(log: flightlog.FlightLog, policy_path: str | Path, *,
             ranges = scan_to_ranges(angle, dist, pcfg)
         except PerceptionError as e:
             raise CompareError(f"{log.path}: {REVOLUTION} at t={t:.3f}: {e}") from None
+        obs = normalise(ranges, pcfg.range_max_m)
+        seen = observations.at(t)
+        if seen is not None and not _same_obs(obs, seen.get("obs")):
+            c.rebuilt_differs += 1
         try:
-            forward, left = policy.act(normalise(ranges, pcfg.range_max_m),
-                                       _velocity(observations.at(t)))
+            forward, left = policy.act(obs, _velocity(seen))
         except PolicyFailure:
             c.failed += 1
             continue
@@ -274,6 +292,10 @@ def print_comparison(c: Comparison, out: TextIO) -> None:
         notes.append(f"{c.failed} where {c.policy} could not act")
     if notes:
         print(f"  not compared: {'; '.join(notes)}", file=out)
+    if c.rebuilt_differs:
+        print(f"  warning: on {c.rebuilt_differs} revolutions the observation rebuilt with the "
+              "recorded perception config is not the recorded one: not a like-for-like "
+              "comparison", file=out)
     print(f"  |Δv| mean {s['mean_dv_m_s']:.3f} m/s, p95 {s['p95_dv_m_s']:.3f} m/s, "
           f"max {s['max_dv_m_s']:.3f} m/s; {s['segments']} segments where they differ "
           "(forward, left m/s)", file=out)

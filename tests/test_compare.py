@@ -97,6 +97,7 @@ def test_the_policy_that_flew_gives_zero_difference_on_every_revolution(flight: 
     n_revs = len(log.topic("/lidar/revolution"))
     assert n_revs > 100
     assert len(c.t) == n_revs - NO_STATE_YET and c.skipped == NO_STATE_YET and c.failed == 0
+    assert c.rebuilt_differs == 0
     assert float(c.dv().max()) <= 1e-6
     assert c.segments == [] and c.summary()["n_differ"] == 0
     assert c.recorded_policy == SHIPPED_POLICY.name
@@ -155,9 +156,14 @@ def test_the_recorded_perception_config_is_the_one_used(tmp_path: Path) -> None:
     c = compare_flight(log, SHIPPED_POLICY)
     assert float(c.dv().max()) <= 1e-6
     # the same scans under the default perception are other observations: other commands
+    assert c.rebuilt_differs == 0
     with pytest.MonkeyPatch.context() as mp:
         mp.delitem(log.metadata, flightlog.META_CONFIG)
-        assert float(compare_flight(log, SHIPPED_POLICY).dv().max()) > 0.01
+        wrong = compare_flight(log, SHIPPED_POLICY)
+    assert float(wrong.dv().max()) > 0.01 and wrong.rebuilt_differs == len(wrong.t)
+    buf = io.StringIO()
+    print_comparison(wrong, buf)
+    assert f"warning: on {len(wrong.t)} revolutions the observation rebuilt" in buf.getvalue()
 
 
 def test_no_recorded_config_means_the_defaults_with_a_warning(tmp_path: Path, caplog) -> None:
@@ -172,6 +178,27 @@ def test_a_policy_that_does_not_fit_is_one_error(flight: Path, tmp_path: Path) -
     with pytest.raises(CompareError, match=r"n_beams.*180.*360|180.*360") as e:
         compare_flight(flightlog.read_flight(flight), model)
     assert "\n" not in str(e.value) and "flight.mcap" in str(e.value)
+
+
+NARROW = "perception:\n  n_beams: 180\n"
+
+
+@pytest.fixture(scope="module")
+def narrow_flight(tmp_path_factory) -> Path:
+    """A flight flown with 180 beams by a 180-beam policy."""
+    d = tmp_path_factory.mktemp("narrow")
+    model = write_model(d / "p180.onnx", PolicyContract(n_beams=180))
+    return write_flight(d / "narrow.mcap", NARROW, policy_path=model)
+
+
+def test_the_contract_is_checked_against_the_recorded_config(narrow_flight: Path) -> None:
+    log = flightlog.read_flight(narrow_flight)
+    with pytest.raises(CompareError, match=r"n_beams: policy expects 360 beams, perception "
+                                           r"gives 180 \(against the perception config of "
+                                           r"narrow\.mcap\)"):
+        compare_flight(log, SHIPPED_POLICY)
+    c = compare_flight(log, narrow_flight.parent / "p180.onnx")
+    assert len(c.t) == len(log.topic("/policy/output")) > 100 and float(c.dv().max()) <= 1e-6
 
 
 def test_a_flight_log_without_revolutions_is_one_error(tmp_path: Path) -> None:
@@ -232,3 +259,22 @@ def test_cli_prints_the_comparison_after_the_dry_run(flight: Path) -> None:
     # without --policy, a flight log is only replayed
     r = _flightd("--dry-run", "--speed", "0", "--quiet", "--json", "--replay", str(flight))
     assert r.returncode == 0 and "comparison" not in json.loads(r.stdout.splitlines()[-1])
+
+
+def test_cli_bad_comparisons_are_one_line(flight: Path, narrow_flight: Path,
+                                          tmp_path: Path) -> None:
+    if not _replays_flight_logs(flight):
+        pytest.skip("flightd.replay reads no revolutions from a flight log")
+    # the shipped policy fits today's config (the dry-run flies it) but not the recorded one
+    r = _flightd("--dry-run", "--speed", "0", "--quiet", "--replay", str(narrow_flight),
+                 "--policy", str(SHIPPED_POLICY))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "policy expects 360 beams, perception gives 180" in r.stderr
+    empty = tmp_path / "empty.mcap"
+    w = flightlog.FlightLogWriter(empty)
+    w.metadata(flightlog.META_FLIGHT, {"format": flightlog.FORMAT})
+    w.write("/safety/state", 1, {"t": 1.0, "state": "IDLE", "command": "none"})
+    w.close()
+    r = _flightd("--dry-run", "--speed", "0", "--quiet", "--replay", str(empty),
+                 "--policy", str(OTHER))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "empty.mcap" in r.stderr
