@@ -129,8 +129,9 @@ def recorded_perception(flight: flightlog.FlightLog) -> PerceptionConfig:
     try:
         doc = yaml.safe_load(text) or {}
     except yaml.YAMLError as e:
-        raise CompareError(f"{source}: the recorded config is not YAML ({e})") from None
-    if not isinstance(doc, dict):
+        why = " ".join(str(e).split())
+        raise CompareError(f"{source}: the recorded config is not YAML ({why})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("perception") or {}, dict):
         raise CompareError(f"{source}: the recorded config is not a mapping of sections")
     derived = Config.DERIVED["perception"]  # field → "section.key" it is copied from
     own = {f.name for f in fields(PerceptionConfig)} - set(derived)

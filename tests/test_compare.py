@@ -166,6 +166,32 @@ def test_the_recorded_perception_config_is_the_one_used(tmp_path: Path) -> None:
     assert f"warning: on {len(wrong.t)} revolutions the observation rebuilt" in buf.getvalue()
 
 
+def _with_config(text: str) -> flightlog.FlightLog:
+    return flightlog.FlightLog(Path("f.mcap"), metadata={flightlog.META_CONFIG: {"yaml": text}})
+
+
+def test_the_recorded_perception_config_read_from_a_full_dump() -> None:
+    # a dump of every section: the perception section with its copied fields, keys of
+    # other sections this flightd may not know
+    dump = ("vehicle_id: d1\nlidar: {port: /dev/x, mount_yaw_deg: 90.0, upside_down: true}\n"
+            "perception: {n_beams: 180, mount_yaw_deg: 90.0, max_fill_gap_beams: 3}\n"
+            "newer_section: {x: 1}\n")
+    assert recorded_perception(_with_config(dump)) == PerceptionConfig(
+        n_beams=180, mount_yaw_deg=90.0, upside_down=True, max_fill_gap_beams=3)
+
+
+@pytest.mark.parametrize("text,words", [
+    ("lidar: [1, 2\n", r"f\.mcap \(flightd\.config\): the recorded config is not YAML"),
+    ("- 1\n", "not a mapping of sections"),
+    ("perception: 3\n", "not a mapping of sections"),
+    ("perception: {n_beams: 2}\n", r"the recorded config: .*perception\.n_beams"),
+])
+def test_a_bad_recorded_config_is_one_error(text: str, words: str) -> None:
+    with pytest.raises(CompareError, match=words) as e:
+        recorded_perception(_with_config(text))
+    assert "\n" not in str(e.value)
+
+
 def test_no_recorded_config_means_the_defaults_with_a_warning(tmp_path: Path, caplog) -> None:
     log = flightlog.read_flight(write_flight(tmp_path / "noconf.mcap", None))
     with caplog.at_level(logging.WARNING, logger="flightd.compare"):
