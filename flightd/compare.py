@@ -143,8 +143,10 @@ def recorded_perception(flight: flightlog.FlightLog) -> PerceptionConfig:
             part.setdefault(section, {})[key] = doc[section][key]
     try:
         return parse_config(yaml.safe_dump(part), source=source).perception_config()
-    except ConfigError as e:
-        raise CompareError(f"the recorded config: {e}") from None
+    except ConfigError as e:  # its line is one of the re-dumped part: left out
+        where = f"{e.source}:{e.line}: " if e.line is not None else f"{e.source}: "
+        what = str(e).removeprefix(where)
+        raise CompareError(f"{source}: the recorded config: {what}") from None
 
 
 # ---------------------------------------------------------------------------- comparing

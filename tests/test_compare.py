@@ -184,7 +184,8 @@ def test_the_recorded_perception_config_read_from_a_full_dump() -> None:
     ("lidar: [1, 2\n", r"f\.mcap \(flightd\.config\): the recorded config is not YAML"),
     ("- 1\n", "not a mapping of sections"),
     ("perception: 3\n", "not a mapping of sections"),
-    ("perception: {n_beams: 2}\n", r"the recorded config: .*perception\.n_beams"),
+    ("perception: {n_beams: 2}\n",
+     r"^f\.mcap \(flightd\.config\): the recorded config: perception\.n_beams: must be >= 4"),
 ])
 def test_a_bad_recorded_config_is_one_error(text: str, words: str) -> None:
     with pytest.raises(CompareError, match=words) as e:
