@@ -28,6 +28,7 @@ import yaml
 from flightd import overrides
 from flightd.obstacle import CollisionPreventionConfig
 from flightd.perception import PerceptionConfig
+from flightd.recorder import RecorderConfig
 from flightd.telemetry import TelemetryConfig
 
 #: Where the shipped policy and sample recording live.
@@ -246,6 +247,7 @@ class Config:
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
     collision_prevention: CollisionPreventionConfig = field(
         default_factory=CollisionPreventionConfig)
+    recorder: RecorderConfig = field(default_factory=RecorderConfig)
 
     #: section → {field: where its value comes from}
     DERIVED: typing.ClassVar[dict[str, dict[str, str]]] = {
@@ -516,6 +518,27 @@ def defaults() -> Config:
     return Config()
 
 
+def config_dict(cfg: Config) -> dict[str, Any]:
+    """Every section's fields as plain YAML types (tuples → lists): a config file that loads
+    back to ``cfg`` (so the :attr:`Config.DERIVED` copies are left out)."""
+
+    def plain(v: Any, section: str = "") -> Any:
+        if is_dataclass(v):
+            skip = Config.DERIVED.get(section, {})
+            return {f.name: plain(getattr(v, f.name), f.name) for f in fields(v)
+                    if f.name not in skip}
+        if isinstance(v, (tuple, list)):
+            return [plain(x) for x in v]
+        return v
+
+    return plain(cfg)
+
+
+def config_yaml(cfg: Config) -> str:
+    """:func:`config_dict` as YAML text, in section order (what a flight log records)."""
+    return yaml.safe_dump(config_dict(cfg), sort_keys=False, default_flow_style=False)
+
+
 def with_overrides(cfg: Config, **sections: Mapping[str, Any]) -> Config:
     """Programmatic replace of section fields (tests, tools): ``with_overrides(c, goal={...})``."""
     changes = {name: replace(getattr(cfg, name), **values) for name, values in sections.items()}
@@ -534,6 +557,8 @@ __all__ = [
     "PolicySection",
     "SafetyConfig",
     "VehicleConfig",
+    "config_dict",
+    "config_yaml",
     "defaults",
     "load_config",
     "parse_config",

@@ -20,6 +20,10 @@ SAMPLE_RECORDING = DATA_DIR / "sample.rplcap"
 VELOCITY_LAG_S = 0.3
 #: Descent rate of the simulated vehicle in LAND (m/s).
 LAND_SPEED_M_S = 0.7
+#: The simulated battery, a 4S LiPo: 4.2 V a cell full, 3.5 V empty, linear in between ...
+BATTERY_FULL_V, BATTERY_EMPTY_V = 16.8, 14.0
+#: ... drained from full to empty in this long (s), a small multirotor's hover endurance.
+BATTERY_ENDURANCE_S = 1200.0
 
 
 def _mode_request(name: str, mode: str) -> Callable[[DryRunVehicle], object]:
@@ -38,7 +42,8 @@ class DryRunVehicle:
     Its pilot selects OFFBOARD once setpoints have streamed for ``pilot_engage_after_s``
     (default: half a second past the supervisor's ``safety.pilot_switch_after_s``, before
     which an OFFBOARD is taken for PX4's own), once; mode requests are obeyed at once;
-    commanded velocities are followed with a first-order lag while in OFFBOARD.
+    commanded velocities are followed with a first-order lag while in OFFBOARD. It flies
+    level (roll and pitch 0) on a battery that starts full and drains at a constant rate.
     """
 
     def __init__(self, cfg: Config, *, pilot_engage_after_s: float | None = None,
@@ -49,7 +54,8 @@ class DryRunVehicle:
                              if pilot_engage_after_s is None else pilot_engage_after_s)
         self.auto = cfg.vehicle.engagement == "auto"
         self.s = at_origin(clock(), armed=True, in_air=True, flight_mode="POSCTL",
-                           down_m=-cfg.vehicle.target_altitude_m, landed_state="IN_AIR")
+                           down_m=-cfg.vehicle.target_altitude_m, landed_state="IN_AIR",
+                           battery_v=BATTERY_FULL_V, battery_remaining=1.0)
         self.cmd = (0.0, 0.0, 0.0, 0.0)
         self.stream_since: float | None = None
         self.pilot_engaged = False
@@ -85,8 +91,11 @@ class DryRunVehicle:
         if mode == "LAND" and in_air:
             down = min(0.0, down + LAND_SPEED_M_S * dt)
             in_air = down < -0.05
+        charge = max(0.0, s.battery_remaining - dt / BATTERY_ENDURANCE_S)
         self.s = replace(s, t=now, flight_mode=mode, vn=vn, ve=ve, vd=vd, in_air=in_air,
-                         north_m=s.north_m + vn * dt, east_m=s.east_m + ve * dt, down_m=down)
+                         north_m=s.north_m + vn * dt, east_m=s.east_m + ve * dt, down_m=down,
+                         battery_remaining=charge,
+                         battery_v=BATTERY_EMPTY_V + (BATTERY_FULL_V - BATTERY_EMPTY_V) * charge)
         return self.s
 
     async def states(self) -> AsyncIterator[VehicleState]:

@@ -74,11 +74,13 @@ TOPICS: dict[str, tuple[str, dict[str, Any]]] = {
     "/safety/state": ("flightd.SafetyState", _obj({"t": _NUM, "state": _STR, "command": _STR})),
     "/safety/event": ("flightd.SafetyEvent", _obj({
         "t": _NUM, "kind": _STR, "from": _STR, "to": _STR, "reason": _STR})),
+    # NaN (not known yet) is written as null
     "/vehicle/state": ("flightd.VehicleState", _obj({
         "t": _NUM, "connected": {"type": "boolean"}, "armed": {"type": "boolean"},
-        "in_air": {"type": "boolean"}, "flight_mode": _STR, "landed_state": _STR,
-        "north_m": _NUM, "east_m": _NUM, "down_m": _NUM, "vn": _NUM, "ve": _NUM, "vd": _NUM,
-        "yaw_deg": _NUM})),
+        "in_air": {"type": "boolean"}, "health_ok": {"type": "boolean"}, "flight_mode": _STR,
+        "landed_state": _STR, **{k: {"type": ["number", "null"]} for k in (
+            "north_m", "east_m", "down_m", "vn", "ve", "vd", "yaw_deg", "roll_deg",
+            "pitch_deg", "battery_v", "battery_remaining")}})),
 }
 
 META_FLIGHT = "flightd.flight"
@@ -240,8 +242,8 @@ def is_flight_log(path: str | Path) -> bool:
     """True where ``path`` is an MCAP file whose first channels are a flight log's."""
     try:
         for kind, rec in iter_records(path):
-            if kind == "channel":
-                return rec.topic in TOPICS
+            if kind == "channel":  # a ROS 2 bag's /scan is CDR, a flight log's JSON
+                return rec.topic in TOPICS and rec.message_encoding == "json"
             if kind == "message":
                 return False
     except FlightLogError:

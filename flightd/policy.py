@@ -83,6 +83,9 @@ class Policy:
         self._batched = len(shape) == 2
         self.inference_ms: deque[float] = deque(maxlen=timing_window)
         self.failures = 0
+        #: the last inference's output before the contract's clip and scale (2 floats, maybe
+        #: non-finite); None where the last ``act`` ran no inference
+        self.last_raw: list[float] | None = None
 
     @property
     def action_scale_m_s(self) -> float:
@@ -103,6 +106,7 @@ class Policy:
         :class:`PolicyFailure` on any inference error or a non-finite output (counted in
         :attr:`failures`).
         """
+        self.last_raw = None
         obs = np.asarray(obs, dtype=np.float32).reshape(-1)
         if self.needs_velocity:
             if body_velocity is None or not np.all(np.isfinite(body_velocity)):
@@ -122,6 +126,7 @@ class Policy:
         finally:
             self.inference_ms.append((time.perf_counter() - t0) * 1e3)
         a = np.asarray(out, dtype=np.float64).reshape(-1)
+        self.last_raw = a[:2].tolist()
         if a.size < 2 or not np.all(np.isfinite(a[:2])):
             self.failures += 1
             raise PolicyFailure(f"policy output not finite or too short: {a[:4].tolist()}")

@@ -13,7 +13,9 @@ hands to perception, so a replay exercises the same code path as a flight.
   ``+inf``, NaN or outside ``[range_min, range_max]`` becomes 0 (invalid). The laser frame's
   x axis is taken as the sensor's 0° mark: set ``lidar.mount_yaw_deg`` to the yaw of the
   laser frame in the body, as for a live sensor.
-* :func:`open_replay` — picks one of the two from the file's content.
+* :func:`replay_flight_log` — the ``/lidar/revolution`` messages of a flightd flight log
+  (:mod:`flightd.flightlog`), read front to back so a file cut short replays up to its end.
+* :func:`open_replay` — picks one of them from the file's content.
 
 Errors are :class:`ReplayError` with a message naming the file and the problem.
 """
@@ -29,6 +31,8 @@ import numpy as np
 
 LASERSCAN = "sensor_msgs/msg/LaserScan"
 RPLCAP_MAGIC = b"RPLCAP"
+#: The flight log topic replayed (flightd.flightlog.TOPICS).
+FLIGHT_LOG_TOPIC = "/lidar/revolution"
 
 
 class ReplayError(ValueError):
@@ -36,17 +40,22 @@ class ReplayError(ValueError):
 
 
 class Revolution(NamedTuple):
-    """One revolution: completion time (s), sensor CW angles (deg), distances (m, 0 = invalid)."""
+    """One revolution: completion time (s), sensor CW angles (deg), distances (m, 0 = invalid)
+    and the samples' qualities (0..255) where the source reports them (the driver, a capture,
+    a flight log of either), else None (LaserScan bags)."""
 
     t: float
     angle_cw_deg: np.ndarray
     distance_m: np.ndarray
+    quality: np.ndarray | None = None
 
 
 def from_scan(scan: Any) -> Revolution:
     """An ``rplidar_driver.scan.Scan`` (CW ``angle_deg``, ``distance_m`` 0 = invalid)."""
+    q = getattr(scan, "quality", None)
     return Revolution(float(scan.timestamp), np.asarray(scan.angle_deg, dtype=np.float64),
-                      np.asarray(scan.distance_m, dtype=np.float64))
+                      np.asarray(scan.distance_m, dtype=np.float64),
+                      None if q is None else np.asarray(q))
 
 
 def laserscan_to_revolution(msg: Any, t: float | None = None) -> Revolution:
@@ -135,8 +144,28 @@ def replay_bag(path: str | Path, topic: str | None = None) -> Iterator[Revolutio
         reader.close()
 
 
+def replay_flight_log(path: str | Path) -> Iterator[Revolution]:
+    """The LiDAR revolutions a flightd flight log recorded, as they were received."""
+    from flightd.flightlog import FlightLogError, read_flight
+
+    try:
+        log = read_flight(path)
+    except FlightLogError as e:
+        raise ReplayError(str(e)) from None
+    for m in log.topic(FLIGHT_LOG_TOPIC):
+        d = m.data
+        try:
+            q = d.get("quality")
+            yield Revolution(float(d["t"]), np.asarray(d["angle_cw_deg"], dtype=np.float64),
+                             np.asarray(d["distance_m"], dtype=np.float64),
+                             np.asarray(q) if q else None)
+        except (KeyError, TypeError, ValueError) as e:
+            raise ReplayError(f"{path}: damaged {FLIGHT_LOG_TOPIC} message ({e})") from None
+
+
 def detect_format(path: str | Path) -> str:
-    """``"capture"`` (RPLCAP) or ``"bag"`` (ROS 1/2 bag, MCAP), from the content/layout."""
+    """``"capture"`` (RPLCAP), ``"flightlog"`` (a flightd flight log) or ``"bag"`` (ROS 1/2
+    bag, other MCAP), from the content/layout."""
     p = Path(path)
     if not p.exists():
         raise ReplayError(f"{p}: recording not found")
@@ -146,6 +175,11 @@ def detect_format(path: str | Path) -> str:
         head = f.read(8)
     if head.startswith(RPLCAP_MAGIC):
         return "capture"
+    if head.startswith(b"\x89MCAP"):
+        from flightd.flightlog import is_flight_log
+
+        if is_flight_log(p):
+            return "flightlog"
     if head.startswith(b"\x89MCAP") or head.startswith(b"#ROSBAG") or p.suffix in (
         ".bag", ".mcap", ".db3"
     ):
@@ -161,6 +195,11 @@ def open_replay(path: str | Path, topic: str | None = None) -> Iterator[Revoluti
         if topic is not None:
             raise ReplayError(f"{path}: --topic applies to bags, not to an RPLCAP capture")
         return replay_capture(path)
+    if kind == "flightlog":
+        if topic not in (None, FLIGHT_LOG_TOPIC):
+            raise ReplayError(f"{path}: a flight log's revolutions are on {FLIGHT_LOG_TOPIC}, "
+                              f"not {topic!r}")
+        return replay_flight_log(path)
     return replay_bag(path, topic)
 
 

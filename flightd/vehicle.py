@@ -4,7 +4,8 @@ It keeps MAVSDK's object model, its FRD body frame and its 4.x getter/stream spl
 rest of flightd. It offers:
 
 * :meth:`Vehicle.states` — an async iterator of :class:`~flightd.vehicle_state.VehicleState`
-  snapshots (connection, arming, in-air, flight mode, local NED position/velocity, yaw, health);
+  snapshots (connection, arming, in-air, flight mode, local NED position/velocity, attitude,
+  battery, health);
 * :meth:`Vehicle.set_velocity_body_flu` — a body-frame velocity command in *our* convention
   (REP 103 FLU, CCW yaw rate), converted once with :func:`flightd.frames.flu_to_frd`;
 * :meth:`Vehicle.send_obstacle_distance` — MAVLink ``OBSTACLE_DISTANCE`` for PX4's collision
@@ -233,10 +234,12 @@ class Vehicle:
                 "attitude",
                 self._watch(
                     self._tel.subscribe_attitude_euler,
-                    lambda a: {"yaw_deg": float(a.yaw_deg)},
+                    lambda a: {"yaw_deg": float(a.yaw_deg), "roll_deg": float(a.roll_deg),
+                               "pitch_deg": float(a.pitch_deg)},
                     publish=False,
                 ),
             ),
+            ("battery", self._watch(self._tel.subscribe_battery, self._on_battery, publish=False)),
             ("link", self._link_watchdog()),
         ):
             self._tasks.append(asyncio.create_task(coro, name=f"vehicle-{name}"))
@@ -452,6 +455,12 @@ class Vehicle:
             "ve": float(v.east_m_s),
             "vd": float(v.down_m_s),
         }
+
+    @staticmethod
+    def _on_battery(b: Any) -> dict:
+        # MAVSDK reports percent (0..100, NaN when the autopilot does not know)
+        return {"battery_v": float(b.voltage_v),
+                "battery_remaining": float(b.remaining_percent) / 100.0}
 
     async def _watch(
         self,

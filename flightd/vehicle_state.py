@@ -33,6 +33,10 @@ class VehicleState:
     #: MAVSDK ``LandedState`` name: ON_GROUND, TAKING_OFF, IN_AIR, LANDING or UNKNOWN. PX4
     #: says TAKING_OFF while AUTO.TAKEOFF climbs, although ``in_air`` is already True then.
     landed_state: str = "UNKNOWN"
+    roll_deg: float = math.nan
+    pitch_deg: float = math.nan
+    battery_v: float = math.nan
+    battery_remaining: float = math.nan
 
 
 def at_origin(t: float = 0.0, **fields: object) -> VehicleState:
@@ -40,6 +44,6 @@ def at_origin(t: float = 0.0, **fields: object) -> VehicleState:
     changed: where a simulated vehicle starts."""
     base: dict[str, object] = {"connected": True, "health_ok": True, "north_m": 0.0,
                                "east_m": 0.0, "down_m": 0.0, "vn": 0.0, "ve": 0.0, "vd": 0.0,
-                               "yaw_deg": 0.0}
+                               "yaw_deg": 0.0, "roll_deg": 0.0, "pitch_deg": 0.0}
     base.update(fields)
     return VehicleState(t=t, **base)  # type: ignore[arg-type]

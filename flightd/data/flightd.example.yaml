@@ -86,3 +86,12 @@ telemetry:                    # Zenoh; publish-only unless abort_enabled
 collision_prevention:         # OBSTACLE_DISTANCE to PX4's collision prevention (CP_DIST > 0)
   enabled: true               # sent at the revolution rate while the LiDAR runs, engaged or not
   sector_deg: 5.0             # width of one sector; 360 / sector_deg of the 72 are used
+
+recorder:                     # the onboard flight log: one MCAP file per flight (Foxglove opens it)
+  enabled: true               # real runs record; a dry-run records only with --record [DIR]
+  dir: ""                     # "" = $STATE_DIRECTORY/flights (systemd), else
+                              # $XDG_STATE_HOME/flightd/flights, else ~/.local/state/flightd/flights
+  max_mb: 2048.0              # size budget of the directory; the oldest flight goes first
+  flush_s: 1.0                # a power cut loses at most this much
+  preroll_s: 5.0              # what came just before the flight started is kept in its file
+  queue_size: 4096            # messages waiting for the writer; when full they are dropped, counted
