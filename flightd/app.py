@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import math
 import os
@@ -45,7 +46,8 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from flightd.config import Config
+from flightd.blackbox import BlackBox, flight_files, flight_metadata
+from flightd.config import Config, config_yaml
 from flightd.dryrun import SAMPLE_RECORDING, DryRunVehicle, VirtualClock, paced
 from flightd.frames import ned_velocity_to_body_flu
 from flightd.lograte import RepeatLimiter
@@ -94,10 +96,17 @@ class Pipeline:
         self.stats = Stats()
         self.last_ranges: np.ndarray | None = None
         self.last_state: VehicleState | None = None
+        # what the last revolution gave: its ranges and observation (None: perception failed)
+        # and the body velocity the policy was given (None: not one it asks for)
+        self.ranges: np.ndarray | None = None
+        self.obs: np.ndarray | None = None
+        self.body_velocity: tuple[float, float] | None = None
+        self.action: tuple[float, float] | None = None  # the policy's velocity, where it gave one
 
     def on_revolution(self, rev: Revolution, t: float) -> list[Decision]:
         sup = self.supervisor
         self.stats.revolutions += 1
+        self.ranges = self.obs = self.body_velocity = self.action = None
         out = [sup.handle(LidarRevolution(t))]
         try:
             if len(rev.distance_m) == 0:
@@ -107,15 +116,17 @@ class Pipeline:
             self.stats.lidar_faults += 1
             out.append(sup.handle(LidarFault(t, f"bad revolution: {e}")))
             return self._count(out)
-        self.last_ranges = ranges
+        self.last_ranges = self.ranges = ranges
         self.stats.nearest_m = float(np.min(ranges))
-        obs = normalise(ranges, self.pcfg.range_max_m)
+        self.obs = obs = normalise(ranges, self.pcfg.range_max_m)
         if self.policy.needs_velocity and self.last_state is None:
             # no vehicle state has arrived yet (start-up): nothing to fly, and not a policy
             # failure — the supervisor hovers without a policy output
             return self._count(out)
+        if self.policy.needs_velocity:
+            self.body_velocity = self._body_velocity()
         try:
-            forward, left = self.policy.act(obs, self._body_velocity())
+            self.action = forward, left = self.policy.act(obs, self.body_velocity)
         except PolicyFailure as e:
             self.stats.policy_failures += 1
             out.append(sup.handle(PolicyFailureEvent(t, str(e))))
@@ -211,6 +222,9 @@ class RunOptions:
     status: TextIO | None = None  # where the live status line goes (None: silent)
     status_interval_s: float = 1.0
     bridge: bool = False  # only the OBSTACLE_DISTANCE feed and telemetry: never commands
+    # flight log: None = the config's recorder.enabled (a dry-run: off); a string = record,
+    # into that directory ("" = the configured one)
+    record: str | None = None
 
 
 @dataclass
@@ -233,6 +247,8 @@ class Summary:
     max_rss_mb: float
     interrupted: bool = False  # stopped by SIGINT (Ctrl-C)
     obstacle_messages: int = 0  # OBSTACLE_DISTANCE messages handed to MAVSDK
+    flight_logs: list[str] = field(default_factory=list)  # the flight log files written
+    recorder_dropped: int = 0  # messages the recorder could not keep up with
     events: list[dict] = field(default_factory=list)
 
     def as_json_dict(self) -> dict[str, Any]:
@@ -271,6 +287,29 @@ class Daemon:
         self.obstacles: ObstacleDistance | None = None  # the last revolution's sectors
         self.obstacle_messages = 0
         self._obstacle_errors = RepeatLimiter()
+        self.blackbox = BlackBox(None, cfg.perception.range_max_m)
+        self.recorder_stats: dict[str, Any] = {}
+
+    def _open_recorder(self) -> None:
+        """The flight log; a recorder that cannot start is one warning, never a failed run."""
+        want = self.opts.record
+        if want is None and (self.opts.dry_run or not self.cfg.recorder.enabled):
+            return
+        rcfg = self.cfg.recorder
+        if want:
+            rcfg = dataclasses.replace(rcfg, dir=want)
+        try:
+            from flightd.recorder import Recorder
+
+            contract = (dict(self.policy.session.get_modelmeta().custom_metadata_map)
+                        if self.policy is not None else None)
+            meta = flight_metadata(config_yaml(self.cfg),
+                                   self.policy.path if self.policy is not None else None, contract)
+            rec = Recorder(rcfg, metadata=meta, clock=self.clock)
+        except Exception as e:
+            log.warning("flight recorder unavailable (%s); flying without it", e)
+            return
+        self.blackbox = BlackBox(rec, self.cfg.perception.range_max_m)
 
     # -------------------------------------------------------------- side channels
     def _open_side_channels(self) -> None:
@@ -310,11 +349,15 @@ class Daemon:
                 await self._advance_virtual(rev.t - t0_rec)
             t_rev = time.perf_counter()
             if self.sink is not None:
-                decisions = self.pipeline.on_revolution(rev, self.clock())
+                t = self.clock()
+                decisions = self.pipeline.on_revolution(rev, t)
+                self._record_revolution(rev, t)
                 for i, d in enumerate(decisions):
                     await self.sink.apply(d, t_rev=t_rev if i == len(decisions) - 1 else None)
             else:
                 self._bridge_revolution(rev)
+                self.blackbox.revolution(self.clock(), rev.angle_cw_deg, rev.distance_m,
+                                         rev.quality, self.pipeline.ranges)
             await self._feed_obstacles(rev)
             if self.stats.revolutions % every == 0 and self.pipeline.last_ranges is not None:
                 self._publish_scan(rev.t)
@@ -328,15 +371,23 @@ class Daemon:
                          self.stats.revolutions)
         self.stop.set()
 
+    def _record_revolution(self, rev: Revolution, t: float) -> None:
+        p, bb = self.pipeline, self.blackbox
+        bb.revolution(t, rev.angle_cw_deg, rev.distance_m, rev.quality, p.ranges)
+        if p.obs is not None:
+            ran = self.policy is not None and self.policy.last_raw is not None
+            bb.policy(t, p.obs, p.body_velocity, self.policy.last_raw if ran else None, p.action)
+
     def _bridge_revolution(self, rev: Revolution) -> None:
         """Bridge mode: the revolution's ranges for telemetry and the status line only."""
         self.stats.revolutions += 1
+        self.pipeline.ranges = None
         try:
             ranges = scan_to_ranges(rev.angle_cw_deg, rev.distance_m, self.pipeline.pcfg)
         except PerceptionError:
             self.stats.lidar_faults += 1
             return
-        self.pipeline.last_ranges = ranges
+        self.pipeline.last_ranges = self.pipeline.ranges = ranges
         self.stats.nearest_m = float(np.min(ranges))
 
     async def _feed_obstacles(self, rev: Revolution) -> None:
@@ -463,6 +514,7 @@ class Daemon:
                 return
 
     async def _on_vehicle_state(self, state: VehicleState) -> None:
+        self.blackbox.vehicle(state)
         if self.sink is not None:
             await self.sink.apply(self.pipeline.on_vehicle(state))
         if state.t - self._last_vehicle_pub >= VEHICLE_PUBLISH_S:
@@ -551,8 +603,10 @@ class Daemon:
                 await self.vehicle.wait_healthy(self.cfg.vehicle.health_timeout_s)
             except VehicleError as e:
                 log.warning("vehicle not healthy yet (%s): engagement is refused until it is", e)
+        self._open_recorder()
         if not self.bridge:
-            self.sink = VehicleSink(self.vehicle, self.stats, self.publish, self.clock)
+            self.sink = VehicleSink(self.vehicle, self.stats, self.publish, self.clock,
+                                    blackbox=self.blackbox)
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
@@ -605,6 +659,10 @@ class Daemon:
                 await self.vehicle.close()
         with contextlib.suppress(Exception):
             self.telemetry.close()
+        try:
+            self.recorder_stats = self.blackbox.close()
+        except Exception as e:  # the flight is over; its log must not turn it into a failure
+            log.warning("flight recorder did not close cleanly: %s", e)
 
     def _summary(self, wall: float, cpu: float) -> Summary:
         s = self.stats
@@ -620,7 +678,10 @@ class Daemon:
             distance_m=sup.distance_along() if math.isfinite(sup.distance_along()) else 0.0,
             inference_ms_p50=self.policy.timing()["inference_ms_p50"] if self.policy else 0.0,
             cpu_s=cpu, wall_s=wall, max_rss_mb=rss_kb / 1024.0,
-            obstacle_messages=self.obstacle_messages, events=[e.as_dict() for e in s.events])
+            obstacle_messages=self.obstacle_messages,
+            flight_logs=flight_files(self.recorder_stats),
+            recorder_dropped=int(self.recorder_stats.get("dropped", 0) or 0),
+            events=[e.as_dict() for e in s.events])
 
 
 def run(cfg: Config, opts: RunOptions) -> Summary:

@@ -7,6 +7,8 @@
     flightd --bridge                                     # only LiDAR → PX4 collision prevention
     flightd --dry-run --replay flight.bag --json         # a ROS bag / MCAP / RPLCAP capture
     flightd --dry-run --set vehicle.max_speed_m_s=0.5    # any config key, parsed as YAML
+    flightd --dry-run --record flights/                  # and write its flight log there
+    flightd --dry-run --replay flights/flight-….mcap     # replay a flight log's LiDAR
 
 User-facing errors never print a traceback: one line on stderr, exit status 2 for config
 and input errors (bad YAML, unknown key, policy contract mismatch, unreadable recording),
@@ -49,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--speed", type=float, default=1.0,
                     help="dry-run replay speed factor; 0 = as fast as possible (default 1)")
     ap.add_argument("--max-revolutions", type=int, metavar="N", help="stop after N revolutions")
+    ap.add_argument("--record", nargs="?", const="", metavar="DIR",
+                    help="write a flight log (MCAP) into DIR (default: recorder.dir); real runs "
+                         "record whenever recorder.enabled, a dry-run only with --record")
     ap.add_argument("--json", action="store_true",
                     help="make the last line of stdout a JSON summary")
     ap.add_argument("--quiet", "-q", action="store_true", help="no live status line")
@@ -118,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     opts = RunOptions(dry_run=args.dry_run, replay=args.replay, topic=args.topic,
                       speed=args.speed, telemetry=args.telemetry,
                       max_revolutions=args.max_revolutions, bridge=args.bridge,
+                      record=args.record,
                       status=None if args.quiet else sys.stderr)
     import asyncio
 
@@ -137,16 +143,20 @@ def main(argv: list[str] | None = None) -> int:
                      "for the traceback)", EXIT_RUNTIME)
 
     s = summary
+    logs = (f"; flight log {', '.join(s.flight_logs)}"
+            + (f" ({s.recorder_dropped} messages dropped)" if s.recorder_dropped else "")
+            if s.flight_logs else "")
     if args.bridge:
         print(f"flightd bridge summary: {s.revolutions} revolutions, {s.obstacle_messages} "
-              f"OBSTACLE_DISTANCE messages, {s.commands} setpoints, {s.requests} mode requests")
+              f"OBSTACLE_DISTANCE messages, {s.commands} setpoints, {s.requests} mode "
+              f"requests{logs}")
         if args.json:
             print(json.dumps(s.as_json_dict()))
         sys.stdout.flush()
         return EXIT_INTERRUPT if s.interrupted else EXIT_OK
     print(f"flightd {'dry-run ' if args.dry_run else ''}summary: {s.revolutions} revolutions, "
           f"{s.commands} setpoints ({s.policy_commands} from the policy), {s.requests} mode "
-          f"requests, {s.safety_events} safety events, final state {s.final_state}")
+          f"requests, {s.safety_events} safety events, final state {s.final_state}{logs}")
     print(f"  latency revolution → setpoint: p50 {s.latency_ms_p50:.2f} ms, "
           f"p99 {s.latency_ms_p99:.2f} ms; inference p50 {s.inference_ms_p50:.2f} ms; "
           f"distance flown {s.distance_m:.1f} m")

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from flightd.blackbox import BlackBox
 from flightd.control import Velocity
 from flightd.lograte import RepeatLimiter
 from flightd.safety import Command, Decision, Request, Transition
@@ -25,7 +26,7 @@ log = logging.getLogger("flightd")
 @dataclass
 class Stats:
     revolutions: int = 0
-    commands: int = 0  # setpoints handed to the vehicle layer
+    commands: int = 0  # setpoints handed to the vehicle layer (the stop setpoint included)
     policy_commands: int = 0
     requests: int = 0
     transitions: int = 0  # every supervisor event, normal state changes included
@@ -46,8 +47,10 @@ class VehicleSink:
     """Turns decisions into vehicle calls; the only place that does."""
 
     def __init__(self, vehicle: Any, stats: Stats, publish: Callable[[str, Any], None],
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 blackbox: BlackBox | None = None) -> None:
         self.vehicle = vehicle
+        self.blackbox = blackbox or BlackBox(None, math.inf)
         self.clock = clock
         self.stats = stats
         self.publish = publish
@@ -57,6 +60,7 @@ class VehicleSink:
         self._errors = RepeatLimiter()
 
     async def apply(self, d: Decision, *, t_rev: float | None = None) -> None:
+        self.blackbox.decision(d, self.clock())
         for e in d.events:
             log.info("safety: %s → %s (%s): %s", e.old.value, e.new.value, e.kind, e.reason)
             self.publish("event", e.as_dict())
@@ -75,8 +79,10 @@ class VehicleSink:
                     self._errors.log(log, logging.WARNING, "setpoint",
                                      "vehicle refused setpoint %s: %s", sp, e)
                 else:
-                    if t_rev is not None:
-                        self.stats.latency_ms.append((time.perf_counter() - t_rev) * 1e3)
+                    latency = None if t_rev is None else (time.perf_counter() - t_rev) * 1e3
+                    if latency is not None:
+                        self.stats.latency_ms.append(latency)
+                    self.blackbox.sent(now, d.command.value, sp, latency)
                     self.stats.commands += 1
                     self.stats.policy_commands += d.command == Command.POLICY
                     self.stats.last_velocity = v
@@ -95,6 +101,9 @@ class VehicleSink:
                 except Exception as e:
                     self._errors.log(log, logging.WARNING, "stop setpoint",
                                      "vehicle refused the stop setpoint: %s", e)
+                else:
+                    self.stats.commands += 1
+                    self.blackbox.sent(self.clock(), "stop", (0.0, 0.0, 0.0, 0.0), None)
             self.last = None
         if d.request is not None:
             self.stats.requests += 1

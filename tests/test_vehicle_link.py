@@ -65,6 +65,12 @@ def test_connect_health_state_and_refused_command(px4):
             assert st.flight_mode == "HOLD"
             assert st.north_m == pytest.approx(0.0, abs=1e-3)
             assert st.t == pytest.approx(time.monotonic(), abs=1.0)
+            # ATTITUDE (level) and the battery (4 cells at 4.05 V, 80 % left)
+            st = await wait_state(v, lambda s: math.isfinite(s.roll_deg)
+                                  and math.isfinite(s.battery_v), 5.0)
+            assert st.roll_deg == pytest.approx(0.0) and st.pitch_deg == pytest.approx(0.0)
+            assert st.battery_v == pytest.approx(16.2, abs=0.01)
+            assert st.battery_remaining == pytest.approx(0.8, abs=0.01)
             # LAND while disarmed: the virtual PX4 denies it, like PX4 does
             with pytest.raises(VehicleCommandError, match="land refused") as e:
                 await v.land()

@@ -1,0 +1,142 @@
+"""The daemon's flight log end to end: a dry-run of the shipped sample through the shipped
+policy records a flight (real recorder, real MCAP file), which reads back complete, matches
+what the policy computes, and replays as a recording."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import io
+import json
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from flightd import flightlog
+from flightd.cli import main
+from flightd.config import SHIPPED_POLICY, config_yaml, load_config, parse_config
+from flightd.contract import PolicyContract
+
+
+def run_cli(capsys: pytest.CaptureFixture[str], *args: str) -> dict:
+    assert main(["--dry-run", "--speed", "0", "-q", "--json", *args]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    return {"summary": json.loads(out[-1]), "first_line": out[0]}
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, flightlog.FlightLog]:
+    rec_dir = tmp_path_factory.mktemp("flights")
+    out = io.StringIO()  # capsys is per test; this fixture is per module
+    with contextlib.redirect_stdout(out):
+        # chunks flushed often: a file cut in half still holds complete ones
+        assert main(["--dry-run", "--speed", "0", "-q", "--json", "--record", str(rec_dir),
+                     "--set", "recorder.flush_s=0.05"]) == 0
+    lines = out.getvalue().strip().splitlines()
+    s = json.loads(lines[-1])
+    files = sorted(rec_dir.iterdir())
+    assert [str(f) for f in files] == s["flight_logs"] and len(files) == 1
+    assert f"flight log {files[0]}" in lines[0]  # the summary line names it
+    return s, flightlog.read_flight(files[0])
+
+
+def test_every_topic_is_recorded_and_counts_match_the_summary(flight) -> None:
+    s, log = flight
+    assert not log.truncated
+    counts = Counter(m.topic for m in log.messages)
+    assert set(counts) == set(flightlog.TOPICS), set(flightlog.TOPICS) - set(counts)
+    assert counts["/lidar/revolution"] == s["revolutions"] > 100
+    assert counts["/command/sent"] == s["commands"]
+    assert counts["/safety/event"] == s["transitions"]
+    assert counts["/policy/observation"] == counts["/scan"] == s["revolutions"]
+    sent = log.topic("/command/sent")
+    assert sum(m.data["kind"] == "policy" for m in sent) == s["policy_commands"]
+    # the revolution's raw samples, qualities included (the capture goes through the driver)
+    rev = log.topic("/lidar/revolution")[10].data
+    assert len(rev["angle_cw_deg"]) == len(rev["distance_m"]) == len(rev["quality"]) > 300
+    scan = log.topic("/scan")[10].data
+    assert scan["frame_id"] == "base_link" and len(scan["ranges"]) == 360
+    assert scan["end_angle"] == pytest.approx(2 * np.pi * 359 / 360)
+    # log times follow the daemon clock: in file order per topic
+    for topic in flightlog.TOPICS:
+        ts = [m.log_time_ns for m in log.topic(topic)]
+        assert ts == sorted(ts), topic
+
+
+def test_policy_output_is_what_the_policy_computes_from_the_recorded_observation(flight) -> None:
+    _, log = flight
+    sess = ort.InferenceSession(str(SHIPPED_POLICY), providers=["CPUExecutionProvider"])
+    c = PolicyContract.from_metadata(dict(sess.get_modelmeta().custom_metadata_map))
+    assert c.obs_extra == "body_velocity_xy"
+    by_t = {m.data["t"]: m.data for m in log.topic("/policy/observation")}
+    outputs = log.topic("/policy/output")
+    assert len(outputs) > 100
+    for m in outputs:
+        o = by_t[m.data["t"]]
+        v = np.clip(np.asarray(o["body_velocity"], np.float32) / np.float32(c.action_scale_m_s),
+                    -1, 1)
+        x = np.concatenate([np.asarray(o["obs"], np.float32), v.astype(np.float32)])[None]
+        raw = sess.run([c.action_output], {c.obs_input: x})[0].reshape(-1)[:2]
+        np.testing.assert_allclose(m.data["raw"], raw, atol=1e-5)
+        want = np.clip(raw.astype(np.float64), c.action_low, c.action_high) * c.action_scale_m_s
+        np.testing.assert_allclose([m.data["forward"], m.data["left"]], want, atol=1e-5)
+
+
+def test_metadata_has_the_policy_hash_and_the_config(flight) -> None:
+    _, log = flight
+    pol = log.metadata[flightlog.META_POLICY]
+    assert pol["sha256"] == hashlib.sha256(SHIPPED_POLICY.read_bytes()).hexdigest()
+    assert pol["path"] == str(SHIPPED_POLICY)
+    assert pol["flightd.n_beams"] == "360"  # the contract, as the ONNX metadata map has it
+    yaml_text = log.metadata[flightlog.META_CONFIG]["yaml"]
+    cfg = load_config(None, overrides={"recorder.flush_s": "0.05"})
+    assert yaml_text == config_yaml(cfg) and parse_config(yaml_text) == cfg
+
+
+def test_vehicle_attitude_and_battery_are_recorded(flight) -> None:
+    _, log = flight
+    states = [m.data for m in log.topic("/vehicle/state")]
+    assert len(states) > 100
+    assert all(s["roll_deg"] == 0.0 and s["pitch_deg"] == 0.0 for s in states)
+    charge = [s["battery_remaining"] for s in states]
+    assert charge[0] <= 1.0 and charge[-1] < charge[0] and charge == sorted(charge, reverse=True)
+    assert all(14.0 < s["battery_v"] <= 16.8 for s in states)
+    ts = [s["t"] for s in states]
+    assert min(np.diff(ts)) >= 0.05 - 1e-6  # at most 20 Hz
+
+
+def test_the_flight_log_replays_whole_and_cut_short(flight, tmp_path: Path,
+                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    s, log = flight
+    again = run_cli(capsys, "--replay", str(log.path))["summary"]
+    assert again["revolutions"] == s["revolutions"]
+    cut = tmp_path / "cut.mcap"
+    data = log.path.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    short = run_cli(capsys, "--replay", str(cut))["summary"]
+    assert 0 < short["revolutions"] < s["revolutions"]
+
+
+def test_a_dry_run_without_record_writes_nothing(tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    r = run_cli(capsys, "--max-revolutions", "20", "--set", f"recorder.dir={tmp_path}")
+    assert r["summary"]["flight_logs"] == [] and not list(tmp_path.iterdir())
+
+
+def test_a_recorder_that_cannot_write_warns_once_and_the_run_goes_on(tmp_path: Path) -> None:
+    blocked = tmp_path / "a-file"
+    blocked.write_text("not a directory")
+    r = subprocess.run([sys.executable, "-m", "flightd.cli", "--dry-run", "--speed", "0", "-q",
+                        "--json", "--max-revolutions", "30", "--record", str(blocked / "x")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    s = json.loads(r.stdout.strip().splitlines()[-1])
+    assert s["revolutions"] == 30 and s["flight_logs"] == []
+    warnings = [ln for ln in r.stderr.splitlines() if "recorder" in ln]
+    assert len(warnings) == 1 and "WARNING" in warnings[0], r.stderr
+    assert "Traceback" not in r.stderr
