@@ -58,6 +58,7 @@ class DaemonProcess:
         cmd = [sys.executable, "-m", "flightd.cli", "--config", str(self.config),
                "--log-level", "INFO", "--json", "--quiet", *self.extra_args]
         env = dict(os.environ)
+        env["XDG_STATE_HOME"] = str(self.workdir / "state")  # its flight logs stay in workdir
         env.update(self.env or {})
         env["PYTHONUNBUFFERED"] = "1"
         with open(self.stdout_path, "wb") as out, open(self.stderr_path, "wb") as err:
