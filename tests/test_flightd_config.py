@@ -12,6 +12,7 @@ from flightd.config import (
     EXAMPLE_CONFIG,
     SHIPPED_POLICY,
     ConfigError,
+    config_yaml,
     defaults,
     load_config,
     parse_config,
@@ -45,6 +46,14 @@ def test_every_default_is_documented_in_the_example() -> None:
             assert set(doc[f.name]) == keys, f.name
         else:
             assert f.name in doc
+
+
+def test_config_yaml_loads_back_to_the_same_config() -> None:
+    cfg = load_config(None, overrides={"lidar.blanked_sectors_deg": "[[170, 190]]",
+                                       "recorder.max_mb": "100", "vehicle_id": "d7"})
+    text = config_yaml(cfg)
+    assert "mount_yaw_deg" in text and "recorder:" in text and "max_mb: 100.0" in text
+    assert parse_config(text) == cfg and config_yaml(parse_config(text)) == text
 
 
 def test_empty_file_and_none_are_defaults(tmp_path: Path) -> None:

@@ -149,6 +149,14 @@ def test_shipped_capture_replays_through_the_real_decoder() -> None:
         valid = r.distance_m > 0
         assert 0.05 < valid.mean() < 0.9  # trunks return, open forest does not
         assert r.distance_m[valid].max() <= 12.0 + 0.01  # the generator's range limit
+        # the driver reports a quality per sample; a no-return sample has quality 0
+        assert r.quality is not None and r.quality.shape == r.distance_m.shape
+        assert not r.quality[~valid].any() and r.quality[valid].all()
+
+
+def test_a_bag_reports_no_qualities(tmp_path: Path) -> None:
+    (rev, *_) = replay_bag(write_ros1(tmp_path / "q.bag"))
+    assert rev.quality is None
 
 
 def test_truncated_capture_is_tolerated(tmp_path: Path) -> None:
