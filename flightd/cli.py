@@ -45,8 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="collision prevention only: send the LiDAR to PX4 as OBSTACLE_DISTANCE "
                          "and publish telemetry; no policy, never commands the vehicle")
     ap.add_argument("--replay", type=Path, metavar="FILE",
-                    help="dry-run recording: RPLCAP capture, ROS 1/2 bag or MCAP "
-                         "(default: the sample shipped in the package)")
+                    help="dry-run recording: RPLCAP capture, flightd flight log, ROS 1/2 bag or "
+                         "MCAP (default: the sample shipped in the package)")
     ap.add_argument("--topic", help="LaserScan topic in a bag (default: the only one)")
     ap.add_argument("--speed", type=float, default=1.0,
                     help="dry-run replay speed factor; 0 = as fast as possible (default 1)")

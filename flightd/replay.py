@@ -33,6 +33,8 @@ LASERSCAN = "sensor_msgs/msg/LaserScan"
 RPLCAP_MAGIC = b"RPLCAP"
 #: The flight log topic replayed (flightd.flightlog.TOPICS).
 FLIGHT_LOG_TOPIC = "/lidar/revolution"
+#: The MCAP header's ``library`` of a flight log (flightd.flightlog.LIBRARY).
+FLIGHT_LOG_LIBRARY = "flightd"
 
 
 class ReplayError(ValueError):
@@ -152,7 +154,11 @@ def replay_flight_log(path: str | Path) -> Iterator[Revolution]:
         log = read_flight(path)
     except FlightLogError as e:
         raise ReplayError(str(e)) from None
-    for m in log.topic(FLIGHT_LOG_TOPIC):
+    revs = log.topic(FLIGHT_LOG_TOPIC)
+    if not revs:
+        cut = " (the file is cut short before its first complete chunk)" if log.truncated else ""
+        raise ReplayError(f"{path}: the flight log has no {FLIGHT_LOG_TOPIC} messages{cut}")
+    for m in revs:
         d = m.data
         try:
             q = d.get("quality")
@@ -161,6 +167,23 @@ def replay_flight_log(path: str | Path) -> Iterator[Revolution]:
                              np.asarray(q) if q else None)
         except (KeyError, TypeError, ValueError) as e:
             raise ReplayError(f"{path}: damaged {FLIGHT_LOG_TOPIC} message ({e})") from None
+
+
+def _mcap_library(path: Path) -> str:
+    """The ``library`` of an MCAP file's header record (the first one, outside any chunk, so
+    a file cut short still has it); "" where it cannot be read."""
+    import struct
+
+    with open(path, "rb") as f:
+        head = f.read(8 + 1 + 8 + 4 + 256)
+    try:
+        if head[8] != 0x01:  # the Header opcode
+            return ""
+        n = struct.unpack_from("<I", head, 17)[0]
+        m = struct.unpack_from("<I", head, 21 + n)[0]
+        return head[25 + n:25 + n + m].decode()
+    except (IndexError, struct.error, UnicodeDecodeError):
+        return ""
 
 
 def detect_format(path: str | Path) -> str:
@@ -178,7 +201,7 @@ def detect_format(path: str | Path) -> str:
     if head.startswith(b"\x89MCAP"):
         from flightd.flightlog import is_flight_log
 
-        if is_flight_log(p):
+        if _mcap_library(p) == FLIGHT_LOG_LIBRARY or is_flight_log(p):
             return "flightlog"
     if head.startswith(b"\x89MCAP") or head.startswith(b"#ROSBAG") or p.suffix in (
         ".bag", ".mcap", ".db3"

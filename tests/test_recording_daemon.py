@@ -122,6 +122,19 @@ def test_the_flight_log_replays_whole_and_cut_short(flight, tmp_path: Path,
     assert 0 < short["revolutions"] < s["revolutions"]
 
 
+def test_flight_log_replay_errors_are_one_line(flight, tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    _, log = flight
+    stub = tmp_path / "stub.mcap"
+    stub.write_bytes(log.path.read_bytes()[:300])  # the header and no complete chunk
+    for args, words in ((["--replay", str(stub)], "cut short before its first complete chunk"),
+                        (["--replay", str(log.path), "--topic", "/scan"],
+                         "revolutions are on /lidar/revolution")):
+        assert main(["--dry-run", "--speed", "0", "-q", *args]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0], err
+
+
 def test_a_dry_run_without_record_writes_nothing(tmp_path: Path,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
     r = run_cli(capsys, "--max-revolutions", "20", "--set", f"recorder.dir={tmp_path}")
