@@ -153,3 +153,47 @@ def test_a_recorder_that_cannot_write_warns_once_and_the_run_goes_on(tmp_path: P
     warnings = [ln for ln in r.stderr.splitlines() if "recorder" in ln]
     assert len(warnings) == 1 and "WARNING" in warnings[0], r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_the_sink_records_every_setpoint_and_the_supervisor_on_change(tmp_path: Path) -> None:
+    """VehicleSink → BlackBox → the recorder → a file: the stop setpoint is one too, the
+    latency rides on the revolution's setpoint only, the state is written when it changes."""
+    import asyncio
+
+    from flightd.blackbox import BlackBox
+    from flightd.control import Velocity
+    from flightd.dryrun import DryRunVehicle
+    from flightd.recorder import Recorder, RecorderConfig
+    from flightd.safety import Command, Decision, State, Transition
+    from flightd.sink import Stats, VehicleSink
+
+    clock = [10.0]
+    rec = Recorder(RecorderConfig(dir=str(tmp_path)), metadata={}, clock=lambda: clock[0])
+    bb = BlackBox(rec, 16.0)
+    veh = DryRunVehicle(load_config(None))
+    stats = Stats()
+    sink = VehicleSink(veh, stats, lambda k, p: None, lambda: clock[0], blackbox=bb)
+    engaged = Transition(10.1, "engaged", State.STANDBY, State.ENGAGED, "pilot")
+
+    async def go() -> None:
+        bb.vehicle(veh._advance())  # armed: the flight is on
+        for d, t_rev in ((Decision(State.STANDBY, Command.HOVER, Velocity()), None),
+                         (Decision(State.ENGAGED, Command.POLICY, Velocity(0.5, 0.1, 0.0, 0.0),
+                                   events=(engaged,)), 1.0),
+                         (Decision(State.ENGAGED, Command.POLICY, Velocity(0.5, 0.1, 0.0, 0.0)),
+                          None),
+                         (Decision(State.IDLE, Command.NONE, None), None)):
+            clock[0] += 0.1
+            await sink.apply(d, t_rev=t_rev)
+
+    asyncio.run(go())
+    (path,) = [Path(p) for p in bb.close()["files"]]
+    log = flightlog.read_flight(path)
+    sent = [m.data for m in log.topic("/command/sent")]
+    assert [s["kind"] for s in sent] == ["hover", "policy", "stop"] and stats.commands == 3
+    assert sent[1]["forward"] == 0.5 and sent[1]["latency_ms"] is not None
+    assert sent[0]["latency_ms"] is None and sent[2]["latency_ms"] is None
+    assert [m.data["kind"] for m in log.topic("/command/limited")] == ["hover", "policy", "policy"]
+    assert [(m.data["state"], m.data["command"]) for m in log.topic("/safety/state")] == [
+        ("standby", "hover"), ("engaged", "policy"), ("idle", "none")]
+    assert [m.data["kind"] for m in log.topic("/safety/event")] == ["engaged"]
