@@ -7,6 +7,7 @@
     flightd --bridge                                     # only LiDAR → PX4 collision prevention
     flightd --dry-run --replay flight.bag --json         # a ROS bag / MCAP / RPLCAP capture
     flightd --dry-run --set vehicle.max_speed_m_s=0.5    # any config key, parsed as YAML
+    flightd report flight.mcap [--out flight.html]       # a flight log as one HTML page
 
 User-facing errors never print a traceback: one line on stderr, exit status 2 for config
 and input errors (bad YAML, unknown key, policy contract mismatch, unreadable recording),
@@ -89,6 +90,10 @@ def _fail(msg: str, code: int) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["report"]:  # `flightd report FLIGHT.mcap`: a flight log → an HTML page
+        from flightd.report import main as report_main
+        return report_main(argv[1:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=getattr(logging, args.log_level), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")

@@ -61,36 +61,18 @@ def _num(x: Any) -> float:
 
 # ---------------------------------------------------------------------------- the recorded config
 def recorded_perception(log: flightlog.FlightLog) -> tuple[PerceptionConfig, str]:
-    """The LiDAR mounting and ranges of the flight (META_CONFIG), and where they came from.
+    """The LiDAR mounting and ranges the flight was flown with, and where they came from: the
+    recorded config as :mod:`flightd.compare` reads it; the defaults where there is none or it
+    cannot be read (the page is still drawn, and says so)."""
+    from flightd.compare import CompareError
+    from flightd.compare import recorded_perception as flown_with
 
-    The recorded config is loaded as the daemon loads it; a config it cannot load (another
-    version's keys) still gives its ``lidar`` mounting keys; without any, the defaults."""
-    import yaml
-
-    from flightd.config import ConfigError, parse_config
-
-    for text in log.metadata.get(flightlog.META_CONFIG, {}).values():
-        try:
-            doc = yaml.safe_load(text)
-        except yaml.YAMLError:
-            continue
-        if not isinstance(doc, dict):
-            continue
-        try:
-            return parse_config(text, source="recorded config").perception_config(), \
-                "recorded config"
-        except ConfigError as e:
-            lidar = doc.get("lidar") if isinstance(doc.get("lidar"), dict) else {}
-            try:
-                pcfg = PerceptionConfig(
-                    mount_yaw_deg=float(lidar.get("mount_yaw_deg", PerceptionConfig.mount_yaw_deg)),
-                    upside_down=bool(lidar.get("upside_down", PerceptionConfig.upside_down)),
-                    blanked_sectors_deg=tuple(tuple(map(float, s)) for s in
-                                              lidar.get("blanked_sectors_deg", ()) or ()))
-            except (TypeError, ValueError):
-                continue
-            return pcfg, f"recorded config's lidar keys (the config does not load: {e})"
-    return PerceptionConfig(), "defaults (no config recorded)"
+    if not log.metadata.get(flightlog.META_CONFIG):
+        return PerceptionConfig(), "defaults: no config recorded"
+    try:
+        return flown_with(log), "recorded config"
+    except CompareError as e:
+        return PerceptionConfig(), f"defaults: {e}"
 
 
 # ---------------------------------------------------------------------------- series
@@ -461,19 +443,23 @@ _CSS = (
     "section.plot svg{width:100%;height:auto;max-width:1000px;display:block}")
 
 
-def write_report(flight: str | Path, out: str | Path | None = None,
-                 comparison: Comparison | None = None) -> Path:
-    """Read ``flight`` and write its page to ``out`` (default: beside it, ``.html``)."""
-    src = Path(flight)
-    dst = Path(out) if out is not None else src.with_suffix(".html")
+def read(flight: str | Path) -> flightlog.FlightLog:
+    """:func:`flightd.flightlog.read_flight`, its errors as :class:`ReportError`."""
     try:
-        log = flightlog.read_flight(src)
+        return flightlog.read_flight(flight)
     except ImportError as e:
         raise ReportError(f"reading a flight log needs {e.name}: pip install 'flightd[{EXTRA}]'")\
             from None
     except flightlog.FlightLogError as e:
         raise ReportError(str(e)) from None
-    page = render_html(FlightReport.of(log), comparison)
+
+
+def write_report(flight: str | Path, out: str | Path | None = None,
+                 comparison: Comparison | None = None) -> Path:
+    """Read ``flight`` and write its page to ``out`` (default: beside it, ``.html``)."""
+    src = Path(flight)
+    dst = Path(out) if out is not None else src.with_suffix(".html")
+    page = render_html(FlightReport.of(read(src)), comparison)
     dst.write_text(page, encoding="utf-8")
     return dst
 
@@ -484,9 +470,13 @@ def main(argv: list[str] | None = None) -> int:
                                  description="A flight log (MCAP) → one self-contained HTML page.")
     ap.add_argument("flight", type=Path, help="the flight log (.mcap)")
     ap.add_argument("--out", "-o", type=Path, help="the page (default: FLIGHT.html beside it)")
+    ap.add_argument("--policy", type=Path, metavar="OTHER.onnx",
+                    help="overlay another policy's commands on this flight, open loop "
+                         "(flightd.compare), and mark where they differ")
     args = ap.parse_args(argv)
     try:
-        out = write_report(args.flight, args.out)
+        comparison = None if args.policy is None else _compare(args.flight, args.policy)
+        out = write_report(args.flight, args.out, comparison)
     except ReportError as e:
         print(f"flightd report: {e}", file=sys.stderr)
         return 2
@@ -496,3 +486,12 @@ def main(argv: list[str] | None = None) -> int:
     print(out)
     return 0
 
+
+
+def _compare(flight: Path, policy: Path) -> Comparison:
+    from flightd.compare import CompareError, compare_flight
+
+    try:
+        return compare_flight(read(flight), policy)
+    except CompareError as e:
+        raise ReportError(str(e)) from None

@@ -73,6 +73,7 @@ class Flight:
     lidar_stops_s: float | None = None  # no revolution after this (the driver stalls)
     extras: bool = True  # roll_deg, pitch_deg, battery_v, battery_remaining in vehicle state
     seed: int = 7
+    config_text: str | None = None  # the recorded config (default: :func:`config_yaml`)
 
 
 def _ray_cast(n: float, e: float, yaw_deg: float, angle_cw_deg: np.ndarray,
@@ -116,7 +117,8 @@ def write_flight(path: str | Path, flight: Flight | None = None) -> Path:
     w = flightlog.FlightLogWriter(out)
     w.metadata(flightlog.META_FLIGHT, {"format": flightlog.FORMAT,
                                        "start_wall_ns": str(WALL0_NS), "started_by": "armed"})
-    w.metadata(flightlog.META_CONFIG, {"yaml": config_yaml(fl.goal_m)})
+    w.metadata(flightlog.META_CONFIG, {"yaml": fl.config_text if fl.config_text is not None
+                                                else config_yaml(fl.goal_m)})
     w.metadata(flightlog.META_POLICY, {
         "path": str(POLICY.relative_to(REPO)),
         "sha256": hashlib.sha256(POLICY.read_bytes()).hexdigest()})
@@ -169,10 +171,10 @@ def write_flight(path: str | Path, flight: Flight | None = None) -> Path:
             put("/vehicle/state", t, payload)
         lidar_on = fl.lidar_stops_s is None or t_rel < fl.lidar_stops_s
         if k % 10 == 0 and lidar_on:  # a revolution, 10 Hz
-            ang = np.sort((np.arange(SAMPLES) * (360.0 / SAMPLES)
-                           + rng.uniform(0, 0.5, SAMPLES)) % 360.0)
+            ang = np.round(np.sort((np.arange(SAMPLES) * (360.0 / SAMPLES)
+                                    + rng.uniform(0, 0.5, SAMPLES)) % 360.0), 3)
             dist = np.round(_ray_cast(n, e, yaw, ang, trees), 3)
-            put("/lidar/revolution", t, {"angle_cw_deg": np.round(ang, 3).tolist(),
+            put("/lidar/revolution", t, {"angle_cw_deg": ang.tolist(),
                                          "distance_m": dist.tolist(), "quality": []})
             decisions.append(sup.handle(LidarRevolution(t)))
             ranges = scan_to_ranges(ang, dist, pcfg)
@@ -184,7 +186,7 @@ def write_flight(path: str | Path, flight: Flight | None = None) -> Path:
                 "ranges": np.round(ranges, 3).tolist(), "intensities": []})
             obs = normalise(ranges, pcfg.range_max_m)
             v_body = frames.ned_velocity_to_body_flu(vn, ve, yaw)
-            put("/policy/observation", t, {"obs": np.round(obs, 4).tolist(),
+            put("/policy/observation", t, {"obs": obs.tolist(),
                                            "body_velocity": list(v_body)})
             f, left = policy.act(obs, v_body)
             put("/policy/output", t, {"raw": [f / policy.action_scale_m_s,
