@@ -383,11 +383,12 @@ class FlightReport:
             "file": (f"{self.log.path.name}: TRUNCATED — cut short, read up to its last "
                      "complete chunk" if self.log.truncated else f"{self.log.path.name}: complete"),
         }
-        for k, scale, unit in (("battery_v", 1.0, " V"), ("battery_remaining", 100.0, " %")):
+        for k, label, scale, unit in (("battery_v", "battery voltage", 1.0, " V"),
+                                      ("battery_remaining", "battery remaining", 100.0, " %")):
             v = p.extras.get(k)
             if v is not None:
                 f = v[np.isfinite(v)] * scale
-                out[k.replace("_", " ")] = f"{f[0]:.2f}{unit} → {f[-1]:.2f}{unit}"
+                out[label] = f"{f[0]:.2f}{unit} → {f[-1]:.2f}{unit}"
         return out
 
 
@@ -404,10 +405,8 @@ def render_html(rep: FlightReport, comparison: Comparison | None = None) -> str:
     rows = "".join(f"<tr><th>{html.escape(k)}</th><td>{html.escape(str(v))}</td></tr>"
                    for k, v in rep.summary().items())
     if comparison is not None:
-        s = comparison.summary()
-        rows += "".join(f"<tr><th>{html.escape('compared with ' + comparison.policy + ': ' + k)}"
-                        f"</th><td>{html.escape(_fmt(v))}</td></tr>"
-                        for k, v in s.items() if k != "policy")
+        rows += (f"<tr><th>compared with {html.escape(comparison.policy)}</th>"
+                 f"<td>{html.escape(comparison_words(comparison.summary()))}</td></tr>")
     ev_rows = "".join(
         f"<tr class=\"{'safety' if e.get('kind') in SAFETY_KINDS else ''}\">"
         f"<td>{e['t'] - rep.t_start:.2f}</td><td>{html.escape(str(e.get('kind', '')))}</td>"
@@ -429,8 +428,23 @@ def render_html(rep: FlightReport, comparison: Comparison | None = None) -> str:
         "</body></html>\n")
 
 
-def _fmt(v: Any) -> str:
-    return f"{v:.3g}" if isinstance(v, float) else str(v)
+def comparison_words(s: dict[str, Any]) -> str:
+    """A :meth:`flightd.compare.Comparison.summary` in one sentence."""
+    def ms(key: str) -> str:
+        v = s.get(key)
+        return f"{v:.2f}" if isinstance(v, (int, float)) else "—"
+
+    words = (f"{s.get('n_differ', '?')} of {s.get('n', '?')} revolutions differ by more than "
+             f"{s.get('threshold_m_s', '?')} m/s, in {s.get('segments', '?')} segments; "
+             f"|Δv| mean {ms('mean_dv_m_s')}, p95 {ms('p95_dv_m_s')}, max {ms('max_dv_m_s')} m/s "
+             "(open loop)")
+    for key, what in (("skipped", "revolutions the recorded policy did not act on"),
+                      ("failed", "revolutions the other policy could not act on"),
+                      ("rebuilt_differs", "revolutions whose rebuilt observation is not the "
+                                          "recorded one")):
+        if s.get(key):
+            words += f"; {s[key]} {what}"
+    return words
 
 
 _CSS = (

@@ -9,6 +9,7 @@ bytes.
 from __future__ import annotations
 
 import io
+import re
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -61,7 +62,8 @@ def _svg(fig: Any) -> str:
     buf = io.StringIO()
     fig.savefig(buf, format="svg", metadata={"Date": None, "Creator": None})
     s = buf.getvalue()
-    return s[s.index("<svg"):]
+    # the RDF metadata block says only "matplotlib, image": dropped, with the XML prolog
+    return re.sub(r"<metadata>.*?</metadata>\s*", "", s[s.index("<svg"):], count=1, flags=re.S)
 
 
 def _rel(rep: FlightReport, t: Any) -> Any:
@@ -87,7 +89,7 @@ def _map(fig: Any, rep: FlightReport, comparison: Comparison | None) -> None:
     p = rep.poses
     pts, n_raw = rep.map_points()
     if len(pts):  # east right, north up (a map seen from above)
-        ax.scatter(pts[:, 1], pts[:, 0], s=1.5, c="#333", marker="s", lw=0,
+        ax.scatter(pts[:, 1], pts[:, 0], s=2.0, c="#333", marker="s", lw=0,
                    label=f"LiDAR returns ({len(pts)} cells of {rep.pcfg.range_max_m:g} m "
                          f"range, from {n_raw} points)")
     ok = np.isfinite(p.north) & np.isfinite(p.east)
@@ -113,7 +115,7 @@ def _map(fig: Any, rep: FlightReport, comparison: Comparison | None) -> None:
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
-    ax.legend(loc="best", fontsize=7, markerscale=2)
+    ax.legend(loc="best", fontsize=7)
 
 
 def _obstacle(fig: Any, rep: FlightReport, comparison: Comparison | None) -> None:
@@ -138,6 +140,7 @@ def _velocity(fig: Any, rep: FlightReport, comparison: Comparison | None) -> Non
     axes = fig.subplots(2, 1, sharex=True)
     tc, fc, lc = rep.commands()
     tm, fm, lm = rep.poses.body_velocity()
+    span = max(rep.t_end - rep.t_start, 1e-3)
     for k, (ax, name, cmd, meas) in enumerate(zip(axes, ("forward", "left"), (fc, lc), (fm, lm))):
         _engaged_spans(ax, rep)
         if tc.size:
@@ -156,7 +159,7 @@ def _velocity(fig: Any, rep: FlightReport, comparison: Comparison | None) -> Non
                 ax.axvspan(a - rep.t_start, b - rep.t_start, color="#c2a5cf", alpha=0.45, lw=0,
                            label=(f"differs by > {comparison.threshold_m_s:g} m/s"
                                   if j == 0 else None))
-                if k == 0:
+                if k == 0 and b - a >= 0.03 * span:  # a label only where it fits
                     ax.annotate(f"{dv:.2f}", (a - rep.t_start, 1.0),
                                 xycoords=("data", "axes fraction"), xytext=(1, -9),
                                 textcoords="offset points", fontsize=6, color="#7b3294")

@@ -103,7 +103,7 @@ def test_summary_of_the_default_flight(flight):
     assert s["policy"].endswith("forest_v2.onnx")
     assert "yaw 90°" in s["LiDAR mounting"] and "recorded config" in s["LiDAR mounting"]
     assert s["file"].endswith("complete")
-    assert s["battery v"].startswith("16.")
+    assert s["battery voltage"].startswith("16.")
 
 
 # ---------------------------------------------------------------------------- the map
@@ -247,7 +247,8 @@ def test_cli_policy_overlays_another_policy(flight, tmp_path):
     assert r.returncode == 0, r.stderr
     text = out.read_text(encoding="utf-8")
     assert "forest_ppo_v1.onnx (open loop)" in text and "differs by &gt; 0.2 m/s" in text
-    assert re.search(r"compared with forest_ppo_v1\.onnx: segments</th><td>[1-9]", text)
+    assert re.search(r"compared with forest_ppo_v1\.onnx</th><td>[1-9][0-9]* of [1-9][0-9]* "
+                     r"revolutions differ by more than 0\.2 m/s, in [1-9][0-9]* segments", text)
     r = _cli("report", str(flight), "--policy", str(tmp_path / "none.onnx"), "--out", str(out))
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "not found" in r.stderr
 
