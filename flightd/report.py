@@ -497,9 +497,11 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as e:
         print(f"flightd report: {e.filename or args.out}: {e.strerror}", file=sys.stderr)
         return 2
+    except Exception as e:  # last resort: still one line, with the type for bug reports
+        print(f"flightd report: internal error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
     print(out)
     return 0
-
 
 
 def _compare(flight: Path, policy: Path) -> Comparison:

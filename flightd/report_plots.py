@@ -115,7 +115,8 @@ def _map(fig: Any, rep: FlightReport, comparison: Comparison | None) -> None:
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
-    ax.legend(loc="best", fontsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=7)
 
 
 def _obstacle(fig: Any, rep: FlightReport, comparison: Comparison | None) -> None:
@@ -196,9 +197,10 @@ def _safety(fig: Any, rep: FlightReport, comparison: Comparison | None) -> None:
         _no_data(ax, "supervisor state")
     ax.set_ylim(0, 1.95)
     ax.set_yticks([])
-    ax.set_xlim(0, rep.t_end - rep.t_start)
+    ax.set_xlim(0, max(rep.t_end - rep.t_start, 0.1))
     ax.set_xlabel("time (s)")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.35), ncol=len(seen) or 1, fontsize=7)
+    if seen:
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.35), ncol=len(seen), fontsize=7)
 
 
 def _latency(fig: Any, rep: FlightReport, comparison: Comparison | None) -> None:

@@ -9,6 +9,7 @@ import re
 import shutil
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import flightlog_fixture as fx
@@ -174,6 +175,16 @@ def test_a_file_cut_short_gives_a_report_that_says_so(flight, tmp_path):
     rep = report.FlightReport.of(flightlog.read_flight(cut))
     assert rep.log.truncated and rep.t_end - rep.t_start < 25.0
     assert rep.summary()["outcome"] == "file cut short while engaged (engagement 2 of 2)"
+
+
+@pytest.mark.parametrize("fraction", [0.02, 0.1])
+def test_a_file_cut_right_after_its_start_still_gives_a_page(flight, tmp_path, fraction):
+    cut = fx.truncate_copy(flight, tmp_path / "cut.mcap", fraction)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing drawn on empty data may complain either
+        text = report.write_report(cut).read_text(encoding="utf-8")
+    assert "TRUNCATED" in text
+    assert all(f'data-plot="{name}"' in text for name in PLOTS[:5])
 
 
 # ---------------------------------------------------------------------------- command line
