@@ -6,7 +6,7 @@ The calls run in the control loop, so they only build dicts and lists (numpy arr
 
 ``/scan`` is what the policy saw, as ``foxglove.LaserScan``: perception leaves no beam empty
 (a short gap takes its neighbour's range, a longer run of empty beams becomes range max), so
-a beam at range max — nothing within range — is written as +inf (null in the JSON), and
+a beam at range max — nothing within range — is written as null (+inf in a LaserScan), and
 Foxglove draws no ring of points at the range limit; ``/lidar/revolution`` keeps the raw
 samples. The flight is on (``set_active``) while the vehicle is armed or the supervisor holds
 or seeks control.
@@ -71,11 +71,8 @@ class BlackBox:
         """The revolution as received and, where perception made them, its binned ranges."""
         if not self.on:
             return
-        p: dict[str, Any] = {"t": t, "angle_cw_deg": angle_cw_deg.tolist(),
-                             "distance_m": distance_m.tolist()}
-        if quality is not None:
-            p["quality"] = quality.tolist()
-        self.rec.record("/lidar/revolution", t, p)
+        self.rec.record("/lidar/revolution", t,
+                        flightlog.pack_revolution(t, angle_cw_deg, distance_m, quality))
         if ranges is None:
             return
         n = ranges.shape[0]
@@ -84,7 +81,8 @@ class BlackBox:
         self.rec.record("/scan", t, {
             "timestamp": {"sec": sec, "nsec": int((wall - sec) * 1e9)}, "frame_id": "base_link",
             "pose": _POSE, "start_angle": 0.0, "end_angle": 2 * math.pi * (n - 1) / n,
-            "ranges": np.where(ranges >= self.range_max_m, np.inf, ranges).tolist(),
+            "ranges": [None if r >= self.range_max_m else r
+                       for r in np.round(ranges, 3).tolist()],
             "intensities": []})
 
     def policy(self, t: float, obs: np.ndarray, body_velocity: Sequence[float] | None,
@@ -93,7 +91,7 @@ class BlackBox:
         if not self.on:
             return
         self.rec.record("/policy/observation", t, {
-            "t": t, "obs": obs.tolist(),
+            "t": t, "obs": np.round(obs, 6).tolist(),  # short numbers encode faster
             "body_velocity": None if body_velocity is None else [float(v) for v in body_velocity]})
         if raw is not None:
             forward, left = action if action is not None else (math.nan, math.nan)

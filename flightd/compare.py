@@ -168,16 +168,6 @@ class _ByTime:
         return self.data[best] if abs(self.t[best] - t) <= MATCH_TOLERANCE_S else None
 
 
-def _numbers(data: dict[str, Any], key: str, t: float, path: Path) -> np.ndarray:
-    """A message's number array; null (a non-finite value in JSON) → NaN."""
-    try:
-        return np.asarray([math.nan if v is None else float(v) for v in data[key]],
-                          dtype=np.float64)
-    except (KeyError, TypeError, ValueError):
-        raise CompareError(f"{path}: {REVOLUTION} at t={t:.3f} has no number array "
-                           f"{key!r}") from None
-
-
 def _velocity(obs: dict[str, Any] | None) -> tuple[float, float] | None:
     v = None if obs is None else obs.get("body_velocity")
     if not isinstance(v, (list, tuple)) or len(v) < 2 or None in v[:2]:
@@ -247,8 +237,11 @@ def compare_flight(log: flightlog.FlightLog, policy_path: str | Path, *,
         if out is None or out.get("forward") is None or out.get("left") is None:
             c.skipped += 1
             continue
-        angle = _numbers(m.data, "angle_cw_deg", t, log.path)
-        dist = np.nan_to_num(_numbers(m.data, "distance_m", t, log.path), nan=0.0)
+        try:
+            angle, dist, _ = flightlog.revolution_arrays(m.data)
+        except (KeyError, TypeError, ValueError) as e:
+            raise CompareError(f"{log.path}: {REVOLUTION} at t={t:.3f} is damaged "
+                               f"({type(e).__name__}: {e})") from None
         try:
             ranges = scan_to_ranges(angle, dist, pcfg)
         except PerceptionError as e:

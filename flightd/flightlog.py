@@ -5,7 +5,11 @@ file without set-up and a person can read any message in its raw-message panel; 
 also written as ``foxglove.LaserScan`` so the 3D panel draws it. Topics (:data:`TOPICS`):
 
 * ``/lidar/revolution`` — each LiDAR revolution as received: RPLIDAR clockwise angles (deg),
-  distances (m, 0 = no return), qualities where the driver reports them, and its time;
+  distances (m, 0 = no return), qualities where the driver reports them, and its time. The
+  arrays are base64 strings of little-endian float32 (quality: uint8), :func:`pack`: encoding
+  800 samples as JSON numbers takes ≈ 1 ms, all of it holding the interpreter lock that the
+  control loop needs, a base64 string 0.07 ms; float32 holds the A2's fixed-point angles
+  (1/64°) and distances exactly. :func:`revolution_arrays` reads them (number lists too);
 * ``/scan`` — the policy's binned ranges as ``foxglove.LaserScan`` (frame ``base_link``, angles
   counter-clockwise from forward, REP 103);
 * ``/policy/observation`` — the observation the policy saw (and the body velocity it was given);
@@ -27,12 +31,15 @@ loss still opens: everything up to the last complete chunk comes back.
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
+
+import numpy as np
 
 FORMAT = "flightd.flight/1"
 PROFILE = ""  # plain MCAP (JSON messages), not the ros1/ros2 profiles
@@ -50,6 +57,7 @@ def _obj(props: dict[str, Any], required: tuple[str, ...] = ("t",)) -> dict[str,
 _NUM = {"type": "number"}
 _NUMS = {"type": "array", "items": {"type": "number"}}
 _STR = {"type": "string"}
+_B64 = {"type": "string", "contentEncoding": "base64"}
 _VEL = {"forward": _NUM, "left": _NUM, "up": _NUM, "yaw_rate_ccw_deg_s": _NUM}
 _TIME = _obj({"sec": {"type": "integer"}, "nsec": {"type": "integer"}}, ("sec", "nsec"))
 _VEC3 = _obj({"x": _NUM, "y": _NUM, "z": _NUM}, ())
@@ -58,7 +66,7 @@ _QUAT = _obj({"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}, ())
 #: topic → (schema name, JSON schema). The one list of what a flight log holds.
 TOPICS: dict[str, tuple[str, dict[str, Any]]] = {
     "/lidar/revolution": ("flightd.LidarRevolution", _obj({
-        "t": _NUM, "angle_cw_deg": _NUMS, "distance_m": _NUMS, "quality": _NUMS})),
+        "t": _NUM, "angle_cw_deg": _B64, "distance_m": _B64, "quality": _B64})),
     "/scan": ("foxglove.LaserScan", _obj({
         "timestamp": _TIME, "frame_id": _STR,
         "pose": _obj({"position": _VEC3, "orientation": _QUAT}, ()),
@@ -101,7 +109,48 @@ def _finite(x: Any) -> Any:
 
 def encode(payload: dict[str, Any]) -> bytes:
     """One message body: compact JSON, non-finite numbers as null."""
-    return json.dumps(_finite(payload), separators=(",", ":"), allow_nan=False).encode()
+    try:  # the common case, without a walk over every number
+        return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+    except ValueError:
+        return json.dumps(_finite(payload), separators=(",", ":"), allow_nan=False).encode()
+
+
+def pack(a: np.ndarray, dtype: str = "<f4") -> str:
+    """An array as the base64 string of its little-endian ``dtype`` bytes."""
+    return base64.b64encode(np.ascontiguousarray(a, dtype=dtype).tobytes()).decode("ascii")
+
+
+def unpack(v: Any, dtype: str = "<f4") -> np.ndarray:
+    """:func:`pack`'s array back as float64 (a list of numbers is read too; null → NaN)."""
+    if isinstance(v, str):
+        return np.frombuffer(base64.b64decode(v, validate=True), dtype=dtype).astype(np.float64)
+    if isinstance(v, (list, tuple)):
+        return np.asarray([math.nan if x is None else float(x) for x in v], dtype=np.float64)
+    raise TypeError(f"not an array: {type(v).__name__}")
+
+
+def pack_revolution(t: float, angle_cw_deg: np.ndarray, distance_m: np.ndarray,
+                    quality: np.ndarray | None) -> dict[str, Any]:
+    """The ``/lidar/revolution`` payload of one revolution."""
+    p: dict[str, Any] = {"t": t, "angle_cw_deg": pack(angle_cw_deg),
+                         "distance_m": pack(distance_m)}
+    if quality is not None:
+        p["quality"] = pack(quality, "u1")
+    return p
+
+
+def revolution_arrays(data: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(angle_cw_deg, distance_m, quality or None) of a ``/lidar/revolution`` payload; raises
+    ``KeyError``/``TypeError``/``ValueError`` for a damaged one."""
+    angle = unpack(data["angle_cw_deg"])
+    dist = np.nan_to_num(unpack(data["distance_m"]), nan=0.0)
+    if angle.shape != dist.shape:
+        raise ValueError(f"{angle.size} angles but {dist.size} distances")
+    q = data.get("quality")
+    quality = unpack(q, "u1") if q else None
+    if quality is not None and quality.shape != angle.shape:
+        raise ValueError(f"{angle.size} angles but {quality.size} qualities")
+    return angle, dist, quality
 
 
 class FlightLogWriter:

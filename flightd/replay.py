@@ -148,7 +148,7 @@ def replay_bag(path: str | Path, topic: str | None = None) -> Iterator[Revolutio
 
 def replay_flight_log(path: str | Path) -> Iterator[Revolution]:
     """The LiDAR revolutions a flightd flight log recorded, as they were received."""
-    from flightd.flightlog import FlightLogError, read_flight
+    from flightd.flightlog import FlightLogError, read_flight, revolution_arrays
 
     try:
         log = read_flight(path)
@@ -161,10 +161,8 @@ def replay_flight_log(path: str | Path) -> Iterator[Revolution]:
     for m in revs:
         d = m.data
         try:
-            q = d.get("quality")
-            yield Revolution(float(d["t"]), np.asarray(d["angle_cw_deg"], dtype=np.float64),
-                             np.asarray(d["distance_m"], dtype=np.float64),
-                             np.asarray(q) if q else None)
+            angle, dist, quality = revolution_arrays(d)
+            yield Revolution(float(d["t"]), angle, dist, quality)
         except (KeyError, TypeError, ValueError) as e:
             raise ReplayError(f"{path}: damaged {FLIGHT_LOG_TOPIC} message ({e})") from None
 

@@ -161,11 +161,10 @@ def map_points(log: flightlog.FlightLog, poses: Poses, pcfg: PerceptionConfig,
         i = poses.nearest(msg_time(m, offset_s))
         if i is None:
             continue
-        a, d = m.data.get("angle_cw_deg"), m.data.get("distance_m")
-        if not isinstance(a, list) or not isinstance(d, list):
+        try:
+            a, d, _ = flightlog.revolution_arrays(m.data)
+        except (KeyError, TypeError, ValueError):
             continue
-        d = [_num(x) for x in d]
-        a = [_num(x) for x in a]
         pts.append(scan_to_world(a, d, poses.north[i], poses.east[i], poses.yaw_deg[i], pcfg))
     if not pts:
         return np.empty((0, 2)), 0

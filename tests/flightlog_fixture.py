@@ -173,9 +173,10 @@ def write_flight(path: str | Path, flight: Flight | None = None) -> Path:
         if k % 10 == 0 and lidar_on:  # a revolution, 10 Hz
             ang = np.round(np.sort((np.arange(SAMPLES) * (360.0 / SAMPLES)
                                     + rng.uniform(0, 0.5, SAMPLES)) % 360.0), 3)
-            dist = np.round(_ray_cast(n, e, yaw, ang, trees), 3)
-            put("/lidar/revolution", t, {"angle_cw_deg": ang.tolist(),
-                                         "distance_m": dist.tolist(), "quality": []})
+            # the values a float32 flight log keeps, as an A2's fixed-point samples are
+            ang = ang.astype(np.float32).astype(np.float64)
+            dist = np.round(_ray_cast(n, e, yaw, ang, trees), 3).astype(np.float32).astype(float)
+            put("/lidar/revolution", t, flightlog.pack_revolution(t, ang, dist, None))
             decisions.append(sup.handle(LidarRevolution(t)))
             ranges = scan_to_ranges(ang, dist, pcfg)
             put("/scan", t, {

@@ -63,8 +63,8 @@ def write_flight(path: Path, config_yaml: str | None = "{}\n", *,
     for i, rev in enumerate(revs):
         t = CLOCK0 + rev.t - revs[0].t
         ns = int(t * 1e9)
-        w.write("/lidar/revolution", ns, {"t": t, "angle_cw_deg": rev.angle_cw_deg.tolist(),
-                                          "distance_m": rev.distance_m.tolist(), "quality": []})
+        w.write("/lidar/revolution", ns, flightlog.pack_revolution(t, rev.angle_cw_deg,
+                                                                  rev.distance_m, None))
         obs = normalise(scan_to_ranges(rev.angle_cw_deg, rev.distance_m, pcfg), pcfg.range_max_m)
         bv = None if i < NO_STATE_YET else v
         w.write("/policy/observation", ns, {"t": t, "obs": obs.tolist(),

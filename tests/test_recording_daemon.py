@@ -21,6 +21,8 @@ from flightd import flightlog
 from flightd.cli import main
 from flightd.config import SHIPPED_POLICY, config_yaml, load_config, parse_config
 from flightd.contract import PolicyContract
+from flightd.dryrun import SAMPLE_RECORDING
+from flightd.replay import open_replay
 
 
 def run_cli(capsys: pytest.CaptureFixture[str], *args: str) -> dict:
@@ -57,8 +59,12 @@ def test_every_topic_is_recorded_and_counts_match_the_summary(flight) -> None:
     sent = log.topic("/command/sent")
     assert sum(m.data["kind"] == "policy" for m in sent) == s["policy_commands"]
     # the revolution's raw samples, qualities included (the capture goes through the driver)
-    rev = log.topic("/lidar/revolution")[10].data
-    assert len(rev["angle_cw_deg"]) == len(rev["distance_m"]) == len(rev["quality"]) > 300
+    angle, dist, quality = flightlog.revolution_arrays(log.topic("/lidar/revolution")[10].data)
+    sample = list(open_replay(SAMPLE_RECORDING))[10]
+    assert quality is not None and len(quality) == len(angle) > 300
+    np.testing.assert_array_equal(angle, sample.angle_cw_deg.astype(np.float32))
+    np.testing.assert_array_equal(dist, sample.distance_m.astype(np.float32))
+    np.testing.assert_array_equal(quality, sample.quality)
     scan = log.topic("/scan")[10].data
     assert scan["frame_id"] == "base_link" and len(scan["ranges"]) == 360
     assert scan["end_angle"] == pytest.approx(2 * np.pi * 359 / 360)
