@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -136,8 +137,12 @@ class FlightLogWriter:
                             self._seq[topic])
         self.messages += 1
 
-    def flush(self) -> None:
+    def flush(self, *, sync: bool = False) -> None:
+        """End the chunk and hand it to the OS; ``sync`` also waits until it is on the disk,
+        so a power cut (not only a crash) keeps it."""
         self._w.flush()
+        if sync:
+            os.fsync(self._fh.fileno())
 
     def size(self) -> int:
         return self._fh.tell()
