@@ -117,12 +117,13 @@ class FlightLogWriter:
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile=PROFILE, library=LIBRARY)
         self._channels: dict[str, int] = {}
-        schemas: dict[str, int] = {}
+        # keyed by name and text: /command/limited and /command/sent share a name, not fields
+        schemas: dict[tuple[str, bytes], int] = {}
         for topic, (name, schema) in TOPICS.items():
-            if name not in schemas:
-                schemas[name] = self._w.register_schema(
-                    name, "jsonschema", json.dumps(schema).encode())
-            self._channels[topic] = self._w.register_channel(topic, "json", schemas[name])
+            key = (name, json.dumps(schema).encode())
+            if key not in schemas:
+                schemas[key] = self._w.register_schema(name, "jsonschema", key[1])
+            self._channels[topic] = self._w.register_channel(topic, "json", schemas[key])
         self._seq: dict[str, int] = dict.fromkeys(TOPICS, 0)
         self.messages = 0
         self.closed = False
