@@ -19,6 +19,7 @@ writes and flushes, so a slow or full disk never reaches the loop.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
 import math
 import os
@@ -115,7 +116,7 @@ class NullRecorder:
     @property
     def stats(self) -> dict[str, Any]:
         return {"files": 0, "messages": 0, "dropped": 0, "bytes": 0, "errors": 0,
-                "current": None}
+                "current": None, "queued": 0}
 
 
 class Recorder:
@@ -135,7 +136,10 @@ class Recorder:
         self._clock = clock
         self._budget = int(cfg.max_mb * 1e6)
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=cfg.queue_size)
-        self._control: deque[tuple[bool, float, str]] = deque()  # set_active changes, in order
+        # every message and change numbered on arrival: a change that skipped a full queue
+        # still lands between the messages that came before and after it
+        self._seq = itertools.count()
+        self._control: deque[tuple[int, bool, float, str]] = deque()  # set_active changes
         self._active = False
         self._closed = False
         self._stopping = False
@@ -147,6 +151,7 @@ class Recorder:
         self._writer: flightlog.FlightLogWriter | None = None
         self._older: list[tuple[Path, int]] = []  # the other flight logs, oldest first, sizes
         self._wall0 = self._mono0 = 0.0
+        self._file_t = 0.0  # the daemon time the current file started at
         self._next_flush = 0.0
         self._end_at: float | None = None  # linger deadline of the current file
         self._dropped_warned = 0
@@ -161,7 +166,7 @@ class Recorder:
         if self._closed:
             return
         try:
-            self._queue.put_nowait((topic, t, payload))
+            self._queue.put_nowait((next(self._seq), topic, t, payload))
         except queue.Full:
             with self._drop_lock:
                 self._dropped += 1
@@ -175,8 +180,9 @@ class Recorder:
             if self._closed or active == self._active:
                 return
             self._active = active
-            self._control.append((active, float(t), str(reason)))
-            self._queue.put_nowait(_WAKE)  # full: the writer sees the change after its message
+            seq = next(self._seq)
+            self._control.append((seq, active, float(t), str(reason)))
+            self._queue.put_nowait((seq, _WAKE))  # full: seen after the next message
 
     def close(self) -> None:
         """End the current file cleanly (index and summary) and stop the writer; idempotent."""
@@ -194,7 +200,8 @@ class Recorder:
 
     @property
     def stats(self) -> dict[str, Any]:
-        """Files started, messages written, dropped (queue full), bytes, errors, current file."""
+        """Files started, messages written, dropped (queue full), bytes written, errors, the
+        current file, and messages waiting in the queue."""
         w = self._writer
         current = 0
         if w is not None:
@@ -204,7 +211,8 @@ class Recorder:
                 current = 0
         return {"files": self._files, "messages": self._messages, "dropped": self._dropped,
                 "bytes": self._bytes_done + current, "errors": self._errors,
-                "current": str(w.path) if w is not None else None}
+                "current": str(w.path) if w is not None else None,
+                "queued": self._queue.qsize()}
 
     # ------------------------------------------------------------ the writer thread
     def _run(self) -> None:
@@ -213,9 +221,11 @@ class Recorder:
                 item = self._queue.get(timeout=_POLL_S)
             except queue.Empty:
                 item = None
-            if item is _STOP or self._stopping:
+            if item is _STOP:
                 break
             self._guarded(self._step, item)
+            if self._stopping:
+                break
         while True:  # what the daemon handed over before close() belongs to the flight
             try:
                 item = self._queue.get_nowait()
@@ -236,18 +246,23 @@ class Recorder:
                 logger.exception("flight recorder: unexpected error (recording goes on)")
 
     def _step(self, item: Any) -> None:
-        self._apply_control()
-        if item is not None and item is not _WAKE:
-            self._handle(*item)
+        if item is None:  # nothing queued: every change so far
+            self._apply_control()
+        elif item[1] is _WAKE:
+            self._apply_control(before=item[0] + 1)
+        else:
+            self._apply_control(before=item[0])
+            self._handle(*item[1:])
         self._tick()
 
-    def _apply_control(self) -> None:
-        while self._control:
-            active, t, reason = self._control.popleft()
+    def _apply_control(self, before: int | None = None) -> None:
+        """Apply the set_active changes that came before message number ``before`` (all)."""
+        while self._control and (before is None or self._control[0][0] < before):
+            _, active, t, reason = self._control.popleft()
             if active:
                 self._start_file(t, reason)
             elif self._writer is not None:
-                self._end_at = self._clock() + self.cfg.linger_s
+                self._end_at = t + self.cfg.linger_s
 
     def _handle(self, topic: str, t: float, payload: dict) -> None:
         if topic not in flightlog.TOPICS or not isinstance(t, (int, float)) or not math.isfinite(t):
@@ -259,8 +274,8 @@ class Recorder:
         self._preroll.append((topic, t, payload))
         while self._preroll and self._preroll[0][1] < t - self.cfg.preroll_s:
             self._preroll.popleft()
-        if self._writer is not None:
-            self._write(topic, t, payload)
+        if self._writer is not None and t >= self._file_t - self.cfg.preroll_s:
+            self._write(topic, t, payload)  # older: queued before the start, out of the pre-roll
 
     def _write(self, topic: str, t: float, payload: dict) -> None:
         assert self._writer is not None
@@ -351,6 +366,7 @@ class Recorder:
             self._disk_error(getattr(e, "filename", None) or self.dir, e)
             return
         logger.info("flight recorder: recording %s (%s)", self._writer.path, reason)
+        self._file_t = t
         for topic, mt, payload in list(self._preroll):
             if mt >= t - self.cfg.preroll_s and self._writer is not None:
                 self._write(topic, mt, payload)
