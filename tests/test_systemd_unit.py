@@ -120,3 +120,21 @@ def test_bridge_unit_runs_the_bridge_and_excludes_the_daemon():
     ours, theirs = directives(UNIT.read_text()), d
     for k in ("CapabilityBoundingSet", "DeviceAllow", "IPAddressAllow", "RestrictAddressFamilies"):
         assert ours[k] == theirs[k], k
+
+
+#: Settings that give a service a writable path of its own under ProtectSystem=strict
+#: (ConfigurationDirectory= stays read-only there; PrivateTmp= is private and gone at stop).
+WRITABLE = ("StateDirectory", "LogsDirectory", "RuntimeDirectory", "CacheDirectory",
+            "ReadWritePaths")
+
+
+def test_the_daemon_writes_only_its_state_directory_and_the_recorder_writes_inside_it():
+    from flightd.recorder import RecorderConfig
+
+    d = directives(UNIT.read_text())
+    assert d["ProtectSystem"] == ["strict"] and d["ProtectHome"] == ["yes"]
+    writable = {k: v for k, v in d.items() if k in WRITABLE}
+    assert writable == {"StateDirectory": ["flightd"]}, writable
+    state = Path("/var/lib") / d["StateDirectory"][0]  # what systemd sets $STATE_DIRECTORY to
+    flights = RecorderConfig().resolved_dir({"STATE_DIRECTORY": str(state), "HOME": "/nonexistent"})
+    assert flights.is_relative_to(state) and flights != state, flights
