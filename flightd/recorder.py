@@ -65,7 +65,9 @@ class RecorderConfig:
     # "" = $STATE_DIRECTORY/flights (systemd StateDirectory=), else
     # $XDG_STATE_HOME/flightd/flights, else ~/.local/state/flightd/flights
     dir: str = ""
-    max_mb: float = 2048.0  # size budget of the directory's flight logs; the oldest go first
+    # size budget of the directory's flight logs, the oldest go first; a 10 Hz flight writes
+    # about 51 kB/s (tests/test_recorder.py measures it), so 2048 MB hold about 11 h
+    max_mb: float = 2048.0
     flush_s: float = 1.0  # a power cut loses at most this much
     preroll_s: float = 5.0  # what came just before the file started is kept in it
     linger_s: float = 5.0  # recording goes on this long after the flight ends (landing, disarm)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import random
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -16,17 +17,21 @@ from flightd.flightlog import TOPICS, FlightLogError, FlightLogWriter, read_flig
 
 def sample_payloads(t: float, samples: int = 400, beams: int = 360) -> dict[str, dict]:
     """One payload per topic of :data:`TOPICS`, with the field names of its schema; values
-    quantised the way the RPLIDAR reports them (angle 1/64°, distance 1/4 mm)."""
+    quantised the way the RPLIDAR reports them (angle 1/64°, distance 1/4 mm), with 1 cm of
+    range noise and a few missing returns, as a real scan has."""
     k = round(t * 10)
-    angles = [round((i * 360.0 / samples + 0.3 * math.sin(i + k)) * 64) / 64
+    rng = random.Random(k)
+    angles = [round((i * 360.0 / samples + rng.uniform(-0.3, 0.3)) % 360 * 64) / 64
               for i in range(samples)]
-    dist = [0.0 if i % 37 == 0 else round((2.0 + 6.0 * abs(math.sin(0.05 * i + t))) * 4000) / 4000
+    dist = [0.0 if rng.random() < 0.05 else
+            round((2.0 + 6.0 * abs(math.sin(0.05 * i + t)) + rng.gauss(0, 0.01)) * 4000) / 4000
             for i in range(samples)]
-    ranges = [round(2.0 + 6.0 * abs(math.sin(0.06 * i + t)), 3) for i in range(beams)]
+    ranges = [min((d for d in dist[j * samples // beams:(j + 1) * samples // beams + 1] if d),
+                  default=8.0) for j in range(beams)]
     sec = int(t)
     return {
         "/lidar/revolution": {"t": t, "angle_cw_deg": angles, "distance_m": dist,
-                              "quality": [(i * 7 + k) % 64 for i in range(samples)]},
+                              "quality": [0 if d == 0 else 47 for d in dist]},
         "/scan": {"timestamp": {"sec": sec, "nsec": int((t - sec) * 1e9)}, "frame_id": "base_link",
                   "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
                            "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},

@@ -475,3 +475,56 @@ def test_record_and_set_active_never_raise_after_close(tmp_path):
     rec.set_active("not a bool", "not a time", None)
     assert not (tmp_path / "flights").exists()
     assert list(tmp_path.glob(FILE_GLOB)) == []
+
+
+# ---------------------------------------------------------------------------- the size of a flight
+#: Messages per second of a flight: revolutions, scans, decisions and commands at the 10 Hz
+#: scan rate, the vehicle state at 30 Hz (MAVSDK's position stream), an event every 10 s.
+RATES_HZ = {"/lidar/revolution": 10, "/scan": 10, "/policy/observation": 10,
+            "/policy/output": 10, "/command/limited": 10, "/command/sent": 10,
+            "/safety/state": 10, "/vehicle/state": 30, "/safety/event": 0.1}
+assert set(RATES_HZ) == set(TOPICS)
+
+
+def record_synthetic_flight(directory: Path, seconds: int) -> tuple[Path, float]:
+    """``seconds`` of a synthetic flight (400-sample revolutions, 360 beams) at RATES_HZ, one
+    flush a second; returns the file and the process CPU seconds it took."""
+    import time
+
+    clock = FakeClock(1000.0)
+    rec = Recorder(RecorderConfig(dir=str(directory), linger_s=0.0), metadata=META, clock=clock)
+    flight = []  # built first: only recording is timed
+    for s in range(seconds):
+        second = []
+        for step in range(30):  # 30 Hz ticks
+            t = 1000.0 + s + step / 30
+            payloads = sample_payloads(t)
+            second += [(topic, t, payloads[topic]) for topic, hz in RATES_HZ.items()
+                       if (s * 30 + step) % round(30 / hz) == 0]
+        flight.append(second)
+    cpu0 = time.process_time()
+    rec.set_active(True, clock.now, "armed")
+    for s, second in enumerate(flight):
+        for topic, t, payload in second:
+            rec.record(topic, t, payload)
+        idle(rec)
+        clock.now = 1000.0 + s + 1  # one flush per second, as on the drone
+    rec.set_active(False, clock.now, "disarmed")
+    rec.close()
+    cpu = time.process_time() - cpu0
+    (path,) = flight_logs(directory)
+    return path, cpu
+
+
+def test_a_synthetic_flight_fits_the_default_budget_for_hours(tmp_path):
+    seconds = 30
+    path, cpu = record_synthetic_flight(tmp_path / "flights", seconds)
+    log = read_flight(path)
+    assert not log.truncated
+    assert len(log.topic("/lidar/revolution")) == 10 * seconds
+    rate = path.stat().st_size / seconds
+    hours = RecorderConfig().max_mb * 1e6 / rate / 3600
+    print(f"synthetic 10 Hz flight: {rate / 1e3:.1f} kB/s, {hours:.1f} h in max_mb="
+          f"{RecorderConfig().max_mb:g}; {cpu / seconds * 100:.1f} % of a core (recorded, "
+          "encoded, compressed, written, synced)")
+    assert hours >= 2.0, f"{rate / 1e3:.1f} kB/s: the default budget holds {hours:.1f} h"
