@@ -367,6 +367,11 @@ class Recorder:
         except OSError as e:
             self._disk_error(getattr(e, "filename", None) or self.dir, e)
             return
+        except ImportError as e:  # an install without the mcap package
+            self._errors += 1
+            self._limiter.log(logger, logging.WARNING, "import",
+                              "flight recorder: %s (pip install mcap); nothing is recorded", e)
+            return
         logger.info("flight recorder: recording %s (%s)", self._writer.path, reason)
         self._file_t = t
         for topic, mt, payload in list(self._preroll):

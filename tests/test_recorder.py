@@ -361,6 +361,17 @@ def test_a_directory_that_cannot_be_created_warns_once_and_never_raises(tmp_path
     assert str(blocker / "flights") in warnings[0] and "Not a directory" in warnings[0]
 
 
+def test_an_install_without_mcap_warns_once_and_never_raises(tmp_path, monkeypatch, caplog):
+    monkeypatch.setitem(sys.modules, "mcap.writer", None)  # import mcap.writer → ImportError
+    rec = make(tmp_path)
+    rec.set_active(True, 0.0, "armed")
+    rec.record("/safety/state", 0.1, state(0.1))
+    assert wait_for(lambda: rec.stats["errors"] == 1)
+    rec.close()
+    (w,) = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert "pip install mcap" in w and rec.stats["files"] == 0
+
+
 def _mount_tmpfs(mnt: Path, options: str) -> None:
     if os.geteuid() != 0 or shutil.which("mount") is None:
         pytest.skip("mounting a tmpfs needs root and mount(8): disk-full / read-only untested")
