@@ -178,6 +178,21 @@ class FlightLog:
         return [m for m in self.messages if m.topic == name]
 
 
+class _Bounded:
+    """A file as the mcap reader reads it: a read past the end (a length from a damaged tail)
+    is the end of the file, not an allocation of that many bytes."""
+
+    def __init__(self, f: IO[bytes], size: int) -> None:
+        self._f, self._left = f, size
+
+    def read(self, n: int = -1) -> bytes:
+        if n is None or n < 0 or n > self._left:
+            raise EOFError(f"a record needs {n} bytes, the file has {self._left} left")
+        data = self._f.read(n)
+        self._left -= len(data)
+        return data
+
+
 def iter_records(path: str | Path) -> Iterator[tuple[str, Any]]:
     """(kind, record) of an MCAP file front to back, chunks opened; ("truncated", None) last
     where the file is cut short. Raises :class:`FlightLogError` for a file that is not MCAP."""
@@ -193,9 +208,11 @@ def iter_records(path: str | Path) -> Iterator[tuple[str, Any]]:
         if f.read(8) != b"\x89MCAP0\r\n":
             raise FlightLogError(f"{p}: not an MCAP file")
         f.seek(0)
+        size = os.fstat(f.fileno()).st_size
         ended = False
         try:
-            for rec in StreamReader(f, validate_crcs=True).records:
+            for rec in StreamReader(_Bounded(f, size), validate_crcs=True,
+                                    record_size_limit=size).records:
                 if isinstance(rec, Schema):
                     yield "schema", rec
                 elif isinstance(rec, Channel):
@@ -206,7 +223,7 @@ def iter_records(path: str | Path) -> Iterator[tuple[str, Any]]:
                     yield "metadata", rec
                 elif isinstance(rec, Footer):
                     ended = True
-        except (McapError, EOFError, ValueError, OSError, KeyError, IndexError):
+        except (McapError, EOFError, ValueError, OSError, KeyError, IndexError, OverflowError):
             ended = False  # a record cut in half: what came before it stands
         except Exception as e:  # zstd and struct errors of a damaged chunk
             if type(e).__module__.split(".")[0] not in ("zstandard", "struct", "lz4"):
