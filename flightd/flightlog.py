@@ -100,7 +100,11 @@ def _finite(x: Any) -> Any:
 
 def encode(payload: dict[str, Any]) -> bytes:
     """One message body: compact JSON, non-finite numbers as null."""
-    return json.dumps(_finite(payload), separators=(",", ":"), allow_nan=False).encode()
+    try:  # all finite, the usual case: json's C encoder alone (the walk costs 10x more)
+        text = json.dumps(payload, separators=(",", ":"), allow_nan=False)
+    except ValueError:
+        text = json.dumps(_finite(payload), separators=(",", ":"), allow_nan=False)
+    return text.encode()
 
 
 class FlightLogWriter:
