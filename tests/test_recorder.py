@@ -81,16 +81,15 @@ def test_bad_settings_name_their_field(field, value):
     assert e.value.field_name == field and str(value) in str(e.value)
 
 
-def test_null_recorder_has_the_interface():
+def test_null_recorder_has_the_interface(tmp_path):
     n = NullRecorder()
     n.record("/scan", 1.0, {})
     n.set_active(True, 1.0, "armed")
     n.close()
-    assert set(n.stats) == set(make_stats_keys())
-
-
-def make_stats_keys():
-    return {"files", "messages", "dropped", "bytes", "errors", "current", "queued"}
+    rec = make(tmp_path)
+    rec.close()
+    assert n.stats == rec.stats == {"files": 0, "messages": 0, "dropped": 0, "bytes": 0,
+                                    "errors": 0, "current": None, "queued": 0}
 
 
 # ---------------------------------------------------------------------------- one flight
