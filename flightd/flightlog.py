@@ -34,6 +34,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -109,10 +110,11 @@ def _finite(x: Any) -> Any:
 
 def encode(payload: dict[str, Any]) -> bytes:
     """One message body: compact JSON, non-finite numbers as null."""
-    try:  # the common case, without a walk over every number
-        return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+    try:  # all finite, the usual case: json's C encoder alone (the walk costs 10x more)
+        text = json.dumps(payload, separators=(",", ":"), allow_nan=False)
     except ValueError:
-        return json.dumps(_finite(payload), separators=(",", ":"), allow_nan=False).encode()
+        text = json.dumps(_finite(payload), separators=(",", ":"), allow_nan=False)
+    return text.encode()
 
 
 def pack(a: np.ndarray, dtype: str = "<f4") -> str:
@@ -167,12 +169,13 @@ class FlightLogWriter:
         self._w = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile=PROFILE, library=LIBRARY)
         self._channels: dict[str, int] = {}
-        schemas: dict[str, int] = {}
+        # keyed by name and text: /command/limited and /command/sent share a name, not fields
+        schemas: dict[tuple[str, bytes], int] = {}
         for topic, (name, schema) in TOPICS.items():
-            if name not in schemas:
-                schemas[name] = self._w.register_schema(
-                    name, "jsonschema", json.dumps(schema).encode())
-            self._channels[topic] = self._w.register_channel(topic, "json", schemas[name])
+            key = (name, json.dumps(schema).encode())
+            if key not in schemas:
+                schemas[key] = self._w.register_schema(name, "jsonschema", key[1])
+            self._channels[topic] = self._w.register_channel(topic, "json", schemas[key])
         self._seq: dict[str, int] = dict.fromkeys(TOPICS, 0)
         self.messages = 0
         self.closed = False
@@ -187,8 +190,12 @@ class FlightLogWriter:
                             self._seq[topic])
         self.messages += 1
 
-    def flush(self) -> None:
+    def flush(self, *, sync: bool = False) -> None:
+        """End the chunk and hand it to the OS; ``sync`` also waits until it is on the disk,
+        so a power cut (not only a crash) keeps it."""
         self._w.flush()
+        if sync:
+            os.fsync(self._fh.fileno())
 
     def size(self) -> int:
         return self._fh.tell()
@@ -223,6 +230,21 @@ class FlightLog:
         return [m for m in self.messages if m.topic == name]
 
 
+class _Bounded:
+    """A file as the mcap reader reads it: a read past the end (a length from a damaged tail)
+    is the end of the file, not an allocation of that many bytes."""
+
+    def __init__(self, f: IO[bytes], size: int) -> None:
+        self._f, self._left = f, size
+
+    def read(self, n: int = -1) -> bytes:
+        if n is None or n < 0 or n > self._left:
+            raise EOFError(f"a record needs {n} bytes, the file has {self._left} left")
+        data = self._f.read(n)
+        self._left -= len(data)
+        return data
+
+
 def iter_records(path: str | Path) -> Iterator[tuple[str, Any]]:
     """(kind, record) of an MCAP file front to back, chunks opened; ("truncated", None) last
     where the file is cut short. Raises :class:`FlightLogError` for a file that is not MCAP."""
@@ -238,9 +260,11 @@ def iter_records(path: str | Path) -> Iterator[tuple[str, Any]]:
         if f.read(8) != b"\x89MCAP0\r\n":
             raise FlightLogError(f"{p}: not an MCAP file")
         f.seek(0)
+        size = os.fstat(f.fileno()).st_size
         ended = False
         try:
-            for rec in StreamReader(f, validate_crcs=True).records:
+            for rec in StreamReader(_Bounded(f, size), validate_crcs=True,
+                                    record_size_limit=size).records:
                 if isinstance(rec, Schema):
                     yield "schema", rec
                 elif isinstance(rec, Channel):
@@ -251,7 +275,7 @@ def iter_records(path: str | Path) -> Iterator[tuple[str, Any]]:
                     yield "metadata", rec
                 elif isinstance(rec, Footer):
                     ended = True
-        except (McapError, EOFError, ValueError, OSError, KeyError, IndexError):
+        except (McapError, EOFError, ValueError, OSError, KeyError, IndexError, OverflowError):
             ended = False  # a record cut in half: what came before it stands
         except Exception as e:  # zstd and struct errors of a damaged chunk
             if type(e).__module__.split(".")[0] not in ("zstandard", "struct", "lz4"):
