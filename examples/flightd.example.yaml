@@ -94,4 +94,5 @@ recorder:                     # the onboard flight log: one MCAP file per flight
   max_mb: 2048.0              # size budget of the directory; the oldest flight goes first
   flush_s: 1.0                # a power cut loses at most this much
   preroll_s: 5.0              # what came just before the flight started is kept in its file
+  linger_s: 5.0               # recording goes on this long after the flight ends (landing, disarm)
   queue_size: 4096            # messages waiting for the writer; when full they are dropped, counted

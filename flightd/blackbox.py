@@ -49,8 +49,7 @@ def flight_metadata(config_yaml: str, policy_path: Path | None,
 
 def flight_files(stats: dict[str, Any]) -> list[str]:
     """The files a recorder wrote, from its ``stats``."""
-    files = stats.get("files") or []
-    return [str(f) for f in files] if isinstance(files, (list, tuple)) else []
+    return [str(f) for f in stats.get("paths") or []]
 
 
 class BlackBox:

@@ -117,7 +117,7 @@ class NullRecorder:
 
     @property
     def stats(self) -> dict[str, Any]:
-        return {"files": 0, "messages": 0, "dropped": 0, "bytes": 0, "errors": 0,
+        return {"files": 0, "paths": [], "messages": 0, "dropped": 0, "bytes": 0, "errors": 0,
                 "current": None, "queued": 0}
 
 
@@ -158,6 +158,7 @@ class Recorder:
         self._end_at: float | None = None  # linger deadline of the current file
         self._dropped_warned = 0
         self._files = self._messages = self._errors = 0
+        self._paths: list[str] = []  # the files this recorder started, in order
         self._bytes_done = 0  # bytes of the files already ended
         self._thread = threading.Thread(target=self._run, name="flightd-recorder", daemon=True)
         self._thread.start()
@@ -202,8 +203,8 @@ class Recorder:
 
     @property
     def stats(self) -> dict[str, Any]:
-        """Files started, messages written, dropped (queue full), bytes written, errors, the
-        current file, and messages waiting in the queue."""
+        """Files started (and their paths), messages written, dropped (queue full), bytes
+        written, errors, the current file, and messages waiting in the queue."""
         w = self._writer
         current = 0
         if w is not None:
@@ -211,7 +212,8 @@ class Recorder:
                 current = w.size()
             except (OSError, ValueError):
                 current = 0
-        return {"files": self._files, "messages": self._messages, "dropped": self._dropped,
+        return {"files": self._files, "paths": list(self._paths),
+                "messages": self._messages, "dropped": self._dropped,
                 "bytes": self._bytes_done + current, "errors": self._errors,
                 "current": str(w.path) if w is not None else None,
                 "queued": self._queue.qsize()}
@@ -355,6 +357,7 @@ class Recorder:
             self._writer = self._create(start)
             self._end_at = None
             self._files += 1
+            self._paths.append(str(self._writer.path))
             self._writer.metadata(flightlog.META_FLIGHT, {
                 "format": flightlog.FORMAT,
                 "start_utc": start.isoformat(timespec="milliseconds").replace("+00:00", "Z"),

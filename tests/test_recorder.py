@@ -88,8 +88,8 @@ def test_null_recorder_has_the_interface(tmp_path):
     n.close()
     rec = make(tmp_path)
     rec.close()
-    assert n.stats == rec.stats == {"files": 0, "messages": 0, "dropped": 0, "bytes": 0,
-                                    "errors": 0, "current": None, "queued": 0}
+    assert n.stats == rec.stats == {"files": 0, "paths": [], "messages": 0, "dropped": 0,
+                                    "bytes": 0, "errors": 0, "current": None, "queued": 0}
 
 
 # ---------------------------------------------------------------------------- one flight

@@ -176,7 +176,7 @@ def test_the_sink_records_every_setpoint_and_the_supervisor_on_change(tmp_path: 
     clock = [10.0]
     rec = Recorder(RecorderConfig(dir=str(tmp_path)), metadata={}, clock=lambda: clock[0])
     bb = BlackBox(rec, 16.0)
-    veh = DryRunVehicle(load_config(None))
+    veh = DryRunVehicle(load_config(None), clock=lambda: clock[0])
     stats = Stats()
     sink = VehicleSink(veh, stats, lambda k, p: None, lambda: clock[0], blackbox=bb)
     engaged = Transition(10.1, "engaged", State.STANDBY, State.ENGAGED, "pilot")
@@ -193,7 +193,7 @@ def test_the_sink_records_every_setpoint_and_the_supervisor_on_change(tmp_path: 
             await sink.apply(d, t_rev=t_rev)
 
     asyncio.run(go())
-    (path,) = [Path(p) for p in bb.close()["files"]]
+    (path,) = [Path(p) for p in bb.close()["paths"]]
     log = flightlog.read_flight(path)
     sent = [m.data for m in log.topic("/command/sent")]
     assert [s["kind"] for s in sent] == ["hover", "policy", "stop"] and stats.commands == 3
