@@ -1,8 +1,9 @@
 """What the daemon records: every topic of :data:`flightd.flightlog.TOPICS`, handed to the
 onboard recorder (:class:`flightd.recorder.Recorder`) as plain Python payloads.
 
-The calls run in the control loop, so they only build dicts and lists (numpy arrays via
-``tolist``); JSON is the recorder's writer thread's work. ``t`` is the daemon clock.
+The calls run in the control loop, so they only build dicts; arrays stay numpy arrays (new
+ones each revolution, never changed afterwards), and turning them into JSON is the recorder's
+writer thread's work (:func:`flightd.flightlog.encode`). ``t`` is the daemon clock.
 
 ``/scan`` is what the policy saw, as ``foxglove.LaserScan``: perception leaves no beam empty
 (a short gap takes its neighbour's range, a longer run of empty beams becomes range max), so
@@ -80,8 +81,7 @@ class BlackBox:
         self.rec.record("/scan", t, {
             "timestamp": {"sec": sec, "nsec": int((wall - sec) * 1e9)}, "frame_id": "base_link",
             "pose": _POSE, "start_angle": 0.0, "end_angle": 2 * math.pi * (n - 1) / n,
-            "ranges": [None if r >= self.range_max_m else r
-                       for r in np.round(ranges, 3).tolist()],
+            "ranges": np.where(ranges >= self.range_max_m, np.inf, ranges),
             "intensities": []})
 
     def policy(self, t: float, obs: np.ndarray, body_velocity: Sequence[float] | None,
@@ -90,7 +90,7 @@ class BlackBox:
         if not self.on:
             return
         self.rec.record("/policy/observation", t, {
-            "t": t, "obs": np.round(obs, 6).tolist(),  # short numbers encode faster
+            "t": t, "obs": obs,
             "body_velocity": None if body_velocity is None else [float(v) for v in body_velocity]})
         if raw is not None:
             forward, left = action if action is not None else (math.nan, math.nan)

@@ -108,12 +108,42 @@ def _finite(x: Any) -> Any:
     return x
 
 
+class Packed:
+    """An array a payload carries as a base64 string of little-endian ``dtype`` (:func:`pack`).
+    Not a tuple: json would write a tuple as a list without asking :func:`_array`."""
+
+    __slots__ = ("array", "dtype")
+
+    def __init__(self, array: np.ndarray, dtype: str = "<f4") -> None:
+        self.array, self.dtype = array, dtype
+
+
+def _array(o: Any) -> Any:
+    """json's hook for what it cannot write: :class:`Packed` → base64; a numpy array → a
+    number list (floats to 6 decimals, non-finite → null); a numpy scalar → its value."""
+    if isinstance(o, Packed):
+        return pack(o.array, o.dtype)
+    if isinstance(o, np.ndarray):
+        if o.dtype.kind != "f":
+            return o.tolist()
+        r = np.round(o, 6)
+        if np.isfinite(r).all():
+            return r.tolist()
+        return [v if math.isfinite(v) else None for v in r.tolist()]
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(f"{type(o).__name__} is not JSON")
+
+
 def encode(payload: dict[str, Any]) -> bytes:
-    """One message body: compact JSON, non-finite numbers as null."""
+    """One message body: compact JSON, non-finite numbers as null. Arrays may stay numpy
+    arrays (and :class:`Packed`) until here, so the recorder's writer thread converts them,
+    not the control loop that recorded them."""
     try:  # all finite, the usual case: json's C encoder alone (the walk costs 10x more)
-        text = json.dumps(payload, separators=(",", ":"), allow_nan=False)
+        text = json.dumps(payload, separators=(",", ":"), allow_nan=False, default=_array)
     except ValueError:
-        text = json.dumps(_finite(payload), separators=(",", ":"), allow_nan=False)
+        text = json.dumps(_finite(payload), separators=(",", ":"), allow_nan=False,
+                          default=_array)
     return text.encode()
 
 
@@ -133,11 +163,11 @@ def unpack(v: Any, dtype: str = "<f4") -> np.ndarray:
 
 def pack_revolution(t: float, angle_cw_deg: np.ndarray, distance_m: np.ndarray,
                     quality: np.ndarray | None) -> dict[str, Any]:
-    """The ``/lidar/revolution`` payload of one revolution."""
-    p: dict[str, Any] = {"t": t, "angle_cw_deg": pack(angle_cw_deg),
-                         "distance_m": pack(distance_m)}
+    """The ``/lidar/revolution`` payload of one revolution (packed when it is encoded)."""
+    p: dict[str, Any] = {"t": t, "angle_cw_deg": Packed(angle_cw_deg),
+                         "distance_m": Packed(distance_m)}
     if quality is not None:
-        p["quality"] = pack(quality, "u1")
+        p["quality"] = Packed(quality, "u1")
     return p
 
 

@@ -43,6 +43,7 @@ logger = logging.getLogger(__name__)
 FILE_PREFIX, FILE_SUFFIX = "flight-", ".mcap"
 FILE_GLOB = f"{FILE_PREFIX}*{FILE_SUFFIX}"
 _POLL_S = 0.05  # how long the writer waits for a message before it looks at its deadlines
+_SETTLE_S = 0.01  # the writer waits this long after a first message before it writes
 _PREROLL_MAX = 65536  # messages kept for the pre-roll whatever their times say (bounds memory)
 _CLOSE_TIMEOUT_S = 5.0  # close() waits this long for the writer; the file reads without its end
 _WAKE = object()
@@ -220,16 +221,23 @@ class Recorder:
 
     # ------------------------------------------------------------ the writer thread
     def _run(self) -> None:
-        while True:
+        stop = False
+        while not stop and not self._stopping:
             try:
-                item = self._queue.get(timeout=_POLL_S)
+                items = [self._queue.get(timeout=_POLL_S)]
             except queue.Empty:
-                item = None
-            if item is _STOP:
-                break
-            self._guarded(self._step, item)
-            if self._stopping:
-                break
+                items = [None]
+            if items[0] is not None and items[0] is not _STOP:
+                # The daemon queues a decision's messages in a burst, and encoding competes
+                # with it for the interpreter lock (onnxruntime lets go of it mid-decision):
+                # let the burst end, then write it all in the quiet time that follows.
+                time.sleep(_SETTLE_S)
+                items += self._drain()
+            for item in items:
+                if item is _STOP:
+                    stop = True
+                else:
+                    self._guarded(self._step, item)
         while True:  # what the daemon handed over before close() belongs to the flight
             try:
                 item = self._queue.get_nowait()
@@ -239,6 +247,15 @@ class Recorder:
                 self._guarded(self._step, item)
         self._guarded(self._apply_control)
         self._guarded(self._end_file, "the recorder closed")
+
+    def _drain(self) -> list[Any]:
+        out: list[Any] = []
+        for _ in range(self.cfg.queue_size):
+            try:
+                out.append(self._queue.get_nowait())
+            except queue.Empty:
+                break
+        return out
 
     def _guarded(self, fn: Callable[..., None], *args: Any) -> None:
         """Run one step of the writer; an unexpected error is logged, and recording goes on."""

@@ -374,7 +374,8 @@ class FlightReport:
             "commands sent": (f"{len(self.log.topic('/command/sent'))}"
                               + (f"; latency p50 {np.percentile(lat, 50):.2f} ms, "
                                  f"p99 {np.percentile(lat, 99):.2f} ms" if lat.size else "")),
-            "policy": pol.get("path", "— (not recorded)"),
+            # the file name: the page travels, the drone's directory layout does not matter
+            "policy": Path(pol["path"]).name if pol.get("path") else "— (not recorded)",
             "policy sha256": pol.get("sha256", "— (not recorded)"),
             "LiDAR mounting": (f"yaw {self.pcfg.mount_yaw_deg:g}°, "
                                f"{'upside down' if self.pcfg.upside_down else 'upright'} "

@@ -7,6 +7,7 @@ import json
 import math
 import random
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -191,3 +192,24 @@ def test_not_a_flight_log_is_one_error(tmp_path):
     p = tmp_path / "f.mcap"
     _write(p, n=1)
     assert flightlog.is_flight_log(p)
+
+
+def test_arrays_are_converted_when_encoded_not_when_recorded():
+    """The control loop hands over numpy arrays; encode turns them into JSON: a Packed array
+    into base64 float32 that reads back exactly, a float array into numbers with null where
+    not finite."""
+    angle = np.array([0.0, 90.015625, 359.984375])
+    dist = np.array([1.25, 0.0, 15.5])
+    payload = flightlog.pack_revolution(2.5, angle, dist, np.array([47, 0, 188]))
+    data = json.loads(flightlog.encode(payload))
+    assert isinstance(data["angle_cw_deg"], str) and isinstance(data["quality"], str)
+    a, d, q = flightlog.revolution_arrays(data)
+    np.testing.assert_array_equal(a, angle)
+    np.testing.assert_array_equal(d, dist)
+    np.testing.assert_array_equal(q, [47, 0, 188])
+    scan = json.loads(flightlog.encode({"ranges": np.array([1.0000004, np.inf, 2.5]),
+                                        "n": np.int64(3)}))
+    assert scan == {"ranges": [1.0, None, 2.5], "n": 3}
+    with pytest.raises(ValueError, match="angles but"):
+        flightlog.revolution_arrays({"angle_cw_deg": flightlog.pack(angle),
+                                     "distance_m": flightlog.pack(dist[:2])})

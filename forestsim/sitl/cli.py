@@ -75,7 +75,12 @@ def cmd_demo(a: argparse.Namespace) -> int:
 
     opts = _options(a)
     plan = PilotPlan(engagement=a.engagement, takeoff_alt_m=opts.takeoff_alt_m)
-    config = {"policy": {"path": str(Path(a.policy).resolve())}} if a.policy else None
+    config: dict[str, dict] = {}
+    if a.policy:
+        config["policy"] = {"path": str(Path(a.policy).resolve())}
+    if a.flight_log:  # flightd records every real run; here into a directory the user keeps
+        config["recorder"] = {"dir": str(Path(a.flight_log).resolve())}
+    before = set(Path(a.flight_log).glob("flight-*.mcap")) if a.flight_log else set()
     last = [0.0]
 
     def progress(st: dict) -> None:
@@ -90,7 +95,8 @@ def cmd_demo(a: argparse.Namespace) -> int:
         print(f"SITL: forest {a.seed}/{a.episode}, goal {a.goal:g} m, {a.personality}, "
               f"engagement {a.engagement}; starting flightd ...", flush=True)
     rep = fly(opts, plan, telemetry=TELEMETRY_LISTEN if a.telemetry else False,
-              progress=progress, render=a.render, config=config, timeout_s=a.max_time + 60.0)
+              progress=progress, render=a.render, config=config or None,
+              timeout_s=a.max_time + 60.0)
     r = rep.result
     if not a.json:
         print(f"outcome: {r['outcome']} ({rep.reason}); {r['distance_m']:.1f} m in "
@@ -106,6 +112,9 @@ def cmd_demo(a: argparse.Namespace) -> int:
             print(f"  flightd: {e['from']} → {e['to']} ({e['kind']}): {e['reason']}")
         if a.render:
             print(f"path: {a.render}")
+        if a.flight_log:
+            for f in sorted(set(Path(a.flight_log).glob("flight-*.mcap")) - before):
+                print(f"flight log: {f}")
     print(json.dumps(r))
     return 0
 
@@ -157,6 +166,8 @@ def add_sitl_parser(sub: argparse._SubParsersAction) -> None:
                    help="pilot: the scripted pilot flips to OFFBOARD; auto: flightd requests it")
     d.add_argument("--json", action="store_true", help="only the verdict, as one JSON line")
     d.add_argument("--render", metavar="FILE.png", help="draw the flight path")
+    d.add_argument("--flight-log", metavar="DIR",
+                   help="keep flightd's flight log (MCAP) in DIR (see flightd report)")
     d.add_argument("--telemetry", action="store_true",
                    help="let flightd publish Zenoh telemetry on "
                    f"{TELEMETRY_LISTEN} (watch with flightd-monitor --connect)")
