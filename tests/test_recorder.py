@@ -230,10 +230,9 @@ def test_a_recorded_file_cut_short_reads_up_to_its_last_flush(tmp_path):
             t = 100.0 + 0.1 * (5 * k + i)
             for topic, p in sample_payloads(t, samples=100, beams=90).items():
                 rec.record(topic, t, p)
-        idle(rec)
-        clock.now += 0.5  # a flush: one chunk per round
         n = (k + 1) * 5 * len(TOPICS)
-        assert wait_for(lambda n=n: rec.stats["messages"] == n)
+        assert wait_for(lambda n=n: rec.stats["messages"] == n)  # all written, then
+        clock.now += 0.5  # a flush: one chunk per round
         path = Path(rec.stats["current"])
         assert wait_for(lambda n=n, path=path: len(read_flight(path).messages) == n)  # a chunk
     rec.close()
