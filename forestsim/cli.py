@@ -39,6 +39,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     announce_compile()
     train(cfg, run)
     print(f"trained: {run}/best.zip  (export with: forestsim export {run}/best.zip --out P.onnx)")
+    print(f"learning curve: {run}/learning_curve.png")
     return 0
 
 
@@ -62,6 +63,7 @@ def cmd_imitate(a: argparse.Namespace) -> int:
     announce_compile()
     run = imitate(cfg, icfg, run_dir)
     print(f"student: {run}/best.zip  (fine-tune: forestsim train --set init_from={run}/best.zip)")
+    print(f"learning curve: {run}/learning_curve.png")
     return 0
 
 

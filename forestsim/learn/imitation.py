@@ -11,7 +11,11 @@ Read top to bottom:
    the student's otherwise — DAgger, so the student learns to recover from its own
    mistakes, not just to imitate perfect flights.
 3. Fit the actor's mean to all labels so far (mean squared error), a few epochs.
-4. Evaluate on held-out forests after every round; keep the best as ``best.zip``.
+4. Evaluate on held-out forests after every round; keep the best as ``best.zip``, log it
+   to ``evals.jsonl`` and redraw ``learning_curve.png`` (:mod:`forestsim.learn.curve`).
+
+A status line on stderr (:mod:`forestsim.learn.progress`, ``progress_bar`` of the training
+configuration) counts the decisions flown of all rounds'.
 
 The world is the training configuration's, so with ``configs/ppo.yaml``'s default
 ``world.shield`` the flown commands pass the velocity shield and the export carries it;
@@ -59,8 +63,10 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
     from stable_baselines3 import PPO
 
     from forestsim.evaluate import evaluate
+    from forestsim.learn.curve import write_learning_curve
     from forestsim.learn.env import TRAIN_DOMAIN, env_observation
     from forestsim.learn.expert import Planner, expert_actions
+    from forestsim.learn.progress import Progress
     from forestsim.learn.train import actor_parameters, policy_class, policy_kwargs
     from forestsim.learn.vecenv import ForestVecEnv
     from forestsim.sim.world import RUNNING
@@ -105,10 +111,16 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
     data_act: list[np.ndarray] = []
     best = -1.0
     t0 = time.time()
+    per_round = -(-icfg.decisions_per_round // icfg.n_envs) * icfg.n_envs  # whole batches
+    progress = Progress(icfg.rounds * per_round, label=run.name,
+                        enabled=train_cfg.progress_bar)
+    ret = np.zeros(icfg.n_envs)
     for rnd in range(icfg.rounds):
         beta = icfg.beta_start * icfg.beta_decay ** rnd
         steps = 0
         outcomes: list[int] = []
+        returns: list[float] = []
+        progress.set_stage(f"round {rnd + 1}/{icfg.rounds}: flying")
         while steps < icfg.decisions_per_round:
             obs = env_observation(world)
             label = expert_actions(world, horizon_s=icfg.expert_horizon_s,
@@ -119,11 +131,15 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
             use_expert = rng.random(icfg.n_envs) < beta
             a = np.where(use_expert[:, None], label, student(obs)) if beta < 1 else label
             a = a + rng.normal(0.0, icfg.action_noise, a.shape) if icfg.action_noise else a
-            world.step(a)
+            ret += world.step(a)[1]
             steps += icfg.n_envs
             for i in np.nonzero(world.outcome != RUNNING)[0]:
                 outcomes.append(int(world.outcome[i]))
+                returns.append(float(ret[i]))
+                ret[i] = 0.0
                 reset(i)
+            progress.update(rnd * per_round + steps)
+        progress.set_stage(f"round {rnd + 1}/{icfg.rounds}: fitting")
         X = torch.as_tensor(np.concatenate(data_obs))
         Y = torch.as_tensor(np.concatenate(data_act))
         n = len(X)
@@ -140,17 +156,22 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
         def det(o: np.ndarray) -> np.ndarray:
             return student(pad_for_model(model, o))
 
+        progress.set_stage(f"round {rnd + 1}/{icfg.rounds}: evaluating")
         res = evaluate(det, world_cfg, episodes=icfg.eval_episodes, seed=train_cfg.eval_seed)
         res.update(round=rnd, beta=beta, samples=n, loss=float(loss.item()),
                    wall_s=time.time() - t0,
-                   flown_collisions=outcomes.count(2), flown_episodes=len(outcomes))
+                   flown_collisions=outcomes.count(2), flown_episodes=len(outcomes),
+                   train_return=float(np.mean(returns)) if returns else None)
         with open(run / "evals.jsonl", "a") as f:
             f.write(json.dumps(res) + "\n")
-        print(f"[dagger] round {rnd}: beta {beta:.3f}, {n} labels, loss {loss.item():.4f}, "
-              f"held-out success {res['success_rate']:.3f} (48 m {res['success_rate_48m']:.3f})",
-              flush=True)
         if res["success_rate"] >= best:
             best = res["success_rate"]
             model.save(str(run / "best.zip"))
             (run / "best.json").write_text(json.dumps(res))
+        write_learning_curve(run)
+        progress.evaluated(n, res["success_rate"])
+        progress.message(f"[dagger] round {rnd}: beta {beta:.3f}, {n} labels, "
+                         f"loss {loss.item():.4f}, held-out success {res['success_rate']:.3f} "
+                         f"(48 m {res['success_rate_48m']:.3f})")
+    progress.close()
     return run

@@ -8,8 +8,14 @@ The agent decides once per LiDAR revolution (``world.action_repeat = 5`` physics
 of 20 ms = 10 Hz), as the daemon does: the observation only changes per revolution.
 
 A run directory holds ``config.yaml``, ``checkpoints/step_<n>.zip``, ``latest.zip``,
-``best.zip`` (by held-out success rate), ``evals.jsonl`` and ``vecnormalize.pkl``;
-``--resume DIR`` continues from ``latest.zip``.
+``best.zip`` (by held-out success rate), ``evals.jsonl`` (one line per evaluation),
+``learning_curve.png`` (drawn from it, :mod:`forestsim.learn.curve`) and ``vecnormalize.pkl``;
+``--resume DIR`` continues from ``latest.zip``. A status line on stderr
+(:mod:`forestsim.learn.progress`) shows how far it is.
+
+The same seed and config give the same evaluations, run after run (the evaluation log's
+``wall_s`` aside): SB3's ``seed`` seeds Python, numpy and torch, the training forests are
+drawn from ``seed``, the held-out ones from ``eval_seed``.
 """
 
 from __future__ import annotations
@@ -75,7 +81,7 @@ class TrainConfig:
     eval_seed: int = 12345  # the evaluation forests' seed
     checkpoint_every: int = 250_000  # decisions between checkpoints/step_<n>.zip
     tensorboard: bool = False  # write TensorBoard logs to RUN/tb
-    progress_bar: bool = True  # SB3's progress bar
+    progress_bar: bool = True  # the status line on stderr (forestsim.learn.progress)
     world: dict[str, Any] = field(default_factory=dict)  # WorldConfig.from_dict overrides
 
     def world_config(self) -> WorldConfig:
@@ -161,6 +167,8 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
     from stable_baselines3.common.vec_env import VecNormalize
 
     from forestsim.evaluate import evaluate
+    from forestsim.learn.curve import decisions, read_evals, write_learning_curve
+    from forestsim.learn.progress import Progress
     from forestsim.learn.vecenv import ForestVecEnv
 
     torch.set_num_threads(cfg.torch_threads)
@@ -191,7 +199,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
     if cfg.init_from and not resume:
         src = PPO.load(cfg.init_from, device="cpu")
         model.policy.load_state_dict(src.policy.state_dict())
-        print(f"initialised from {cfg.init_from}", flush=True)
+        print(f"initialised from {cfg.init_from}", flush=True)  # before the status line
     actor_params = actor_parameters(model.policy)
     # the run folder is made once the model is built, so a bad setting leaves none behind
     (run / "checkpoints").mkdir(parents=True, exist_ok=True)
@@ -207,11 +215,19 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
             self.next_ckpt = (model.num_timesteps // every + 1) * every
             self.next_eval = (model.num_timesteps // cfg.eval_every + 1) * cfg.eval_every
             self.best = -1.0
-            self.t0 = time.time()
             self.outcomes: list[str] = []
+            self.progress = Progress(cfg.total_timesteps, model.num_timesteps, label=run.name,
+                                     enabled=cfg.progress_bar)
+            done = read_evals(run) if resume else []
+            # a resumed run's wall time continues from its last evaluation's
+            self.t0 = time.time() - (done[-1]["wall_s"] if done else 0.0)
+            for row in done:
+                self.progress.evaluated(decisions(row), row["success_rate"])
             best_file = run / "best.json"
             if best_file.exists():
-                self.best = json.loads(best_file.read_text())["success_rate"]
+                best = json.loads(best_file.read_text())
+                self.best = best["success_rate"]
+                self.progress.best = (decisions(best), self.best)
 
         def _on_rollout_start(self) -> None:
             frozen = model.num_timesteps < cfg.actor_freeze_steps
@@ -231,12 +247,14 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
                 if "outcome" in info:
                     self.outcomes.append(info["outcome"])
             n = self.num_timesteps
+            self.progress.update(n)
             if n >= self.next_ckpt:
                 self.next_ckpt += cfg.checkpoint_every
                 self._save(run / "checkpoints" / f"step_{n}.zip")
             if n >= self.next_eval:
                 self.next_eval += cfg.eval_every
-                self._evaluate(n)
+                if n < cfg.total_timesteps:  # the last one follows the last update
+                    self._evaluate(n)
             return True
 
         def _save(self, path: Path) -> None:
@@ -255,19 +273,25 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
                 a, _ = model.predict(pad_for_model(model, obs), deterministic=True)
                 return np.clip(a, -1, 1)
 
+            self.progress.set_stage(f"evaluating {cfg.eval_episodes} forests")
             res = evaluate(act_fn, world_cfg, episodes=cfg.eval_episodes, seed=cfg.eval_seed)
             recent = self.outcomes[-500:]
+            returns = [e["r"] for e in model.ep_info_buffer or ()]  # SB3's last 100 episodes
             res.update(timesteps=n, wall_s=time.time() - self.t0,
-                       train_success=(recent.count("success") / len(recent)) if recent else None)
+                       train_success=(recent.count("success") / len(recent)) if recent else None,
+                       train_return=float(np.mean(returns)) if returns else None)
             with open(run / "evals.jsonl", "a") as f:
                 f.write(json.dumps(res) + "\n")
-            print(f"[eval] step {n}: success {res['success_rate']:.3f} "
-                  f"(48 m {res['success_rate_48m']:.3f}), train {res['train_success']}",
-                  flush=True)
             if res["success_rate"] >= self.best:
                 self.best = res["success_rate"]
                 model.save(str(run / "best.zip"))
                 (run / "best.json").write_text(json.dumps(res))
+            write_learning_curve(run)
+            self.progress.evaluated(n, res["success_rate"])
+            self.progress.set_stage("")
+            self.progress.message(f"[eval] step {n}: success {res['success_rate']:.3f} "
+                                  f"(48 m {res['success_rate_48m']:.3f}), "
+                                  f"train {res['train_success']}")
 
     # Ctrl-C stops at the next step and saves latest.zip, so --resume works at any time;
     # a second Ctrl-C interrupts at once.
@@ -285,15 +309,16 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
     try:
-        model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=not resume,
-                    progress_bar=cfg.progress_bar)
+        model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=not resume)
     finally:
         if main_thread:
             signal.signal(signal.SIGINT, previous)
     cb._save(run / "latest.zip")
     if stop_requested:
+        cb.progress.close()
         print(f"interrupted at step {model.num_timesteps}: saved {run / 'latest.zip'} "
               f"(continue with: forestsim train --resume {run})", file=sys.stderr, flush=True)
         raise KeyboardInterrupt
     cb._evaluate(model.num_timesteps)
+    cb.progress.close()
     return run
