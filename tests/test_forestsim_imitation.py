@@ -50,6 +50,8 @@ def test_dagger_round_trip_writes_a_student_that_exports(tmp_path):
     rows = [json.loads(x) for x in (run / "evals.jsonl").read_text().splitlines()]
     assert [r["round"] for r in rows] == [0, 1]
     assert rows[1]["loss"] < 1.0 and rows[1]["samples"] == 2 * 512
+    assert all(r["flown_episodes"] == 0 or r["train_return"] is not None for r in rows)
+    assert (run / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     c = export_onnx(run / "best.zip", tmp_path / "s.onnx", tc.world_config())
     assert c.obs_extra == "body_velocity_xy"
     assert max_abs_difference(run / "best.zip", tmp_path / "s.onnx") <= 1e-5
