@@ -81,9 +81,11 @@ def test_a_terminal_line_is_rewritten_at_most_once_a_second_and_steps_aside():
         os.close(master)
     assert msg.getvalue() == "[eval] step 500: success 0.500\n"
     draws = written.split("\r")
-    # five draws in 5 s (the first at once), then the redraw below the message, the end
+    # five draws in 5 s (the first at once), then the redraw below the message, which
+    # stays the final line
     status = [d for d in draws if d.startswith("run: ")]
-    assert len(status) == 5 + 1 + 1, draws
+    assert len(status) == 5 + 1, draws
+    assert status[-1].startswith("run: 500/1,000 decisions (50.0 %) | 100/s | ETA 5s")
     assert "\x1b[K" in draws  # the line cleared before the message
     assert "\x1b[K" in written and "\n" not in written.rstrip("\r\n")
     assert written.endswith("\n")

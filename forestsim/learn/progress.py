@@ -56,6 +56,7 @@ class Progress:
         # from the first update on: setting up a run is not its rate
         self._samples: deque[tuple[float, int]] = deque()
         self._drawn_at: float | None = None
+        self._text = ""  # the last line drawn
         self._shown = False  # a terminal line is on screen, unterminated
 
     def update(self, done: int) -> None:
@@ -69,8 +70,9 @@ class Progress:
             self._draw(now)
 
     def evaluated(self, done: int, success_rate: float) -> None:
-        """A held-out evaluation at ``done`` decisions; the best is the latest of the
-        highest (as ``best.zip`` is kept)."""
+        """A held-out evaluation at ``done`` decisions (which ends the stage); the best is
+        the latest of the highest (as ``best.zip`` is kept)."""
+        self.stage = ""
         self.last_eval = (int(done), float(success_rate))
         if self.best is None or success_rate >= self.best[1]:
             self.best = self.last_eval
@@ -113,7 +115,8 @@ class Progress:
         """The final line (a terminal's line is ended)."""
         if self.enabled:
             self.stage = ""
-            self._draw(self.clock())
+            if self.line() != self._text or (self.tty and not self._shown):
+                self._draw(self.clock())
             if self.tty:
                 self.stream.write("\n")
                 self.stream.flush()
@@ -123,10 +126,10 @@ class Progress:
         self._drawn_at = now
         if not self.enabled:
             return
-        text = self.line()
+        text = self._text = self.line()
         if self.tty:
             width = _columns(self.stream)
-            self.stream.write("\r" + text[:width - 1] + "\x1b[K")
+            self.stream.write("\r" + (text[:width - 1] if width > 1 else text) + "\x1b[K")
             self._shown = True
         else:
             self.stream.write(text + "\n")

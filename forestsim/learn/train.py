@@ -288,7 +288,6 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
                 (run / "best.json").write_text(json.dumps(res))
             write_learning_curve(run)
             self.progress.evaluated(n, res["success_rate"])
-            self.progress.set_stage("")
             self.progress.message(f"[eval] step {n}: success {res['success_rate']:.3f} "
                                   f"(48 m {res['success_rate_48m']:.3f}), "
                                   f"train {res['train_success']}")
