@@ -166,8 +166,8 @@ def test_a_two_trial_sweep_writes_its_ranked_table(ray_local, tmp_path):
         assert run.parent == out / "runs"
         # exactly what forestsim train writes
         assert sorted(p.name for p in run.iterdir()) == [
-            "best.json", "best.zip", "checkpoints", "config.yaml", "evals.jsonl", "latest.zip",
-            "vecnormalize.pkl"]
+            "best.json", "best.zip", "checkpoints", "config.yaml", "evals.jsonl",
+            "latest.zip", "learning_curve.png", "vecnormalize.pkl"]
     # a finished sweep resumes to the same table without training again
     again = run_sweep(spec, out, resume=True)
     assert [r["run_dir"] for r in again] == [r["run_dir"] for r in rows]
