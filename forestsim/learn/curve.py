@@ -67,14 +67,17 @@ def write_learning_curve(run: str | Path) -> Path | None:
             ax2.set_ylabel("mean return, training episodes", color="C1")
             ax.set_zorder(ax2.get_zorder() + 1)  # the success curve and its star on top
             ax.patch.set_visible(False)
-        lines = ax.get_legend_handles_labels()
+        handles, labels = ax.get_legend_handles_labels()
         if ret:
-            lines = [a + b for a, b in zip(lines, ax2.get_legend_handles_labels())]
-        ax.legend(*lines, loc="lower right", fontsize=8)
+            more = ax2.get_legend_handles_labels()
+            handles, labels = handles + more[0], labels + more[1]
+    # one legend for both panels, above them, where it hides no point
+    fig.legend(handles, labels, loc="upper center", ncol=3, fontsize=8,
+               bbox_to_anchor=(0.5, 0.955), frameon=False)
     last = rows[-1]
     fig.suptitle(f"{run.name}: {len(rows)} evaluations of {last['episodes']} held-out forests,"
                  f" {decisions(last):,} decisions")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
     out = run / CURVE_FILE
     tmp = run / ("." + CURVE_FILE + ".partial")
     fig.savefig(tmp, dpi=100, format="png")
