@@ -15,7 +15,7 @@ Read top to bottom:
    to ``evals.jsonl`` and redraw ``learning_curve.png`` (:mod:`forestsim.learn.curve`).
 
 A status line on stderr (:mod:`forestsim.learn.progress`, ``progress_bar`` of the training
-configuration) counts the decisions flown of all rounds'.
+configuration) counts the decisions flown, all rounds together.
 
 The world is the training configuration's, so with ``configs/ppo.yaml``'s default
 ``world.shield`` the flown commands pass the velocity shield and the export carries it;

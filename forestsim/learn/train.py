@@ -199,7 +199,7 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
     if cfg.init_from and not resume:
         src = PPO.load(cfg.init_from, device="cpu")
         model.policy.load_state_dict(src.policy.state_dict())
-        print(f"initialised from {cfg.init_from}", flush=True)  # before the status line
+        print(f"initialised from {cfg.init_from}", flush=True)
     actor_params = actor_parameters(model.policy)
     # the run folder is made once the model is built, so a bad setting leaves none behind
     (run / "checkpoints").mkdir(parents=True, exist_ok=True)
