@@ -129,9 +129,6 @@ def export_onnx(model_path: str | Path | list, out_path: str | Path, world: Worl
                 *, commit: str = "unknown", seed: int = 0,
                 train_config: dict | None = None,
                 shield: ShieldConfig | None = None) -> PolicyContract:
-    import onnx
-    import torch
-
     actor, models, steps = load_actor(model_path)
     model = models[0]
     n_obs = int(model.observation_space.shape[0]) - int(getattr(model.policy, "n_privileged", 0))
@@ -140,18 +137,7 @@ def export_onnx(model_path: str | Path | list, out_path: str | Path, world: Worl
         shield = shield or world.shield
         world = replace(world, shield=None)
     actor = with_shield(actor, shield, world, n_beams)
-    dummy = torch.zeros(1, n_obs, dtype=torch.float32)
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    torch.onnx.export(
-        actor, (dummy,), str(out), input_names=["obs"], output_names=["action"],
-        dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}}, opset_version=17,
-        dynamo=False,
-    )
-    contract = contract_for(world, commit=commit, seed=seed, steps=steps, n_beams=n_beams)
-    proto = onnx.load(str(out))
-    meta = contract.to_metadata()
-    meta["forestsim.world"] = json.dumps(world.to_dict())
+    meta: dict[str, str] = {}
     if train_config is not None:
         meta["forestsim.train"] = json.dumps(train_config)
     if len(models) > 1:
@@ -159,6 +145,33 @@ def export_onnx(model_path: str | Path | list, out_path: str | Path, world: Worl
         meta["forestsim.ensemble"] = json.dumps([_member_name(p) for p in _as_list(model_path)])
     if shield is not None:
         meta["forestsim.shield"] = json.dumps(shield.to_dict())
+    return save_module(actor, out_path, world, n_beams, commit=commit, seed=seed, steps=steps,
+                       extra_meta=meta)
+
+
+def save_module(module: Any, out_path: str | Path, world: WorldConfig, n_beams: int, *,
+                commit: str, seed: int, steps: int,
+                extra_meta: dict[str, str] | None = None) -> PolicyContract:
+    """A torch module ``obs (B, n_obs) -> action (B, 2)`` as an ONNX policy file with the
+    contract of ``world`` and its configuration under ``forestsim.world`` (then
+    ``extra_meta``): the one way every forestsim policy file is written."""
+    import onnx
+    import torch
+
+    n_obs = n_beams + (2 if world.observe_velocity else 0)
+    dummy = torch.zeros(1, n_obs, dtype=torch.float32)
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    torch.onnx.export(
+        module, (dummy,), str(out), input_names=["obs"], output_names=["action"],
+        dynamic_axes={"obs": {0: "batch"}, "action": {0: "batch"}}, opset_version=17,
+        dynamo=False,
+    )
+    contract = contract_for(world, commit=commit, seed=seed, steps=steps, n_beams=n_beams)
+    proto = onnx.load(str(out))
+    meta = contract.to_metadata()
+    meta["forestsim.world"] = json.dumps(world.to_dict())
+    meta.update(extra_meta or {})
     _save(proto, meta, out)
     return contract
 
