@@ -66,19 +66,36 @@ def cmd_imitate(a: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(a: argparse.Namespace) -> int:
+    if a.baseline is None:
+        if a.policy is None:
+            raise UserError("evaluate: give a POLICY file or --baseline forward|shield")
+        return _evaluate(a, a.policy)
+    from forestsim.baselines import baseline_file
+
+    if a.policy is not None:
+        raise UserError(f"evaluate: --baseline {a.baseline} flies a reference pilot: give no "
+                        f"POLICY (its world and shield come from --reference)")
+    if not Path(a.reference).exists():
+        raise UserError(f"reference policy not found: {a.reference}")
+    with baseline_file(a.baseline, a.reference) as path:
+        return _evaluate(a, str(path))
+
+
+def _evaluate(a: argparse.Namespace, policy: str) -> int:
     from forestsim.evaluate import EvaluationInterrupted, evaluate, format_table
     from forestsim.runs import load_policy
 
-    if not Path(a.policy).exists():
-        raise UserError(f"policy file not found: {a.policy}")
-    act = load_policy(a.policy)
-    world = world_for(a.policy, a.world, a.clean_sensor)
+    if not Path(policy).exists():
+        raise UserError(f"policy file not found: {policy}")
+    act = load_policy(policy)
+    world = world_for(policy, a.world, a.clean_sensor)
     if a.goal is not None:
         from dataclasses import replace
 
         world = replace(world, task=replace(world.task, goal_x_m=a.goal))
     announce_compile()
-    print(f"evaluating {a.policy}: {a.episodes} episodes, seed {a.seed} (Ctrl-C prints the "
+    name = a.policy if a.baseline is None else f"the {a.baseline} baseline"
+    print(f"evaluating {name}: {a.episodes} episodes, seed {a.seed} (Ctrl-C prints the "
           "episodes flown so far)", file=sys.stderr, flush=True)
     try:
         if a.ray is None:
@@ -86,7 +103,7 @@ def cmd_evaluate(a: argparse.Namespace) -> int:
         else:
             from forestsim.cluster.shards import evaluate_sharded
 
-            res = evaluate_sharded(a.policy, world, episodes=a.episodes, seed=a.seed,
+            res = evaluate_sharded(policy, world, episodes=a.episodes, seed=a.seed,
                                    batch=a.batch, shard=a.shard_size,
                                    address=None if a.ray == LOCAL_RAY else a.ray,
                                    num_cpus=a.workers)
@@ -118,6 +135,10 @@ def cmd_export(a: argparse.Namespace) -> int:
     from forestsim.learn.export import export_onnx, max_abs_difference
     from forestsim.learn.train import TrainConfig
 
+    if a.baseline is not None:
+        return _export_baseline(a)
+    if not a.checkpoint:
+        raise UserError("export: give a checkpoint (or --baseline forward|shield)")
     ckpts = [Path(c) for c in a.checkpoint]
     for c in ckpts:
         if not c.exists():
@@ -138,6 +159,22 @@ def cmd_export(a: argparse.Namespace) -> int:
     print(f"exported {a.out}: {contract.n_beams} beams, {contract.decision_rate_hz:g} Hz, "
           f"max |torch - onnx| = {diff:.2e}")
     return 0 if diff <= 1e-5 else 1
+
+
+def _export_baseline(a: argparse.Namespace) -> int:
+    """``forestsim export --baseline forward|shield --out F.onnx``: a reference pilot."""
+    from forestsim.baselines import export_baseline
+
+    if a.checkpoint or a.shield or a.shield_set:
+        raise UserError(f"export: --baseline {a.baseline} takes no checkpoint and no shield "
+                        "option (its shield is --reference's)")
+    if not Path(a.reference).exists():
+        raise UserError(f"reference policy not found: {a.reference}")
+    contract = export_baseline(a.baseline, a.out, a.reference)
+    print(f"exported {a.out}: the {a.baseline} baseline, {contract.n_beams} beams, "
+          f"{contract.decision_rate_hz:g} Hz, world and shield of "
+          f"{Path(a.reference).resolve().name}")
+    return 0
 
 
 def _reshield(a: argparse.Namespace, files: list[Path]) -> int:
@@ -216,7 +253,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.set_defaults(func=cmd_imitate)
 
     e = sub.add_parser("evaluate", help="success rate over held-out forests")
-    e.add_argument("policy", help="ONNX file or SB3 .zip checkpoint")
+    e.add_argument("policy", nargs="?", help="ONNX file or SB3 .zip checkpoint")
+    _baseline_options(e)
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--batch", type=int, default=50)
@@ -245,10 +283,11 @@ def build_parser() -> argparse.ArgumentParser:
     w.set_defaults(func=cmd_sweep)
 
     x = sub.add_parser("export", help="SB3 checkpoint(s) -> ONNX with the policy contract")
-    x.add_argument("checkpoint", nargs="+",
+    x.add_argument("checkpoint", nargs="*",
                    help="SB3 .zip; several = an ensemble (mean of their actions); or one "
                         "exported .onnx policy, to append one more shield (--shield-set)")
     x.add_argument("--out", required=True)
+    _baseline_options(x)
     x.add_argument("--shield", action="store_true",
                    help="append the velocity shield (forestsim.sim.shield) to the exported graph")
     x.add_argument("--shield-set", action="append", metavar="KEY=VALUE",
@@ -272,6 +311,18 @@ def build_parser() -> argparse.ArgumentParser:
     else:
         add_sitl_parser(sub)
     return p
+
+
+def _baseline_options(p: argparse.ArgumentParser) -> None:
+    from flightd.config import SHIPPED_POLICY
+    from forestsim.baselines import BASELINES
+
+    p.add_argument("--baseline", choices=BASELINES,
+                   help="a reference pilot instead of a policy (forestsim.baselines): forward "
+                        "= full speed ahead, no shield; shield = the same through the shield")
+    p.add_argument("--reference", default=str(SHIPPED_POLICY), metavar="POLICY.onnx",
+                   help="--baseline: the policy whose world and shield it takes "
+                        "(default: the shipped policy)")
 
 
 # top-level modules of the ``[sim]`` extra (pyproject.toml) that forestsim's commands import
