@@ -183,3 +183,35 @@ def test_a_cold_compile_cache_is_announced_once(tmp_path):
     again = subprocess.run(args, capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
     assert again.returncode == 0 and COMPILE_NOTICE not in again.stderr, again.stderr[-2000:]
     assert first.stdout == again.stdout
+
+
+def test_evaluate_baseline_is_the_exported_files_evaluation(tmp_path):
+    direct = forestsim("evaluate", "--baseline", "shield", "--episodes", "20", "--json")
+    assert direct.returncode == 0, direct.stderr[-2000:]
+    out = tmp_path / "shield.onnx"
+    exported = forestsim("export", "--baseline", "shield", "--out", str(out))
+    assert exported.returncode == 0 and out.exists(), exported.stderr[-2000:]
+    via_file = forestsim("evaluate", str(out), "--episodes", "20", "--json")
+    assert via_file.returncode == 0, via_file.stderr[-2000:]
+    res = json.loads(direct.stdout)
+    assert res["episodes"] == 20 and res["success_rate_48m"] < res["success_rate"]
+    assert direct.stdout == via_file.stdout
+
+
+def test_a_wrong_baseline_is_argparses_exit_2():
+    for cmd in (["evaluate"], ["export", "--out", "x.onnx"]):
+        r = forestsim(*cmd, "--baseline", "hover")
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+        assert "--baseline: invalid choice: 'hover'" in r.stderr.strip().splitlines()[-1]
+    assert not (ROOT / "x.onnx").exists()
+
+
+def test_a_baseline_with_a_policy_is_one_line(tmp_path):
+    line = one_error_line(forestsim("evaluate", str(POLICY), "--baseline", "forward"))
+    assert "--baseline forward flies a reference pilot: give no POLICY" in line
+    line = one_error_line(forestsim("export", "--baseline", "shield", "--out",
+                                    str(tmp_path / "s.onnx"), "--shield"))
+    assert "takes no checkpoint and no shield option" in line
+    line = one_error_line(forestsim("evaluate", "--baseline", "shield", "--reference",
+                                    str(tmp_path / "none.onnx")))
+    assert "reference policy not found" in line
