@@ -1,6 +1,7 @@
 """The shipped policy: the file the drone flies, its contract, its card, and a guard
 that it still flies the simulator (a small, fresh evaluation that can fail)."""
 
+import json
 from pathlib import Path
 
 import onnxruntime as ort
@@ -8,6 +9,7 @@ import pytest
 
 from flightd.config import SHIPPED_POLICY
 from flightd.contract import PolicyContract
+from forestsim import modelcard
 from forestsim.evaluate import evaluate
 from forestsim.runs import load_policy, world_for
 
@@ -44,3 +46,27 @@ def test_it_still_flies_held_out_forests():
     res = evaluate(act, world_for(str(POLICY), [], False), episodes=40, seed=99)
     assert res["episodes"] == 40
     assert res["success_rate"] >= 0.8, res
+
+
+def test_the_card_writer_puts_the_reference_pilots_beside_the_policy(tmp_path, capsys):
+    card = tmp_path / "card.md"
+    original = POLICY.with_suffix(".md").read_text()
+    card.write_text(original)
+    assert modelcard.main([str(POLICY), "--episodes", "6", "--seed", "5",
+                           "--card", str(card)]) == 0
+    rows = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    text = card.read_text()
+    assert text.split(modelcard.BEGIN)[0] == original.split(modelcard.BEGIN)[0]
+    table = text.split(modelcard.BEGIN)[1].split(modelcard.END)[0]
+    assert "--episodes 6 --seed 5" in table and "| 6 |" in table
+    assert [r.get("pilot") for r in rows] == [None] * 3 + ["shield"] * 3 + ["forward"] * 3
+    for r in rows[3:]:  # the same three worlds as the policy's rows
+        line = next(ln for ln in table.splitlines()
+                    if ln.startswith(f"| {r['pilot']} only:") and f"| {r['label']} |" in ln)
+        assert f"**{100 * r['success_rate']:.1f} %**" in line
+    assert all(r["collision"] == 6 for r in rows[6:])  # forward-only hits a trunk in each
+    d30 = 100 * (rows[0]["success_rate"] - rows[3]["success_rate"])
+    d48 = 100 * (rows[0]["success_rate_48m"] - rows[3]["success_rate_48m"])
+    assert f"adds over shield-only: {d30:+.1f} points at 30 m, {d48:+.1f} at 48 m" in table
+    for quoted in ("91 %", "52 %", "37 % / 64 %"):
+        assert f"| {quoted} |" in table
