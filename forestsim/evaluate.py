@@ -2,7 +2,8 @@
 
 A policy is an ONNX file (the file the drone flies, run through the daemon's
 :class:`flightd.policy.Policy`, contract checked) or an SB3 checkpoint (``.zip``); see
-:func:`forestsim.runs.load_policy`. Forest ``k`` of an evaluation
+:func:`forestsim.runs.load_policy`; ``--baseline`` writes a reference pilot of
+:mod:`forestsim.baselines` to such a file first. Forest ``k`` of an evaluation
 with seed ``S`` is drawn from ``SeedSequence([EVAL_DOMAIN, S, k])`` — a domain no
 training forest uses — so the same seed gives the same forests, and for an ONNX policy
 the same result whatever the batch size (an SB3 ``.zip``'s torch arithmetic rounds
