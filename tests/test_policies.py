@@ -39,6 +39,8 @@ def test_model_card_carries_a_measured_table(policy):
     assert "<!-- eval:begin -->" in text and "<!-- eval:end -->" in text
     table = text.split("<!-- eval:begin -->")[1].split("<!-- eval:end -->")[0]
     assert "| 1000 |" in table and "success @30 m" in table
+    assert table.count("| shield only:") == 3 and table.count("| forward only:") == 3
+    assert f"{policy.stem} adds over shield-only: " in table and "not measured here" in table
 
 
 def test_it_still_flies_held_out_forests():
