@@ -49,6 +49,7 @@ class ForestConfig:
     tree_min_gap_m: float = 0.5  # bark to bark
     max_tries: int = 1000  # rejection-sampling candidates per cell
     clear_zone_m: float = 2.5  # no trunk (bark) closer than this to the start point
+    terrain_grade: float = 0.0  # ground rise per metre along a per-episode random direction
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,15 @@ class SensorConfig:
     random_phase: bool = False  # revolution starts at a random sub-sample angle
     per_rev_timing: bool = False  # each sample cast from the pose at its own time
     mount_yaw_error_deg: float = 0.0  # std of a per-episode constant mounting error
+    ground_returns: bool = False  # a beam meeting the ground before a trunk returns the ground
+    altitude_m: float = 2.0  # the LiDAR's height above the ground (held over the terrain)
+    tilt_from_acceleration: bool = False  # the scan plane tilts by atan(a/g) with the airframe
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.altitude_m, (int, float)) and math.isfinite(self.altitude_m)
+                and self.altitude_m > 0):
+            raise ValueError(f"sensor.altitude_m must be a finite number > 0, "
+                             f"not {self.altitude_m!r}")
 
 
 @dataclass(frozen=True)
@@ -179,6 +189,14 @@ class WorldConfig:
 
     def __post_init__(self) -> None:
         self.velocity_delay_steps  # noqa: B018 - validates the delay
+        g = self.forest.terrain_grade
+        if isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g) \
+                or g < 0:
+            raise ValueError(f"forest.terrain_grade must be a finite number ≥ 0, not {g!r}")
+        # the tilt and the terrain are seen only through the ground's returns
+        if not self.sensor.ground_returns and (self.sensor.tilt_from_acceleration or g > 0):
+            raise ValueError("sensor.tilt_from_acceleration and forest.terrain_grade act "
+                             "through the ground's returns: set sensor.ground_returns=true")
 
     @property
     def velocity_delay_steps(self) -> int:

@@ -44,12 +44,15 @@ except ImportError as exc:  # pragma: no cover - numba is in the sim extra
     raise ImportError("forestsim needs numba (pip install -e '.[sim]')") from exc
 
 from flightd.control import lag_alpha
-from forestsim.sim.raycast import _cast_world
+from forestsim.sim.raycast import GRAVITY_M_S2, _cast_world, _ground_hits
 
 RUNNING, SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3, 4
 K_NEAR = 16  # trees kept per world for the per-step collision test
 # One 64-bit draw per sample, split into four uniforms (see ``_sample_uniforms``)
 DRAWS_PER_SAMPLE = 1
+# The counter of the terrain's per-episode draw in the revolution stream: below every
+# revolution's (``first_draw`` ≥ 0), so turning the terrain on changes no other draw
+TERRAIN_DRAW = -1
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -95,6 +98,9 @@ class Params(NamedTuple):
     cell: float
     nx: int
     ny: int
+    ground: bool  # beams return the ground where they meet it before a trunk
+    altitude: float  # the LiDAR's height above the ground, m
+    tilt: bool  # the scan plane tilts with the latest physics step's acceleration
 
 
 class State(NamedTuple):
@@ -125,6 +131,8 @@ class State(NamedTuple):
     rev_dist: np.ndarray  # (n, M), 0 = no return
     ray_cos: np.ndarray  # (M,) cos / sin of sample j's nominal offset sign·j·res (a table:
     ray_sin: np.ndarray  # a revolution's unit vectors are these rotated, not M cos/sin calls)
+    accel: np.ndarray  # (n, 2) the acceleration the latest physics step applied
+    terrain_grad: np.ndarray  # (n, 2) the ground's rise per metre along x and y
 
 
 class Estimate(NamedTuple):
@@ -486,6 +494,14 @@ def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
     _cast_world(midx, midy, move, ox, oy, p.per_rev_timing, ux, uy, mount_true, phase,
                 p.sign, p.res_deg, margin, cand_xy[0], cand_xy[1], cand_r, n, p.range_max,
                 exact_out)
+    if p.ground:
+        # the ground's rise towards a beam per metre: the terrain's, plus the descent of
+        # the plane tilted by the airframe (tan(tilt) = a / g along the acceleration)
+        kx, ky = s.terrain_grad[i, 0], s.terrain_grad[i, 1]
+        if p.tilt:
+            kx += s.accel[i, 0] / GRAVITY_M_S2
+            ky += s.accel[i, 1] / GRAVITY_M_S2
+        _ground_hits(p.altitude, kx, ky, ux, uy, p.range_max, exact_out)
     return cand_xy, cand_r, n, ux, uy, ox, oy, midx, midy, move, z
 
 
@@ -589,6 +605,7 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
                 ax *= p.max_acc / an
                 ay *= p.max_acc / an
         nvx, nvy = vx + ax * dt, vy + ay * dt  # eq. (2)
+        s.accel[i, 0], s.accel[i, 1] = ax, ay
         nx = px + nvx * dt + 0.5 * ax * dt * dt  # eq. (3), with the new v
         ny = py + nvy * dt + 0.5 * ay * dt * dt
         # swept collision against the near trees; clearance at the new pose

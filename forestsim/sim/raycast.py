@@ -14,6 +14,8 @@ and ``t ≥ 0``; an origin inside a trunk (q < 0) sees it at 0.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -304,3 +306,43 @@ def cast_linear(
                  np.ascontiguousarray(tree_xy, dtype=np.float64),
                  np.ascontiguousarray(tree_r, dtype=np.float64), float(range_max), out)
     return out
+
+
+# --------------------------------------------------------------------------------------
+# Ground returns. Small-angle geometry: the scan plane, tilted nose-down by ``pitch`` and
+# right-down by ``roll``, is taken as the horizontal directions at their body angle, each
+# descending at slope s(θ) = tan(pitch)·cos θ − tan(roll)·sin θ (θ CCW from forward, so
+# θ = −90° is the right side); the ground under a beam rises at the terrain grade's
+# component along it, g·cos(θ − θ_grade). From height h the beam meets the ground at the
+# horizontal range h / (s + g·cos(θ − θ_grade)) when that slope is > 0, else never; a
+# multicopter's thrust tilts with its horizontal acceleration a, tan(tilt) = a / g₀.
+GRAVITY_M_S2 = 9.80665
+
+
+def ground_ranges(theta_rad: np.ndarray, height_m: float, pitch_rad: float = 0.0,
+                  roll_rad: float = 0.0, grade: float = 0.0,
+                  grade_dir_rad: float = 0.0) -> np.ndarray:
+    """Horizontal range at which each beam (body angle ``theta_rad``, CCW from forward)
+    meets the ground, ``inf`` where it never does (the reference of the compiled step)."""
+    th = np.asarray(theta_rad, dtype=np.float64)
+    slope = math.tan(pitch_rad) * np.cos(th) - math.tan(roll_rad) * np.sin(th) \
+        + grade * np.cos(th - grade_dir_rad)
+    with np.errstate(divide="ignore"):
+        return np.where(slope > 0.0, height_m / np.where(slope > 0.0, slope, 1.0), np.inf)
+
+
+def _ground_hits_py(height, kx, ky, ux, uy, range_max, out):  # pragma: no cover - compiled
+    """The ground's returns into ``out`` (M,): beam ``j`` (unit vector ``ux[j], uy[j]``)
+    meets ground rising towards it at slope ``kx·ux + ky·uy`` (``k`` = the tilt's
+    tan(pitch), −tan(roll) plus the terrain's gradient) at ``height / slope``; kept when
+    nearer than the trunk already there and within ``range_max``."""
+    for j in range(out.shape[0]):
+        slope = kx * ux[j] + ky * uy[j]
+        if slope > 0.0:
+            t = height / slope
+            if t < out[j] and t <= range_max:
+                out[j] = t
+
+
+_ground_hits = (_numba.njit(cache=True, nogil=True)(_ground_hits_py)
+                if _numba is not None else _ground_hits_py)

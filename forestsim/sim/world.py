@@ -97,6 +97,8 @@ class BatchWorld:
         self.rev_count = np.zeros(n, dtype=np.int64)
         self._rev_angle = np.zeros((n, M))
         self._rev_dist = np.zeros((n, M))
+        self.accel = np.zeros((n, 2))  # the latest physics step's acceleration (the tilt)
+        self.terrain_grad = np.zeros((n, 2))  # the ground's rise per metre along x, y
         # the flight controller's estimate errors (WorldConfig.estimate), per world
         self.heading_err_deg = np.zeros(n)  # estimated − true heading (CCW)
         self.vel_bias = np.zeros((n, 2))
@@ -142,6 +144,8 @@ class BatchWorld:
             mount_yaw_deg=float(self.perception.mount_yaw_deg),
             sign=1.0 if self.perception.upside_down else -1.0,
             x0=float(g.x0), y0=float(g.y0), cell=float(g.cell), nx=int(g.nx), ny=int(g.ny),
+            ground=bool(s.ground_returns), altitude=float(s.altitude_m),
+            tilt=bool(s.tilt_from_acceleration),
         )
 
     # the arrays the compiled kernel reads and writes in place (State's fields, in order)
@@ -149,7 +153,7 @@ class BatchWorld:
                       "min_clearance", "path_m", "crossed_30", "t30_s", "path30_m", "tau_s",
                       "delay_steps", "near_xy", "near_r", "tree_xy", "tree_r", "mount_err_deg",
                       "noise_key", "rev_count", "_rev_angle", "_rev_dist", "_ray_cos",
-                      "_ray_sin")
+                      "_ray_sin", "accel", "terrain_grad")
     # ... and those of its Estimate (after its scalars), when the estimate errors are on
     _ESTIMATE_ARRAYS = ("heading_err_deg", "vel_bias", "vel_meas", "vel_hist", "est_key",
                         "vel_err")
@@ -230,6 +234,13 @@ class BatchWorld:
         self.prev_v_req[i] = 0.0
         self.noise_key[i] = rng.integers(0, 2**64, dtype=np.uint64)
         self.rev_count[i] = 0
+        self.accel[i] = 0.0  # at rest, level
+        grade = self.cfg.forest.terrain_grade
+        if grade > 0:  # uphill direction: the episode's own stream, counter-based
+            up = 2.0 * np.pi * kernel.uniform(self.noise_key[i], kernel.TERRAIN_DRAW)
+            self.terrain_grad[i] = grade * np.cos(up), grade * np.sin(up)
+        else:
+            self.terrain_grad[i] = 0.0
         if self._estimate:  # from the episode's own stream, drawn whichever errors are on
             est = self.cfg.estimate
             erng = np.random.default_rng(ss.spawn(1)[0])
