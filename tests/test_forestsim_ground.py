@@ -137,17 +137,71 @@ def test_ground_returns_are_not_collisions():
 
 
 def test_terrain_direction_is_per_episode_from_its_seed():
-    cfg = GROUND.with_(forest={"terrain_grade": 0.1})
+    cfg = GROUND.with_(forest={"terrain_grade": 0.1, "terrain_undulation_m": 0.5,
+                               "terrain_wavelength_m": 8.0})
     w = BatchWorld(cfg, 3)
     w.reset_envs([0, 1, 2], [21, 22, 21])
     g = w.terrain_grad
     np.testing.assert_allclose(np.hypot(g[:, 0], g[:, 1]), 0.1, rtol=1e-12)
     assert (g[0] == g[2]).all() and not np.allclose(g[0], g[1])
+    wv = w.terrain_wave
+    np.testing.assert_allclose(np.hypot(wv[:, 0], wv[:, 1]), 2 * np.pi / 8.0, rtol=1e-12)
+    assert (wv[0] == wv[2]).all() and not np.allclose(wv[0], wv[1])
+    assert not np.allclose(np.arctan2(g[0, 1], g[0, 0]), np.arctan2(wv[0, 1], wv[0, 0]))
     # the terrain's draw leaves every other draw of the episode as it was
     off = BatchWorld(GROUND, 1)
     off.reset_env(0, 21)
     assert w.noise_key[0] == off.noise_key[0]
     assert (w.tree_r[0] == off.tree_r[0]).all()
+
+
+def wave_revolution(cfg, wave, accel=(0.0, 0.0), grad=(0.0, 0.0)):
+    """Exact ranges (``inf`` = none) and beam unit vectors of a treeless world at the
+    origin with the ground's sinusoid ``wave`` = (wx, wy, phase)."""
+    w = BatchWorld(cfg, 1)
+    w.reset_env(0, 7)
+    place_trees(w, 0, [])
+    w.accel[0], w.terrain_grad[0], w.terrain_wave[0] = accel, grad, wave
+    _, exact, ux, uy, *_ = kernel.exact_revolution(0, w._params(), w._state(), 0)
+    return exact, ux, uy
+
+
+def test_undulation_by_hand_a_trough_between_crests_20_m_apart():
+    """The drone 1.5 m above a trough of −cos(2πx/20) (amplitude 1 m): the LiDAR at
+    z = 0.5 m meets the ground where −cos(2πx/20) = 0.5, x = 20/3 m, ahead and behind."""
+    cfg = GROUND.with_(sensor={"altitude_m": 1.5}, forest={"terrain_undulation_m": 1.0})
+    exact, ux, _ = wave_revolution(cfg, (2 * math.pi / 20, 0.0, -math.pi / 2))
+    assert exact[AHEAD] == pytest.approx(20 / 3, abs=2e-6)
+    assert exact[BEHIND] == pytest.approx(20 / 3, abs=2e-6)
+    assert exact[RIGHT] == np.inf and exact[LEFT] == np.inf  # level along y
+    seen = np.isfinite(exact)
+    np.testing.assert_allclose(exact[seen] * np.abs(ux[seen]), 20 / 3, atol=2e-6)
+    np.testing.assert_array_equal(seen, np.abs(ux) * 16.0 >= 20 / 3)
+
+
+def test_undulating_ground_matches_a_dense_brute_force_search():
+    """The first zero of the beam's clearance above the ground, searched on a 1 mm grid."""
+    rng = np.random.default_rng(5)
+    for _ in range(6):
+        amp, lam = rng.uniform(0.2, 1.5), rng.uniform(5.0, 30.0)
+        along, phase = rng.uniform(-np.pi, np.pi, 2)
+        k = 2 * np.pi / lam
+        wave = (k * math.cos(along), k * math.sin(along), phase)
+        accel = tuple(rng.normal(0.0, 1.0, 2))
+        grade, up = rng.uniform(0.0, 0.1), rng.uniform(-np.pi, np.pi)
+        grad = (grade * math.cos(up), grade * math.sin(up))
+        cfg = GROUND.with_(sensor={"altitude_m": 1.0}, forest={"terrain_undulation_m": amp})
+        exact, ux, uy = wave_revolution(cfg, wave, accel, grad)
+        r = np.arange(1, 16001) * 1e-3
+        s = (accel[0] / G0 + grad[0]) * ux + (accel[1] / G0 + grad[1]) * uy
+        wk = wave[0] * ux + wave[1] * uy
+        f = 1.0 - s[:, None] * r - amp * (np.sin(phase + wk[:, None] * r) - math.sin(phase))
+        below = f <= 0
+        first = np.where(below.any(axis=1), r[np.argmax(below, axis=1)], np.inf)
+        hit = np.isfinite(first)
+        assert hit.any() and not hit.all()
+        np.testing.assert_array_equal(np.isfinite(exact), hit)
+        np.testing.assert_allclose(exact[hit], first[hit], atol=1.01e-3)
 
 
 def _fly(cfg: WorldConfig, n: int = 4, steps: int = 60):
@@ -170,8 +224,9 @@ def test_switched_off_or_out_of_reach_the_ground_changes_nothing(sensor):
     # the ground's code path on, the ground far below: the same bits as without it
     far = base.with_(sensor={"ground_returns": True, "tilt_from_acceleration": True,
                              "altitude_m": 1e9})
+    far_wave = far.with_(forest={"terrain_grade": 0.05, "terrain_undulation_m": 0.5})
     ref = _fly(base)
-    for cfg in (off, far):
+    for cfg in (off, far, far_wave):
         for a, b in zip(ref, _fly(cfg)):
             assert a.tobytes() == b.tobytes()
 
@@ -179,7 +234,10 @@ def test_switched_off_or_out_of_reach_the_ground_changes_nothing(sensor):
 @pytest.mark.parametrize(("key", "value", "message"), [
     ("sensor.tilt_from_acceleration", True, "set sensor.ground_returns=true"),
     ("forest.terrain_grade", 0.1, "set sensor.ground_returns=true"),
+    ("forest.terrain_undulation_m", 0.3, "set sensor.ground_returns=true"),
     ("forest.terrain_grade", -0.1, "forest.terrain_grade must be a finite number ≥ 0"),
+    ("forest.terrain_wavelength_m", 0.0, "forest.terrain_wavelength_m must be a finite "
+                                         "number > 0"),
     ("sensor.altitude_m", 0.0, "sensor.altitude_m must be a finite number > 0"),
 ])
 def test_bad_ground_keys_get_one_precise_error(key, value, message):

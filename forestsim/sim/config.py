@@ -50,6 +50,8 @@ class ForestConfig:
     max_tries: int = 1000  # rejection-sampling candidates per cell
     clear_zone_m: float = 2.5  # no trunk (bark) closer than this to the start point
     terrain_grade: float = 0.0  # ground rise per metre along a per-episode random direction
+    terrain_undulation_m: float = 0.0  # amplitude of a sinusoid along another random direction
+    terrain_wavelength_m: float = 20.0  # ... its wavelength (random phase per episode)
 
 
 @dataclass(frozen=True)
@@ -189,13 +191,19 @@ class WorldConfig:
 
     def __post_init__(self) -> None:
         self.velocity_delay_steps  # noqa: B018 - validates the delay
-        g = self.forest.terrain_grade
-        if isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g) \
-                or g < 0:
-            raise ValueError(f"forest.terrain_grade must be a finite number ≥ 0, not {g!r}")
+        f = self.forest
+        for name, low in (("terrain_grade", 0), ("terrain_undulation_m", 0),
+                          ("terrain_wavelength_m", None)):
+            v = getattr(f, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) \
+                    or not math.isfinite(v) or (v < 0 if low == 0 else v <= 0):
+                raise ValueError(f"forest.{name} must be a finite number "
+                                 f"{'≥' if low == 0 else '>'} 0, not {v!r}")
         # the tilt and the terrain are seen only through the ground's returns
-        if not self.sensor.ground_returns and (self.sensor.tilt_from_acceleration or g > 0):
-            raise ValueError("sensor.tilt_from_acceleration and forest.terrain_grade act "
+        if not self.sensor.ground_returns and (self.sensor.tilt_from_acceleration
+                                               or f.terrain_grade > 0
+                                               or f.terrain_undulation_m > 0):
+            raise ValueError("sensor.tilt_from_acceleration and forest.terrain_* act "
                              "through the ground's returns: set sensor.ground_returns=true")
 
     @property

@@ -44,14 +44,15 @@ except ImportError as exc:  # pragma: no cover - numba is in the sim extra
     raise ImportError("forestsim needs numba (pip install -e '.[sim]')") from exc
 
 from flightd.control import lag_alpha
-from forestsim.sim.raycast import GRAVITY_M_S2, _cast_world, _ground_hits
+from forestsim.sim.raycast import GRAVITY_M_S2, _cast_world, _ground_hits, _ground_wave_hits
 
 RUNNING, SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3, 4
 K_NEAR = 16  # trees kept per world for the per-step collision test
 # One 64-bit draw per sample, split into four uniforms (see ``_sample_uniforms``)
 DRAWS_PER_SAMPLE = 1
-# The counter of the terrain's per-episode draw in the revolution stream: below every
-# revolution's (``first_draw`` ≥ 0), so turning the terrain on changes no other draw
+# The counters of the terrain's per-episode draws in the revolution stream (the grade's
+# direction, the undulation's direction and phase): below every revolution's
+# (``first_draw`` ≥ 0), so turning the terrain on changes no other draw
 TERRAIN_DRAW = -1
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -101,6 +102,7 @@ class Params(NamedTuple):
     ground: bool  # beams return the ground where they meet it before a trunk
     altitude: float  # the LiDAR's height above the ground, m
     tilt: bool  # the scan plane tilts with the latest physics step's acceleration
+    undulation: float  # amplitude of the ground's sinusoid, m (0: a plane)
 
 
 class State(NamedTuple):
@@ -133,6 +135,7 @@ class State(NamedTuple):
     ray_sin: np.ndarray  # a revolution's unit vectors are these rotated, not M cos/sin calls)
     accel: np.ndarray  # (n, 2) the acceleration the latest physics step applied
     terrain_grad: np.ndarray  # (n, 2) the ground's rise per metre along x and y
+    terrain_wave: np.ndarray  # (n, 3) the sinusoid's wave vector (rad/m along x, y), phase
 
 
 class Estimate(NamedTuple):
@@ -501,7 +504,12 @@ def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
         if p.tilt:
             kx += s.accel[i, 0] / GRAVITY_M_S2
             ky += s.accel[i, 1] / GRAVITY_M_S2
-        _ground_hits(p.altitude, kx, ky, ux, uy, p.range_max, exact_out)
+        if p.undulation > 0.0:
+            wv = s.terrain_wave[i]
+            _ground_wave_hits(p.altitude, kx, ky, p.undulation, wv[0], wv[1], wv[2], ox, oy,
+                              ux, uy, p.range_max, exact_out)
+        else:
+            _ground_hits(p.altitude, kx, ky, ux, uy, p.range_max, exact_out)
     return cand_xy, cand_r, n, ux, uy, ox, oy, midx, midy, move, z
 
 

@@ -346,3 +346,42 @@ def _ground_hits_py(height, kx, ky, ux, uy, range_max, out):  # pragma: no cover
 
 _ground_hits = (_numba.njit(cache=True, nogil=True)(_ground_hits_py)
                 if _numba is not None else _ground_hits_py)
+
+
+WAVE_MIN_STEP_M = 0.01  # the march's least step: a crest grazed by less is not seen
+
+
+def _ground_wave_hits_py(height, kx, ky, amp, wx, wy, phase, ox, oy, ux, uy, range_max,
+                         out):  # pragma: no cover - compiled
+    """:func:`_ground_hits` over undulating ground: ``amp``·sin(w·p + phase) (``w`` =
+    ``wx, wy``, 2π/wavelength along the wave) on top of the slope ``k``, the LiDAR held
+    ``height`` above the ground under each sample's origin ``ox[j], oy[j]``. The beam's
+    clearance above the ground, f(r) = height − k·u·r − amp·(sin(w₀ + w·u·r) − sin w₀),
+    falls by at most L = |k·u| + amp·|w·u| per metre, so steps of f/L never pass its
+    first zero; a sign change is then bisected to 1 µm."""
+    for j in range(out.shape[0]):
+        s = kx * ux[j] + ky * uy[j]
+        wk = wx * ux[j] + wy * uy[j]
+        w0 = wx * ox[j] + wy * oy[j] + phase
+        z0 = amp * np.sin(w0)
+        lip = abs(s) + amp * abs(wk) + 1e-12
+        lim = min(out[j], range_max)
+        r, f = 0.0, height
+        while r < lim:
+            r2 = min(r + max(f / lip, WAVE_MIN_STEP_M), lim)
+            f2 = height - s * r2 - amp * np.sin(w0 + wk * r2) + z0
+            if f2 <= 0.0:
+                lo, hi = r, r2
+                while hi - lo > 1e-6:
+                    mid = 0.5 * (lo + hi)
+                    if height - s * mid - amp * np.sin(w0 + wk * mid) + z0 <= 0.0:
+                        hi = mid
+                    else:
+                        lo = mid
+                out[j] = hi
+                break
+            r, f = r2, f2
+
+
+_ground_wave_hits = (_numba.njit(cache=True, nogil=True)(_ground_wave_hits_py)
+                     if _numba is not None else _ground_wave_hits_py)

@@ -99,6 +99,7 @@ class BatchWorld:
         self._rev_dist = np.zeros((n, M))
         self.accel = np.zeros((n, 2))  # the latest physics step's acceleration (the tilt)
         self.terrain_grad = np.zeros((n, 2))  # the ground's rise per metre along x, y
+        self.terrain_wave = np.zeros((n, 3))  # the sinusoid's wave vector (rad/m), phase
         # the flight controller's estimate errors (WorldConfig.estimate), per world
         self.heading_err_deg = np.zeros(n)  # estimated − true heading (CCW)
         self.vel_bias = np.zeros((n, 2))
@@ -146,6 +147,7 @@ class BatchWorld:
             x0=float(g.x0), y0=float(g.y0), cell=float(g.cell), nx=int(g.nx), ny=int(g.ny),
             ground=bool(s.ground_returns), altitude=float(s.altitude_m),
             tilt=bool(s.tilt_from_acceleration),
+            undulation=float(cfg.forest.terrain_undulation_m),
         )
 
     # the arrays the compiled kernel reads and writes in place (State's fields, in order)
@@ -153,7 +155,8 @@ class BatchWorld:
                       "min_clearance", "path_m", "crossed_30", "t30_s", "path30_m", "tau_s",
                       "delay_steps", "near_xy", "near_r", "tree_xy", "tree_r", "mount_err_deg",
                       "noise_key", "rev_count", "_rev_angle", "_rev_dist", "_ray_cos",
-                      "_ray_sin", "accel", "terrain_grad")
+                      "_ray_sin", "accel", "terrain_grad",
+                      "terrain_wave")
     # ... and those of its Estimate (after its scalars), when the estimate errors are on
     _ESTIMATE_ARRAYS = ("heading_err_deg", "vel_bias", "vel_meas", "vel_hist", "est_key",
                         "vel_err")
@@ -235,12 +238,14 @@ class BatchWorld:
         self.noise_key[i] = rng.integers(0, 2**64, dtype=np.uint64)
         self.rev_count[i] = 0
         self.accel[i] = 0.0  # at rest, level
-        grade = self.cfg.forest.terrain_grade
-        if grade > 0:  # uphill direction: the episode's own stream, counter-based
-            up = 2.0 * np.pi * kernel.uniform(self.noise_key[i], kernel.TERRAIN_DRAW)
-            self.terrain_grad[i] = grade * np.cos(up), grade * np.sin(up)
-        else:
-            self.terrain_grad[i] = 0.0
+        fc, key, c = self.cfg.forest, self.noise_key[i], kernel.TERRAIN_DRAW
+        # the terrain's directions and phase: the episode's own stream, counter-based
+        up = 2.0 * np.pi * kernel.uniform(key, c)
+        self.terrain_grad[i] = fc.terrain_grade * np.cos(up), fc.terrain_grade * np.sin(up)
+        along = 2.0 * np.pi * kernel.uniform(key, c - 1)
+        k = 2.0 * np.pi / fc.terrain_wavelength_m
+        self.terrain_wave[i] = (k * np.cos(along), k * np.sin(along),
+                                2.0 * np.pi * kernel.uniform(key, c - 2))
         if self._estimate:  # from the episode's own stream, drawn whichever errors are on
             est = self.cfg.estimate
             erng = np.random.default_rng(ss.spawn(1)[0])
