@@ -49,6 +49,9 @@ class ForestConfig:
     tree_min_gap_m: float = 0.5  # bark to bark
     max_tries: int = 1000  # rejection-sampling candidates per cell
     clear_zone_m: float = 2.5  # no trunk (bark) closer than this to the start point
+    terrain_grade: float = 0.0  # ground rise per metre along a per-episode random direction
+    terrain_undulation_m: float = 0.0  # amplitude of a sinusoid along another random direction
+    terrain_wavelength_m: float = 20.0  # ... its wavelength (random phase per episode)
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,15 @@ class SensorConfig:
     random_phase: bool = False  # revolution starts at a random sub-sample angle
     per_rev_timing: bool = False  # each sample cast from the pose at its own time
     mount_yaw_error_deg: float = 0.0  # std of a per-episode constant mounting error
+    ground_returns: bool = False  # a beam meeting the ground before a trunk returns the ground
+    altitude_m: float = 2.0  # the LiDAR's height above the ground (held over the terrain)
+    tilt_from_acceleration: bool = False  # the scan plane tilts by atan(a/g) with the airframe
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.altitude_m, (int, float)) and math.isfinite(self.altitude_m)
+                and self.altitude_m > 0):
+            raise ValueError(f"sensor.altitude_m must be a finite number > 0, "
+                             f"not {self.altitude_m!r}")
 
 
 @dataclass(frozen=True)
@@ -179,6 +191,20 @@ class WorldConfig:
 
     def __post_init__(self) -> None:
         self.velocity_delay_steps  # noqa: B018 - validates the delay
+        f = self.forest
+        for name, low in (("terrain_grade", 0), ("terrain_undulation_m", 0),
+                          ("terrain_wavelength_m", None)):
+            v = getattr(f, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) \
+                    or not math.isfinite(v) or (v < 0 if low == 0 else v <= 0):
+                raise ValueError(f"forest.{name} must be a finite number "
+                                 f"{'≥' if low == 0 else '>'} 0, not {v!r}")
+        # the tilt and the terrain are seen only through the ground's returns
+        if not self.sensor.ground_returns and (self.sensor.tilt_from_acceleration
+                                               or f.terrain_grade > 0
+                                               or f.terrain_undulation_m > 0):
+            raise ValueError("sensor.tilt_from_acceleration and forest.terrain_* act "
+                             "through the ground's returns: set sensor.ground_returns=true")
 
     @property
     def velocity_delay_steps(self) -> int:
