@@ -40,7 +40,7 @@ OBS_TOLERANCE = 1e-6
 #: Segments printed in full; the rest are counted.
 PRINT_SEGMENTS = 20
 
-REVOLUTION, OBSERVATION, OUTPUT = "/lidar/revolution", "/policy/observation", "/policy/output"
+REVOLUTION, OBSERVATION, OUTPUT = flightlog.REVOLUTION, "/policy/observation", "/policy/output"
 
 
 class CompareError(ValueError):
@@ -177,7 +177,7 @@ def _velocity(obs: dict[str, Any] | None) -> tuple[float, float] | None:
 
 def _same_obs(obs: np.ndarray, recorded: Any) -> bool:
     try:
-        rec = np.asarray([math.nan if v is None else v for v in recorded], dtype=np.float64)
+        rec = flightlog.unpack(recorded)
     except (TypeError, ValueError):
         return False
     return rec.shape == obs.shape and bool(np.all(np.abs(rec - obs) <= OBS_TOLERANCE))

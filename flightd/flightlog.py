@@ -64,9 +64,11 @@ _TIME = _obj({"sec": {"type": "integer"}, "nsec": {"type": "integer"}}, ("sec", 
 _VEC3 = _obj({"x": _NUM, "y": _NUM, "z": _NUM}, ())
 _QUAT = _obj({"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}, ())
 
+#: The topic of the raw revolutions: what a flight log replays.
+REVOLUTION = "/lidar/revolution"
 #: topic → (schema name, JSON schema). The one list of what a flight log holds.
 TOPICS: dict[str, tuple[str, dict[str, Any]]] = {
-    "/lidar/revolution": ("flightd.LidarRevolution", _obj({
+    REVOLUTION: ("flightd.LidarRevolution", _obj({
         "t": _NUM, "angle_cw_deg": _B64, "distance_m": _B64, "quality": _B64})),
     "/scan": ("foxglove.LaserScan", _obj({
         "timestamp": _TIME, "frame_id": _STR,
@@ -279,7 +281,7 @@ def iter_records(path: str | Path) -> Iterator[tuple[str, Any]]:
     """(kind, record) of an MCAP file front to back, chunks opened; ("truncated", None) last
     where the file is cut short. Raises :class:`FlightLogError` for a file that is not MCAP."""
     from mcap.exceptions import McapError
-    from mcap.records import Channel, Footer, Metadata, Schema
+    from mcap.records import Channel, Footer, Header, Metadata, Schema
     from mcap.records import Message as McapMessage
     from mcap.stream_reader import StreamReader
 
@@ -295,7 +297,9 @@ def iter_records(path: str | Path) -> Iterator[tuple[str, Any]]:
         try:
             for rec in StreamReader(_Bounded(f, size), validate_crcs=True,
                                     record_size_limit=size).records:
-                if isinstance(rec, Schema):
+                if isinstance(rec, Header):
+                    yield "header", rec
+                elif isinstance(rec, Schema):
                     yield "schema", rec
                 elif isinstance(rec, Channel):
                     yield "channel", rec
@@ -342,9 +346,13 @@ def read_flight(path: str | Path) -> FlightLog:
 
 
 def is_flight_log(path: str | Path) -> bool:
-    """True where ``path`` is an MCAP file whose first channels are a flight log's."""
+    """True where ``path`` is an MCAP file written by flightd (its header's ``library``, the
+    first record, so a file cut right after it still counts) or whose first channel is a
+    flight log's."""
     try:
         for kind, rec in iter_records(path):
+            if kind == "header" and rec.library == LIBRARY:
+                return True
             if kind == "channel":  # a ROS 2 bag's /scan is CDR, a flight log's JSON
                 return rec.topic in TOPICS and rec.message_encoding == "json"
             if kind == "message":

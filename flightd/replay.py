@@ -29,12 +29,11 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from flightd.flightlog import REVOLUTION
+
 LASERSCAN = "sensor_msgs/msg/LaserScan"
 RPLCAP_MAGIC = b"RPLCAP"
-#: The flight log topic replayed (flightd.flightlog.TOPICS).
-FLIGHT_LOG_TOPIC = "/lidar/revolution"
-#: The MCAP header's ``library`` of a flight log (flightd.flightlog.LIBRARY).
-FLIGHT_LOG_LIBRARY = "flightd"
+FLIGHT_LOG_TOPIC = REVOLUTION  # the flight log topic replayed
 
 
 class ReplayError(ValueError):
@@ -167,23 +166,6 @@ def replay_flight_log(path: str | Path) -> Iterator[Revolution]:
             raise ReplayError(f"{path}: damaged {FLIGHT_LOG_TOPIC} message ({e})") from None
 
 
-def _mcap_library(path: Path) -> str:
-    """The ``library`` of an MCAP file's header record (the first one, outside any chunk, so
-    a file cut short still has it); "" where it cannot be read."""
-    import struct
-
-    with open(path, "rb") as f:
-        head = f.read(8 + 1 + 8 + 4 + 256)
-    try:
-        if head[8] != 0x01:  # the Header opcode
-            return ""
-        n = struct.unpack_from("<I", head, 17)[0]
-        m = struct.unpack_from("<I", head, 21 + n)[0]
-        return head[25 + n:25 + n + m].decode()
-    except (IndexError, struct.error, UnicodeDecodeError):
-        return ""
-
-
 def detect_format(path: str | Path) -> str:
     """``"capture"`` (RPLCAP), ``"flightlog"`` (a flightd flight log) or ``"bag"`` (ROS 1/2
     bag, other MCAP), from the content/layout."""
@@ -199,7 +181,7 @@ def detect_format(path: str | Path) -> str:
     if head.startswith(b"\x89MCAP"):
         from flightd.flightlog import is_flight_log
 
-        if _mcap_library(p) == FLIGHT_LOG_LIBRARY or is_flight_log(p):
+        if is_flight_log(p):
             return "flightlog"
     if head.startswith(b"\x89MCAP") or head.startswith(b"#ROSBAG") or p.suffix in (
         ".bag", ".mcap", ".db3"
