@@ -6,10 +6,10 @@ also written as ``foxglove.LaserScan`` so the 3D panel draws it. Topics (:data:`
 
 * ``/lidar/revolution`` — each LiDAR revolution as received: RPLIDAR clockwise angles (deg),
   distances (m, 0 = no return), qualities where the driver reports them, and its time. The
-  arrays are base64 strings of little-endian float32 (quality: uint8), :func:`pack`: encoding
-  800 samples as JSON numbers takes ≈ 1 ms, all of it holding the interpreter lock that the
-  control loop needs, a base64 string 0.07 ms; float32 holds the A2's fixed-point angles
-  (1/64°) and distances exactly. :func:`revolution_arrays` reads them (number lists too);
+  arrays are base64 strings of little-endian float32 (quality: uint8), :func:`pack`: json
+  encodes a revolution's hundreds of numbers one by one while it holds the interpreter lock
+  the control loop needs, a base64 string in one step; float32 holds the A2's fixed-point
+  angles (1/64°) and distances exactly. :func:`revolution_arrays` reads them (number lists too);
 * ``/scan`` — the policy's binned ranges as ``foxglove.LaserScan`` (frame ``base_link``, angles
   counter-clockwise from forward, REP 103);
 * ``/policy/observation`` — the observation the policy saw (and the body velocity it was given);
