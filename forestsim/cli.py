@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from flightd import overrides
+from forestsim.presets import DEFAULT_PRESET
 from forestsim.runs import run_meta, world_for
 from forestsim.sim.compiled import announce_compile
 
@@ -21,9 +22,11 @@ class UserError(Exception):
 
 
 def cmd_train(a: argparse.Namespace) -> int:
-    from forestsim.learn.train import DEFAULT_CONFIG, TrainConfig, train
+    from forestsim.learn.train import TrainConfig, train
 
     if a.resume:
+        if a.preset is not None:
+            raise UserError("--preset sets a new run's world; a resumed run keeps its own")
         run = Path(a.resume)
         if not (run / "latest.zip").exists():
             raise UserError(f"cannot resume: {run / 'latest.zip'} does not exist")
@@ -34,13 +37,27 @@ def cmd_train(a: argparse.Namespace) -> int:
         announce_compile()
         train(cfg, run, resume=True)
         return 0
-    cfg = TrainConfig.load(a.config or DEFAULT_CONFIG, a.set)
+    cfg = _train_config(a)
     run = _fresh_run_dir(a.run_dir, resumable=True)
     announce_compile()
     train(cfg, run)
     print(f"trained: {run}/best.zip  (export with: forestsim export {run}/best.zip --out P.onnx)")
     print(f"learning curve: {run}/learning_curve.png")
     return 0
+
+
+def _train_config(a: argparse.Namespace):
+    """The TrainConfig of ``--config``, its world under ``--preset``, then ``--set``."""
+    from dataclasses import replace
+
+    from forestsim.learn.train import DEFAULT_CONFIG, TrainConfig
+
+    cfg = TrainConfig.load(a.config or DEFAULT_CONFIG)
+    if a.preset is not None:
+        from forestsim.presets import apply_preset, load_preset
+
+        cfg = replace(cfg, world=apply_preset(cfg.world, load_preset(a.preset)))
+    return cfg.with_overrides(a.set)
 
 
 def _fresh_run_dir(path: str, resumable: bool) -> Path:
@@ -54,9 +71,8 @@ def _fresh_run_dir(path: str, resumable: bool) -> Path:
 
 def cmd_imitate(a: argparse.Namespace) -> int:
     from forestsim.learn.imitation import ImitationConfig, imitate
-    from forestsim.learn.train import DEFAULT_CONFIG, TrainConfig
 
-    cfg = TrainConfig.load(a.config or DEFAULT_CONFIG, a.set)
+    cfg = _train_config(a)
     icfg = overrides.apply_to_dataclass(ImitationConfig(), a.imitation, flag="--imitation",
                                         what="imitation parameter")
     run_dir = _fresh_run_dir(a.run_dir, resumable=False)
@@ -90,14 +106,15 @@ def _evaluate(a: argparse.Namespace, policy: str) -> int:
     if not Path(policy).exists():
         raise UserError(f"policy file not found: {policy}")
     act = load_policy(policy)
-    world = world_for(policy, a.world, a.clean_sensor)
+    world = world_for(policy, a.world, a.clean_sensor, preset=a.preset)
     if a.goal is not None:
         from dataclasses import replace
 
         world = replace(world, task=replace(world.task, goal_x_m=a.goal))
     announce_compile()
     name = a.policy if a.baseline is None else f"the {a.baseline} baseline"
-    print(f"evaluating {name}: {a.episodes} episodes, seed {a.seed} (Ctrl-C prints the "
+    print(f"evaluating {name}: {a.episodes} episodes, seed {a.seed}, preset "
+          f"{a.preset or DEFAULT_PRESET} (Ctrl-C prints the "
           "episodes flown so far)", file=sys.stderr, flush=True)
     try:
         if a.ray is None:
@@ -204,7 +221,7 @@ def cmd_render(a: argparse.Namespace) -> int:
     from forestsim.sim.render import render_frame, save_flight_png, save_gif
     from forestsim.sim.world import OUTCOMES, RUNNING, BatchWorld
 
-    world_cfg = world_for(a.policy, a.world or [], a.clean_sensor)
+    world_cfg = world_for(a.policy, a.world or [], a.clean_sensor, preset=a.preset)
     act = load_policy(a.policy)
     announce_compile()
     w = BatchWorld(world_cfg, 1)
@@ -244,6 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a parameter")
     t.add_argument("--run-dir", default="runs/ppo", help="where checkpoints and logs go")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its latest.zip")
+    _preset_option(t)
     t.set_defaults(func=cmd_train)
 
     m = sub.add_parser("imitate", help="DAgger from the privileged expert into the PPO actor")
@@ -252,6 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--imitation", action="append", metavar="KEY=VALUE",
                    help="ImitationConfig override, e.g. rounds=8")
     m.add_argument("--run-dir", default="runs/dagger")
+    _preset_option(m)
     m.set_defaults(func=cmd_imitate)
 
     e = sub.add_parser("evaluate", help="success rate over held-out forests")
@@ -264,6 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--world", action="append", metavar="KEY=VALUE",
                    help="world override, e.g. sensor.noise_std_m=0.05")
     e.add_argument("--clean-sensor", action="store_true", help="turn all sensor realism off")
+    _preset_option(e)
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.add_argument("--ray", nargs="?", const=LOCAL_RAY, metavar="auto|ADDRESS",
                    help="run the forests as Ray tasks in shards: alone, a local Ray started "
@@ -304,6 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--every", type=int, default=2, help="GIF: one frame every N decisions")
     r.add_argument("--world", action="append", metavar="KEY=VALUE")
     r.add_argument("--clean-sensor", action="store_true")
+    _preset_option(r)
     r.set_defaults(func=cmd_render)
 
     try:
@@ -313,6 +334,12 @@ def build_parser() -> argparse.ArgumentParser:
     else:
         add_sitl_parser(sub)
     return p
+
+
+def _preset_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", metavar="paper|field|FILE.yaml", default=None,
+                   help="world preset laid over the world (forestsim/configs/presets; "
+                        f"default {DEFAULT_PRESET}: the world unchanged), before --world/--set")
 
 
 def _baseline_options(p: argparse.ArgumentParser) -> None:

@@ -49,10 +49,12 @@ def onnx_metadata(path: str | Path) -> dict[str, str]:
 
 
 def world_for(policy: str | None, items: Iterable[str] | None = None,
-              clean_sensor: bool = False, *, flag: str = "--world") -> WorldConfig:
+              clean_sensor: bool = False, *, flag: str = "--world",
+              preset: str | None = None) -> WorldConfig:
     """The world a policy was trained in (its ONNX metadata, or its run's ``config.yaml``),
-    with ``KEY=VALUE`` overrides (``world.`` prefix optional); ``clean_sensor`` keeps only
-    the beam count of the sensor."""
+    with a world preset laid over it (:mod:`forestsim.presets`), then ``KEY=VALUE``
+    overrides (``world.`` prefix optional); ``clean_sensor`` keeps only the beam count of
+    the sensor."""
     world: dict = {}
     if policy and policy.endswith(".onnx") and Path(policy).exists():
         meta = onnx_metadata(policy)
@@ -60,6 +62,10 @@ def world_for(policy: str | None, items: Iterable[str] | None = None,
             world = json.loads(meta["forestsim.world"])
     elif policy and policy.endswith(".zip"):
         world = run_meta(policy).get("train", {}).get("world", {})
+    if preset is not None:
+        from forestsim.presets import apply_preset, load_preset
+
+        world = apply_preset(world, load_preset(preset))
     keyed = [i[len("world."):] if i.startswith("world.") else i for i in items or ()]
     wc = world_from_dict(overrides.apply_to_dict(world, keyed, flag=flag), flag=flag)
     if clean_sensor:
