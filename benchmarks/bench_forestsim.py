@@ -20,7 +20,11 @@ The original was measured on one core, so the one-thread column is the like-for-
 Last, the whole evaluation loop with the shipped policy flying (its ONNX inference
 included), against the original's ≈ 1 k env-steps/s with its policy in the loop.
 
-Run: ``python benchmarks/bench_forestsim.py [--seconds 0.7] [--repeat 3] [--sizes 1,16,64]``.
+The last row lays a world preset (``--preset``, default ``field``: the real forest's
+switches) over the realistic world, so its cost is measured in the same run.
+
+Run: ``python benchmarks/bench_forestsim.py [--seconds 0.7] [--repeat 3] [--sizes 1,16,64]
+[--preset field] [--only-preset]``.
 """
 
 from __future__ import annotations
@@ -111,6 +115,10 @@ def main() -> None:
     ap.add_argument("--no-threads", action="store_true", help="skip the all-cores column")
     ap.add_argument("--policy-episodes", type=int, default=100,
                     help="episodes of the shipped policy in the loop (0: skip)")
+    ap.add_argument("--preset", default="field",
+                    help="one more row: the realistic world under this world preset "
+                         "(forestsim/configs/presets; 'paper' = no extra row)")
+    ap.add_argument("--only-preset", action="store_true", help="measure only that row")
     args = ap.parse_args()
     # ForestVecEnv sets render_mode after VecEnv.__init__, which warns once per env
     warnings.filterwarnings("ignore", message="The `render_mode` attribute")
@@ -132,6 +140,14 @@ def main() -> None:
         ("realistic sensor, action_repeat=5",
          base.with_(sensor=vars(realistic_sensor()), action_repeat=5)),
     ]
+    if args.preset != "paper":
+        from forestsim.presets import apply_preset, load_preset
+
+        real = configs[-1][1].to_dict()
+        configs.append((f"realistic + {args.preset}, repeat=5"[:36],
+                        WorldConfig.from_dict(apply_preset(real, load_preset(args.preset)))))
+    if args.only_preset:
+        configs = configs[-1:]
     import numba
 
     cores = numba.config.NUMBA_NUM_THREADS
@@ -150,7 +166,7 @@ def main() -> None:
                     line += f"   {tps:12,.0f} {tps / ORIGINAL_STEPS_PER_S:7.1f}"
                 print(line, flush=True)
     print()
-    for name, cfg in configs[:2]:
+    for name, cfg in configs[:2] + configs[4:]:
         t = reset_times_ms(cfg)
         med = statistics.median(t)
         print(f"reset ({name.split(',')[0]}): median {med:.2f} ms, min {min(t):.2f}, "
