@@ -29,12 +29,15 @@ SITL_VEHICLE = ["drone.vehicle=px4", "drone.velocity_tau_s=0.3",
                 "drone.velocity_tau_range_s=null", "drone.max_action_delay_steps=4"]
 
 
-# (row label, short name, clean sensor, world overrides)
+# (row label, short name, clean sensor, world overrides, world preset)
 CONDITIONS = (
-    ("trained sensor realism (noise, dropouts, jitter, timing)", "sensor realism", False, []),
-    ("clean sensor", "clean sensor", True, []),
+    ("trained sensor realism (noise, dropouts, jitter, timing)", "sensor realism", False, [],
+     None),
+    ("clean sensor", "clean sensor", True, [], None),
     ("trained sensor realism, SITL vehicle (px4 model, lag 0.3 s, ≤ 80 ms delay)",
-     "SITL vehicle", False, SITL_VEHICLE),
+     "SITL vehicle", False, SITL_VEHICLE, None),
+    ("trained sensor realism, `--preset field` (the real forest's switches)", "field", False,
+     [], "field"),
 )
 PAPER = ("*LiDAR-based drone navigation with reinforcement learning* (P. Miera, H. Szolc, "
          "T. Kryjak, 2022)")
@@ -69,14 +72,15 @@ def table(policy: str, episodes: int, seed: int) -> tuple[str, list[dict]]:
     """The card's table: the policy in each condition, then the reference pilots
     (:mod:`forestsim.baselines`) on the same forests and worlds, then the quoted figures."""
     act = load_policy(policy)
-    rows = [_measure(act, world_for(policy, over, clean), episodes, seed, label=label)
-            for label, _, clean, over in CONDITIONS]
+    rows = [_measure(act, world_for(policy, over, clean, preset=preset), episodes, seed,
+                     label=label) for label, _, clean, over, preset in CONDITIONS]
     refs = []
     for name in ("shield", "forward"):
         with baseline_file(name, policy) as path:
             act_b = load_policy(path)
-            refs += [_measure(act_b, world_for(policy, over, clean), episodes, seed,
-                              label=label, pilot=name) for label, _, clean, over in CONDITIONS]
+            refs += [_measure(act_b, world_for(policy, over, clean, preset=preset), episodes,
+                              seed, label=label, pilot=name)
+                     for label, _, clean, over, preset in CONDITIONS]
     name = Path(policy).stem
     lines = [
         f"Measured by `python -m forestsim.modelcard {Path(policy).name} --episodes {episodes} "
@@ -104,7 +108,7 @@ def table(policy: str, episodes: int, seed: int) -> tuple[str, list[dict]]:
 def _adds(rows: list[dict], refs: list[dict]) -> str:
     """The policy's success minus shield-only's, in points, per condition (30 m, 48 m)."""
     parts = []
-    for r, b, (_, short, _, _) in zip(rows, refs, CONDITIONS):  # shield-only rows come first
+    for r, b, (_, short, *_) in zip(rows, refs, CONDITIONS):  # shield-only rows come first
         d30 = 100 * (r["success_rate"] - b["success_rate"])
         d48 = 100 * (r["success_rate_48m"] - b["success_rate_48m"])
         parts.append(f"{d30:+.1f} points at 30 m, {d48:+.1f} at 48 m ({short})")
