@@ -61,14 +61,16 @@ def test_the_card_writer_puts_the_reference_pilots_beside_the_policy(tmp_path, c
     assert text.split(modelcard.BEGIN)[0] == original.split(modelcard.BEGIN)[0]
     table = text.split(modelcard.BEGIN)[1].split(modelcard.END)[0]
     assert "--episodes 6 --seed 5" in table and "| 6 |" in table
-    assert [r.get("pilot") for r in rows] == [None] * 3 + ["shield"] * 3 + ["forward"] * 3
-    for r in rows[3:]:  # the same three worlds as the policy's rows
+    n = len(modelcard.CONDITIONS)
+    assert n == 4 and any(c[4] == "field" for c in modelcard.CONDITIONS)
+    assert [r.get("pilot") for r in rows] == [None] * n + ["shield"] * n + ["forward"] * n
+    for r in rows[n:]:  # the same worlds as the policy's rows
         line = next(ln for ln in table.splitlines()
                     if ln.startswith(f"| {r['pilot']} only:") and f"| {r['label']} |" in ln)
         assert f"**{100 * r['success_rate']:.1f} %**" in line
-    assert all(r["collision"] == 6 for r in rows[6:])  # forward-only hits a trunk in each
-    d30 = 100 * (rows[0]["success_rate"] - rows[3]["success_rate"])
-    d48 = 100 * (rows[0]["success_rate_48m"] - rows[3]["success_rate_48m"])
+    assert all(r["collision"] == 6 for r in rows[2 * n:])  # forward-only hits a trunk in each
+    d30 = 100 * (rows[0]["success_rate"] - rows[n]["success_rate"])
+    d48 = 100 * (rows[0]["success_rate_48m"] - rows[n]["success_rate_48m"])
     assert f"adds over shield-only: {d30:+.1f} points at 30 m, {d48:+.1f} at 48 m" in table
     for quoted in ("91 %", "52 %", "37 % / 64 %"):
         assert f"| {quoted} |" in table
