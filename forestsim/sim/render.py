@@ -2,6 +2,10 @@
 
 ``render_frame`` gives one RGB array (Gymnasium ``rgb_array``); ``save_episode`` writes a
 PNG of the whole flight or an animated GIF (Pillow) of it.
+
+What the LiDAR saw is drawn by what answered: each return is put on the obstacle whose
+outline it lies on (trunks, branches and shrubs in their own colours), and a return on no
+obstacle is the ground's (a tilted scan plane or rising terrain) — a phantom, drawn apart.
 """
 
 from __future__ import annotations
@@ -23,14 +27,63 @@ OUTCOME_COLOURS = {"success": "tab:green", "collision": "tab:red", "out_of_bound
                    "timeout": "tab:purple", "running": "tab:blue", "aborted": "tab:gray"}
 
 
-def _draw(ax, trees_xy, trees_r, path, pos, rays, goal_x, half_w, title, outcome, radius):
+# obstacle kinds (forestsim.sim.forest): face colour, edge colour, label
+KIND_STYLE = {0: ("saddlebrown", "k", "trunk"), 1: ("darkolivegreen", "darkolivegreen", "branch"),
+              2: ("yellowgreen", "olivedrab", "shrub")}
+GROUND = -1  # a return on no obstacle
+RETURN_COLOURS = {0: "tab:red", 1: "darkorange", 2: "gold", GROUND: "tab:cyan"}
+# a return this close to an outline is that obstacle's: range noise is cm, and a sample's
+# origin lags the drone's position now by up to one revolution's travel (0.1 m at 1 m/s)
+HIT_TOLERANCE_M = 0.2
+
+
+def classify_returns(pos: np.ndarray, hits: np.ndarray, trees_xy: np.ndarray,
+                     trees_r: np.ndarray, kinds: np.ndarray | None = None) -> np.ndarray:
+    """The kind of obstacle each return point in ``hits`` (K, 2) lies on, or ``GROUND``
+    where it lies on none (within :data:`HIT_TOLERANCE_M` of no outline)."""
+    out = np.full(len(hits), GROUND, dtype=np.int64)
+    if not len(hits) or not len(trees_r):
+        return out
+    near = np.hypot(trees_xy[:, 0] - pos[0], trees_xy[:, 1] - pos[1]) < 20.0
+    xy, r = trees_xy[near], trees_r[near]
+    k = np.zeros(len(trees_r), dtype=np.int64) if kinds is None else np.asarray(kinds)
+    k = k[near]
+    if not len(r):
+        return out
+    gap = np.abs(np.hypot(hits[:, None, 0] - xy[None, :, 0],
+                          hits[:, None, 1] - xy[None, :, 1]) - r[None, :])
+    best = gap.argmin(axis=1)
+    on = gap[np.arange(len(hits)), best] < HIT_TOLERANCE_M
+    out[on] = k[best[on]]
+    return out
+
+
+def _draw(ax, trees_xy, trees_r, path, pos, rays, goal_x, half_w, title, outcome, radius,
+          kinds=None):
     xlo, xhi = -4.0, goal_x + 4.0
     m = (trees_xy[:, 0] > xlo - 1) & (trees_xy[:, 0] < xhi + 1) & (np.abs(trees_xy[:, 1]) < 14)
-    ax.add_collection(PatchCollection([Circle(c, r) for c, r in zip(trees_xy[m], trees_r[m])],
-                                      facecolor="saddlebrown", edgecolor="k", lw=0.3))
+    kind = np.zeros(len(trees_r), dtype=np.int64) if kinds is None else np.asarray(kinds)
+    for k, (face, edge, _) in KIND_STYLE.items():
+        mk = m & (kind == k)
+        if mk.any():
+            ax.add_collection(PatchCollection(
+                [Circle(c, r) for c, r in zip(trees_xy[mk], trees_r[mk])], facecolor=face,
+                edgecolor=edge, lw=0.3, alpha=0.6 if k == 2 else 1.0))
     if rays is not None and len(rays):
-        segs = [[pos, p] for p in rays]
-        ax.add_collection(LineCollection(segs, colors="tab:red", lw=0.3, alpha=0.35))
+        hit, ends = rays
+        segs = [[pos, p] for p in ends[~hit]]
+        ax.add_collection(LineCollection(segs, colors="0.6", lw=0.2, alpha=0.25))
+        what = classify_returns(pos, ends[hit], trees_xy, trees_r, kinds)
+        for k, colour in RETURN_COLOURS.items():
+            pts = ends[hit][what == k]
+            if len(pts):
+                ax.add_collection(LineCollection([[pos, p] for p in pts], colors=colour,
+                                                 lw=0.3, alpha=0.35))
+                ax.scatter(pts[:, 0], pts[:, 1], s=4 if k == GROUND else 2, c=colour,
+                           marker="x" if k == GROUND else ".", zorder=4,
+                           label="ground return" if k == GROUND else None)
+        if (what == GROUND).any():
+            ax.legend(loc="upper right", fontsize=7)
     if path is not None and len(path) > 1:
         ax.plot(path[:, 0], path[:, 1], color=OUTCOME_COLOURS.get(outcome, "tab:blue"), lw=1.8)
     ax.add_patch(Circle(pos, radius, color="tab:blue", zorder=5))
@@ -44,15 +97,18 @@ def _draw(ax, trees_xy, trees_r, path, pos, rays, goal_x, half_w, title, outcome
     ax.set_title(title)
 
 
-def _rays(world: BatchWorld, i: int) -> np.ndarray | None:
+def _rays(world: BatchWorld, i: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """World ``i``'s latest revolution: (returned?, ray end points) — a beam without a
+    return drawn to the range limit."""
     rev = world.last_rev
     if rev is None or i not in list(world.last_rev_idx):
         return None
     k = list(world.last_rev_idx).index(i)
     d = rev.distance_m[k]
     ang = np.deg2rad(np.mod(-rev.angle_cw_deg[k], 360.0))
-    d = np.where(d > 0, d, world.cfg.sensor.range_max_m)
-    return world.pos[i] + np.stack([d * np.cos(ang), d * np.sin(ang)], axis=1)
+    hit = d > 0
+    d = np.where(hit, d, world.cfg.sensor.range_max_m)
+    return hit, world.pos[i] + np.stack([d * np.cos(ang), d * np.sin(ang)], axis=1)
 
 
 def render_frame(world: BatchWorld, i: int, path: np.ndarray | None = None,
@@ -74,12 +130,14 @@ def render_frame(world: BatchWorld, i: int, path: np.ndarray | None = None,
 
 def save_flight_png(path_out: str | Path, trees_xy: np.ndarray, trees_r: np.ndarray,
                     path: np.ndarray, outcome: str, goal_x: float, title: str = "",
-                    radius: float = 0.2, rays: np.ndarray | None = None) -> Path:
-    """A still picture of a whole flight (used by ``forestsim render`` and the SITL demo)."""
+                    radius: float = 0.2, rays: tuple[np.ndarray, np.ndarray] | None = None,
+                    kinds: np.ndarray | None = None) -> Path:
+    """A still picture of a whole flight (used by ``forestsim render`` and the SITL demo);
+    ``rays`` as :func:`_rays` gives them, ``kinds`` the obstacles' (default: all trunks)."""
     fig, ax = plt.subplots(figsize=(12, 4.2), dpi=110)
     pos = path[-1] if len(path) else np.zeros(2)
     _draw(ax, trees_xy, trees_r, path, pos, rays, goal_x, PerceptionConfig.range_max_m,
-          title or f"outcome: {outcome}", outcome, radius)
+          title or f"outcome: {outcome}", outcome, radius, kinds)
     fig.tight_layout()
     out = Path(path_out)
     fig.savefig(out)
