@@ -53,7 +53,7 @@ class ImitationConfig:
     expert_plan: bool = False  # follow each forest's cost-to-go map: better pilot, worse teacher
     eval_episodes: int = 100  # held-out forests after each round
     seed: int = 7  # training forests and network initialisation
-    init_from: str | None = None  # continue from an earlier student's weights
+    init_from: str | None = None  # an earlier student's weights: a .zip, or P.onnx#MEMBER
     action_noise: float = 0.0  # Gaussian noise on the flown command: visit more states
     beta_start: float = 1.0  # the expert's share of the flying in round 0
 
@@ -69,6 +69,7 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
     from forestsim.learn.progress import Progress
     from forestsim.learn.train import actor_parameters, policy_class, policy_kwargs
     from forestsim.learn.vecenv import ForestVecEnv
+    from forestsim.learn.warmstart import is_onnx_spec, load_onnx_actor
     from forestsim.sim.world import RUNNING
 
     torch.set_num_threads(train_cfg.torch_threads)
@@ -83,7 +84,9 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
     model = PPO(policy_class(train_cfg), venv, device="cpu", seed=icfg.seed,
                 policy_kwargs=policy_kwargs(train_cfg))
     pol = model.policy
-    if icfg.init_from:
+    if is_onnx_spec(icfg.init_from):
+        load_onnx_actor(pol, icfg.init_from)
+    elif icfg.init_from:
         pol.load_state_dict(PPO.load(icfg.init_from, device="cpu").policy.state_dict())
     opt = torch.optim.Adam(actor_parameters(pol), lr=icfg.learning_rate)
 

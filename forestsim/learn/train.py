@@ -64,7 +64,7 @@ class TrainConfig:
     # overshoot (approx_kl ≈ 0.9)
     log_std_schedule: list[float] | None = None
     target_kl: float | None = None  # stop an update's epochs early past this KL
-    init_from: str | None = None  # start from another model's weights (e.g. a DAgger student)
+    init_from: str | None = None  # another model's weights: a .zip, or an actor P.onnx#MEMBER
     actor_freeze_steps: int = 0  # train only the critic this long, so it cannot wreck the actor
     use_sde: bool = False  # generalised state-dependent exploration (smooth, consistent noise)
     sde_sample_freq: int = -1  # resample the exploration matrix every n steps (-1: per rollout)
@@ -197,8 +197,13 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
         )
 
     if cfg.init_from and not resume:
-        src = PPO.load(cfg.init_from, device="cpu")
-        model.policy.load_state_dict(src.policy.state_dict())
+        from forestsim.learn.warmstart import is_onnx_spec, load_onnx_actor
+
+        if is_onnx_spec(cfg.init_from):  # the actor only: the critic starts afresh
+            load_onnx_actor(model.policy, cfg.init_from)
+        else:
+            src = PPO.load(cfg.init_from, device="cpu")
+            model.policy.load_state_dict(src.policy.state_dict())
         print(f"initialised from {cfg.init_from}", flush=True)
     actor_params = actor_parameters(model.policy)
     # the run folder is made once the model is built, so a bad setting leaves none behind
