@@ -71,12 +71,34 @@ class SensorConfig:
     ground_returns: bool = False  # a beam meeting the ground before a trunk returns the ground
     altitude_m: float = 2.0  # the LiDAR's height above the ground (held over the terrain)
     tilt_from_acceleration: bool = False  # the scan plane tilts by atan(a/g) with the airframe
+    # The A2's returns (off: every geometric hit within range returns, quality not modelled).
+    # On: a hit returns with probability p_range(d)·p_width(w) (ground: p_range(d)·p_ground(d)),
+    # a reported range below range_min_m is 0, and each sample carries a quality (0..255).
+    return_model: bool = False
+    return_range_full_m: float = 8.0  # p_range = 1 up to here, then linear down to ...
+    return_prob_at_max: float = 0.5  # ... this at range_max_m
+    return_width_full_deg: float = 1.0  # p_width = min(1, w / this), w = 2·asin(r/(d+r)) in °
+    return_ground_full_m: float = 4.0  # p_ground = min(1, this / d): grazing incidence
 
     def __post_init__(self) -> None:
         if not (isinstance(self.altitude_m, (int, float)) and math.isfinite(self.altitude_m)
                 and self.altitude_m > 0):
             raise ValueError(f"sensor.altitude_m must be a finite number > 0, "
                              f"not {self.altitude_m!r}")
+        if not isinstance(self.return_model, bool):
+            raise ValueError(f"sensor.return_model must be true or false, "
+                             f"not {self.return_model!r}")
+        for name, bounds, fits in (("return_range_full_m", "≥ 0", lambda v: v >= 0),
+                                   ("return_prob_at_max", "in [0, 1]", lambda v: 0 <= v <= 1),
+                                   ("return_width_full_deg", "≥ 0", lambda v: v >= 0),
+                                   ("return_ground_full_m", "> 0", lambda v: v > 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+                    or not fits(v):
+                raise ValueError(f"sensor.{name} must be a finite number {bounds}, not {v!r}")
+            if not self.return_model and v != getattr(SensorConfig, name):
+                raise ValueError(f"sensor.{name} acts only with the return model: "
+                                 "set sensor.return_model=true")
 
 
 @dataclass(frozen=True)
@@ -134,7 +156,8 @@ class EstimateConfig:
     input's alone) — a steady command ``c`` settles at truth ``c − b − g`` (command frame)
     while the input reads ``c``. Otherwise physics flies the command, whatever the input says.
     Per-episode values come from the episode's own seed, per-step noise is counter-based:
-    a world flies the same alone or in any batch. Presets: :func:`px4_estimate`."""
+    a world flies the same alone or in any batch. Presets: :func:`px4_estimate`,
+    :data:`OTHER_ESTIMATES` (``vio``, ``gps``)."""
 
     velocity_bias_std_m_s: float = 0.0  # per-episode constant velocity error, N(0, std) per axis
     # noise per axis of the velocity error: white per decision, or (velocity_error_tau_s > 0)
@@ -295,6 +318,22 @@ PX4_ESTIMATE = {
 }
 
 
+# Other position sources, assumed from their datasheets and typical EKF tuning (not fitted):
+OTHER_ESTIMATES = {
+    # visual-inertial odometry (Intel RealSense T265, the paper's drone): low velocity noise
+    # with a short correlation, ~20 ms latency, no absolute heading: a slow drift
+    "vio": EstimateConfig(velocity_bias_std_m_s=0.02, velocity_noise_std_m_s=0.03,
+                          velocity_error_tau_s=0.5, velocity_delay_s=0.02,
+                          heading_error_std_deg=0.5, heading_drift_deg_per_sqrt_s=0.1,
+                          flown=True),
+    # a GPS-aided EKF: ~0.1 m/s velocity noise correlated over ~1.5 s (the receiver's
+    # filter), ~160 ms latency, a few degrees of heading error from the magnetometer
+    "gps": EstimateConfig(velocity_bias_std_m_s=0.05, velocity_noise_std_m_s=0.1,
+                          velocity_error_tau_s=1.5, velocity_delay_s=0.16,
+                          heading_error_std_deg=3.0, flown=True),
+}
+
+
 def px4_estimate(matched: bool = True) -> EstimateConfig:
     """PX4's state-estimate errors as measured (see :data:`PX4_ESTIMATE`): ``matched`` =
     EKF2 noise parameters matched to the simulator, else stock EKF2."""
@@ -303,11 +342,12 @@ def px4_estimate(matched: bool = True) -> EstimateConfig:
 
 def estimate_from_dict(d: dict[str, Any] | None) -> EstimateConfig:
     """The ``estimate`` section of a world dict. ``"preset": "px4_matched"`` (or
-    ``"px4_stock"``) starts from :func:`px4_estimate`; the section's other keys override it —
-    so ``--world estimate.preset=px4_stock`` reaches the CLI's world overrides."""
+    ``"px4_stock"``, ``"vio"``, ``"gps"``) starts from :data:`PX4_ESTIMATE` or
+    :data:`OTHER_ESTIMATES`; the section's other keys override it — so
+    ``--world estimate.preset=px4_stock`` reaches the CLI's world overrides."""
     vals = dict(d or {})
     preset = vals.pop("preset", None)
-    presets = {f"px4_{k}": v for k, v in PX4_ESTIMATE.items()}
+    presets = {**{f"px4_{k}": v for k, v in PX4_ESTIMATE.items()}, **OTHER_ESTIMATES}
     if preset is not None and preset not in presets:
         raise ValueError(f"unknown estimate.preset {preset!r} (known: {sorted(presets)})")
     base = presets[preset] if preset is not None else EstimateConfig()

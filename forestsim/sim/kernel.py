@@ -54,6 +54,11 @@ DRAWS_PER_SAMPLE = 1
 # direction, the undulation's direction and phase): below every revolution's
 # (``first_draw`` ≥ 0), so turning the terrain on changes no other draw
 TERRAIN_DRAW = -1
+# The return model's draws (one per sample, drawn only where a return is uncertain): from
+# this counter on, far above every revolution's, so turning it on changes no other draw
+RETURN_DRAW = 1 << 62
+GROUND_HIT = -1.0  # the hit radius of a beam that met the ground
+QUALITY_MAX = 252  # the RPLIDAR's 6-bit quality on the SDK's 0..255 scale (63 << 2)
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -103,6 +108,12 @@ class Params(NamedTuple):
     altitude: float  # the LiDAR's height above the ground, m
     tilt: bool  # the scan plane tilts with the latest physics step's acceleration
     undulation: float  # amplitude of the ground's sinusoid, m (0: a plane)
+    return_model: bool  # hits return by chance, min range, quality (SensorConfig.return_*)
+    range_min: float
+    ret_full: float  # return_range_full_m
+    ret_at_max: float  # return_prob_at_max
+    ret_width_deg: float  # return_width_full_deg
+    ret_ground_full: float  # return_ground_full_m
 
 
 class State(NamedTuple):
@@ -136,6 +147,7 @@ class State(NamedTuple):
     accel: np.ndarray  # (n, 2) the acceleration the latest physics step applied
     terrain_grad: np.ndarray  # (n, 2) the ground's rise per metre along x and y
     terrain_wave: np.ndarray  # (n, 3) the sinusoid's wave vector (rad/m along x, y), phase
+    rev_quality: np.ndarray  # (n, M) uint8, the latest revolution's quality (return model)
 
 
 class Estimate(NamedTuple):
@@ -494,10 +506,12 @@ def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
     # nominal sample j sits at body mount + sign·(phase + j·res); true angles stray at most
     # jitter/2 from it
     margin = 0.5 * p.jitter_deg / p.res_deg + 1e-9
+    hit_r = np.empty(M if p.return_model else 0)  # the radius each beam hit (return model)
     _cast_world(midx, midy, move, ox, oy, p.per_rev_timing, ux, uy, mount_true, phase,
                 p.sign, p.res_deg, margin, cand_xy[0], cand_xy[1], cand_r, n, p.range_max,
-                exact_out)
+                exact_out, hit_r)
     if p.ground:
+        trunk = exact_out.copy() if p.return_model else exact_out
         # the ground's rise towards a beam per metre: the terrain's, plus the descent of
         # the plane tilted by the airframe (tan(tilt) = a / g along the acceleration)
         kx, ky = s.terrain_grad[i, 0], s.terrain_grad[i, 1]
@@ -510,7 +524,65 @@ def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
                               ux, uy, p.range_max, exact_out)
         else:
             _ground_hits(p.altitude, kx, ky, ux, uy, p.range_max, exact_out)
-    return cand_xy, cand_r, n, ux, uy, ox, oy, midx, midy, move, z
+        if p.return_model:
+            for j in range(M):
+                if exact_out[j] < trunk[j]:
+                    hit_r[j] = GROUND_HIT
+    return cand_xy, cand_r, n, ux, uy, ox, oy, midx, midy, move, z, hit_r
+
+
+@_jit
+def return_probability(p: Params, d: float, r: float) -> float:
+    """The chance that a beam whose exact range is ``d`` (finite, ≤ range_max) returns from a
+    circle of radius ``r`` (:data:`GROUND_HIT`: the ground): p_range(d)·p_width(w), or
+    p_range(d)·p_ground(d) for the ground (SensorConfig.return_*)."""
+    pr = 1.0
+    if d > p.ret_full:
+        pr = 1.0 - (1.0 - p.ret_at_max) * (d - p.ret_full) / (p.range_max - p.ret_full)
+    if r == GROUND_HIT:
+        return pr * min(1.0, p.ret_ground_full / d)
+    if p.ret_width_deg > 0.0:
+        # the circle's angular width seen from its centre's distance on a central hit, d + r
+        w = 2.0 * math.asin(r / (d + r)) * (180.0 / math.pi)
+        return pr * min(1.0, w / p.ret_width_deg)
+    return pr
+
+
+@_jit
+def return_quality(p: Params, d: float, prob: float) -> int:
+    """The quality reported for a return at exact range ``d`` of probability ``prob``:
+    the 6-bit strength 63·prob·(1 − d / (2·range_max)), at least 1, on the SDK's scale."""
+    q = round(63.0 * prob * (1.0 - 0.5 * d / p.range_max))
+    return 4 * min(max(q, 1), 63)
+
+
+@_jit
+def _returns(p: Params, key: np.uint64, rev_index: int, dist: np.ndarray, hit_r: np.ndarray,
+             qual: np.ndarray) -> None:
+    """The return model on exact ranges: a beam that does not return becomes ``inf`` (no
+    hit), one that does gets its quality → ``qual``."""
+    c = RETURN_DRAW + rev_index * p.samples
+    for j in range(dist.shape[0]):
+        d = dist[j]
+        if not math.isfinite(d):
+            qual[j] = 0
+            continue
+        prob = return_probability(p, d, hit_r[j])
+        if prob < 1.0 and uniform(key, c + j) >= prob:
+            dist[j] = np.inf
+            qual[j] = 0
+        else:
+            qual[j] = return_quality(p, d, prob)
+
+
+@_jit
+def _min_range(p: Params, dist: np.ndarray, qual: np.ndarray) -> None:
+    """The A2 reports 0 (and quality 0) below its minimum range."""
+    for j in range(dist.shape[0]):
+        if dist[j] < p.range_min:
+            dist[j] = 0.0
+        if dist[j] == 0.0:
+            qual[j] = 0
 
 
 @_jit
@@ -519,13 +591,18 @@ def scan_world(i: int, p: Params, s: State) -> None:
     list and write the revolution (reported CW angles, metres, 0 = invalid) to
     ``s.rev_angle_cw[i]`` / ``s.rev_dist[i]``. (Small functions on purpose: LLVM
     optimised one big body markedly worse — 2.5× slower, measured.)"""
-    c0 = first_draw(p, s.rev_count[i])
+    rev_index = s.rev_count[i]
+    c0 = first_draw(p, rev_index)
     s.rev_count[i] += 1
     geometry = _revolution(i, p, s, c0, s.rev_angle_cw[i], s.rev_dist[i])
     cand_xy, cand_r, n = geometry[0], geometry[1], geometry[2]
     sps = p.sps
     _keep_near_trees(i, s, s.hist[i, sps, 0], s.hist[i, sps, 1], cand_xy, cand_r, n)
+    if p.return_model:
+        _returns(p, s.noise_key[i], rev_index, s.rev_dist[i], geometry[11], s.rev_quality[i])
     _sensor_ranges(p, geometry[10], s.rev_dist[i])
+    if p.return_model:
+        _min_range(p, s.rev_dist[i], s.rev_quality[i])
 
 
 @_jit
@@ -537,8 +614,8 @@ def exact_revolution(i: int, p: Params, s: State, rev_index: int):
     angle = np.empty(M)
     exact = np.empty(M)
     c0 = first_draw(p, rev_index)
-    cand_xy, cand_r, n, ux, uy, ox, oy, mx, my, move, _ = _revolution(i, p, s, c0, angle,
-                                                                      exact)
+    cand_xy, cand_r, n, ux, uy, ox, oy, mx, my, move, _, _ = _revolution(i, p, s, c0, angle,
+                                                                         exact)
     return angle, exact, ux, uy, ox, oy, mx, my, move, cand_xy[:, :n].T.copy(), cand_r[:n].copy()
 
 

@@ -176,13 +176,37 @@ _hit_beams = (_numba.njit(cache=True, nogil=True)(_hit_beams_py)
               if _numba is not None else None)
 
 
+def _hit_beams_r_py(j0, j1, cx, cy, rr, r, use_origins, mx, my, ox, oy, ux, uy, out,
+                    hit_r):  # pragma: no cover - compiled
+    """:func:`_hit_beams` that also keeps the radius ``r`` of the nearest circle hit per
+    beam in ``hit_r`` (a separate loop, so the plain cast keeps its vectorised one)."""
+    for j in range(j0, j1):
+        wx = cx - (ox[j] if use_origins else mx)
+        wy = cy - (oy[j] if use_origins else my)
+        b = wx * ux[j] + wy * uy[j]
+        qq = wx * wx + wy * wy - rr
+        disc = b * b - qq
+        t = b - np.sqrt(max(disc, 0.0))
+        hit = (disc >= 0.0) & ((t >= 0.0) | (qq < 0.0))
+        t = max(t, 0.0) if hit else np.inf
+        if t < out[j]:
+            out[j] = t
+            hit_r[j] = r
+
+
+_hit_beams_r = (_numba.njit(cache=True, nogil=True)(_hit_beams_r_py)
+                if _numba is not None else None)
+
+
 def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_deg, sign,
-                   res_deg, margin, tx, ty, tr, n_trees, range_max, out):  # pragma: no cover
+                   res_deg, margin, tx, ty, tr, n_trees, range_max, out,
+                   hit_r):  # pragma: no cover
     """One world: ``n_trees`` trees (centres ``tx``, ``ty``, radii ``tr``) against its
     ``M`` samples (unit vectors ``ux``/``uy``, origins ``ox``/``oy`` when ``use_origins``
     else the point ``mx, my``). Writes ranges into ``out`` (M,), ``inf`` where nothing
-    within ``range_max`` is hit. Shared by :func:`cast_linear` and the simulator's
-    compiled step (forestsim.sim.kernel).
+    within ``range_max`` is hit, and — when ``hit_r`` is not empty — the radius of the
+    circle each beam hit into ``hit_r`` (M,) (0 where none). Shared by :func:`cast_linear`
+    and the simulator's compiled step (forestsim.sim.kernel).
 
     Two passes: every tree's beam interval in a branch-free loop the compiler vectorises
     (most trees are out of range, and atan2 / asin are replaced by cheap bounds), then the
@@ -218,6 +242,10 @@ def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_d
         cnt_a[k] = int(cnt) if visible else 0
     for j in range(M):
         out[j] = np.inf
+    radii = hit_r.shape[0] > 0
+    if radii:
+        for j in range(M):
+            hit_r[j] = 0.0
     for k in range(n_trees):
         cnt = cnt_a[k]
         if cnt <= 0:
@@ -232,6 +260,13 @@ def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_d
         while lo >= M:
             lo -= M
         end = min(lo + cnt, M)
+        if radii:
+            _hit_beams_r(lo, end, cx, cy, rr, tr[k], use_origins, mx, my, ox, oy, ux, uy, out,
+                         hit_r)
+            if lo + cnt > M:
+                _hit_beams_r(0, lo + cnt - M, cx, cy, rr, tr[k], use_origins, mx, my, ox, oy,
+                             ux, uy, out, hit_r)
+            continue
         _hit_beams(lo, end, cx, cy, rr, dx, dy, use_origins, ox, oy, ux, uy, out)
         if lo + cnt > M:
             _hit_beams(0, lo + cnt - M, cx, cy, rr, dx, dy, use_origins, ox, oy, ux, uy, out)
@@ -260,7 +295,7 @@ def _cast_linear_py(mid, move, origins, use_origins, angles, mount_deg, phase_de
                 oy[j] = origins[s, j, 1]
         _cast_world(mid[s, 0], mid[s, 1], move[s], ox, oy, use_origins, ux, uy, mount_deg[s],
                     phase_deg[s], sign, res_deg, margin, txy[s, :, 0], txy[s, :, 1], tr[s],
-                    tr.shape[1], range_max, out[s])
+                    tr.shape[1], range_max, out[s], np.empty(0))
 
 
 _cast_linear = (_numba.njit(cache=True, nogil=True)(_cast_linear_py)

@@ -49,6 +49,9 @@ class Revolution:
 
     angle_cw_deg: np.ndarray  # (S, M) reported angles
     distance_m: np.ndarray  # (S, M), 0 = invalid
+    # (S, M) uint8 on the RPLIDAR SDK's 0..255 scale, 0 = no return; None without
+    # sensor.return_model
+    quality: np.ndarray | None = None
 
 
 class BatchWorld:
@@ -100,6 +103,7 @@ class BatchWorld:
         self.accel = np.zeros((n, 2))  # the latest physics step's acceleration (the tilt)
         self.terrain_grad = np.zeros((n, 2))  # the ground's rise per metre along x, y
         self.terrain_wave = np.zeros((n, 3))  # the sinusoid's wave vector (rad/m), phase
+        self._rev_quality = np.zeros((n, M), dtype=np.uint8)  # (sensor.return_model)
         # the flight controller's estimate errors (WorldConfig.estimate), per world
         self.heading_err_deg = np.zeros(n)  # estimated − true heading (CCW)
         self.vel_bias = np.zeros((n, 2))
@@ -148,6 +152,10 @@ class BatchWorld:
             ground=bool(s.ground_returns), altitude=float(s.altitude_m),
             tilt=bool(s.tilt_from_acceleration),
             undulation=float(cfg.forest.terrain_undulation_m),
+            return_model=bool(s.return_model), range_min=float(s.range_min_m),
+            ret_full=float(s.return_range_full_m), ret_at_max=float(s.return_prob_at_max),
+            ret_width_deg=float(s.return_width_full_deg),
+            ret_ground_full=float(s.return_ground_full_m),
         )
 
     # the arrays the compiled kernel reads and writes in place (State's fields, in order)
@@ -156,7 +164,7 @@ class BatchWorld:
                       "delay_steps", "near_xy", "near_r", "tree_xy", "tree_r", "mount_err_deg",
                       "noise_key", "rev_count", "_rev_angle", "_rev_dist", "_ray_cos",
                       "_ray_sin", "accel", "terrain_grad",
-                      "terrain_wave")
+                      "terrain_wave", "_rev_quality")
     # ... and those of its Estimate (after its scalars), when the estimate errors are on
     _ESTIMATE_ARRAYS = ("heading_err_deg", "vel_bias", "vel_meas", "vel_hist", "est_key",
                         "vel_err")
@@ -269,7 +277,8 @@ class BatchWorld:
 
     def _perceive(self, idx: np.ndarray) -> None:
         """The revolutions just taken by worlds ``idx`` → their observations (flightd code)."""
-        rev = Revolution(self._rev_angle[idx], self._rev_dist[idx])
+        rev = Revolution(self._rev_angle[idx], self._rev_dist[idx],
+                         self._rev_quality[idx] if self.cfg.sensor.return_model else None)
         self.last_rev = rev
         self.last_rev_idx = idx
         self.obs[idx] = scan_to_observation(rev.angle_cw_deg, rev.distance_m, self.perception)
