@@ -113,6 +113,7 @@ class Params(NamedTuple):
     ret_full: float  # return_range_full_m
     ret_at_max: float  # return_prob_at_max
     ret_width_deg: float  # return_width_full_deg
+    ret_width_sin: float  # sin(return_width_full_deg / 2): a target narrower returns less
     ret_ground_full: float  # return_ground_full_m
 
 
@@ -541,10 +542,11 @@ def return_probability(p: Params, d: float, r: float) -> float:
         pr = 1.0 - (1.0 - p.ret_at_max) * (d - p.ret_full) / (p.range_max - p.ret_full)
     if r == GROUND_HIT:
         return pr * min(1.0, p.ret_ground_full / d)
-    if p.ret_width_deg > 0.0:
-        # the circle's angular width seen from its centre's distance on a central hit, d + r
-        w = 2.0 * math.asin(r / (d + r)) * (180.0 / math.pi)
-        return pr * min(1.0, w / p.ret_width_deg)
+    # the circle's angular width seen from its centre's distance on a central hit, d + r;
+    # wider than return_width_full_deg (most trunks) needs no arcsine
+    x = r / (d + r)
+    if x < p.ret_width_sin:
+        return pr * 2.0 * math.asin(x) * (180.0 / math.pi) / p.ret_width_deg
     return pr
 
 

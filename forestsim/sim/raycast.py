@@ -176,22 +176,31 @@ _hit_beams = (_numba.njit(cache=True, nogil=True)(_hit_beams_py)
               if _numba is not None else None)
 
 
-def _hit_beams_r_py(j0, j1, cx, cy, rr, r, use_origins, mx, my, ox, oy, ux, uy, out,
+def _hit_beams_r_py(j0, j1, cx, cy, rr, r, dx, dy, use_origins, ox, oy, ux, uy, out,
                     hit_r):  # pragma: no cover - compiled
     """:func:`_hit_beams` that also keeps the radius ``r`` of the nearest circle hit per
-    beam in ``hit_r`` (a separate loop, so the plain cast keeps its vectorised one)."""
-    for j in range(j0, j1):
-        wx = cx - (ox[j] if use_origins else mx)
-        wy = cy - (oy[j] if use_origins else my)
-        b = wx * ux[j] + wy * uy[j]
-        qq = wx * wx + wy * wy - rr
-        disc = b * b - qq
-        t = b - np.sqrt(max(disc, 0.0))
-        hit = (disc >= 0.0) & ((t >= 0.0) | (qq < 0.0))
-        t = max(t, 0.0) if hit else np.inf
-        if t < out[j]:
-            out[j] = t
-            hit_r[j] = r
+    beam in ``hit_r`` (a separate loop, so the plain cast keeps its own)."""
+    if use_origins:
+        for j in range(j0, j1):
+            wx, wy = cx - ox[j], cy - oy[j]
+            b = wx * ux[j] + wy * uy[j]
+            qq = wx * wx + wy * wy - rr
+            disc = b * b - qq
+            t = b - np.sqrt(max(disc, 0.0))
+            hit = (disc >= 0.0) & ((t >= 0.0) | (qq < 0.0))
+            if hit and t < out[j]:
+                out[j] = max(t, 0.0)
+                hit_r[j] = r
+    else:
+        qq = dx * dx + dy * dy - rr
+        for j in range(j0, j1):
+            b = dx * ux[j] + dy * uy[j]
+            disc = b * b - qq
+            t = b - np.sqrt(max(disc, 0.0))
+            hit = (disc >= 0.0) & ((t >= 0.0) | (qq < 0.0))
+            if hit and t < out[j]:
+                out[j] = max(t, 0.0)
+                hit_r[j] = r
 
 
 _hit_beams_r = (_numba.njit(cache=True, nogil=True)(_hit_beams_r_py)
@@ -261,10 +270,10 @@ def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_d
             lo -= M
         end = min(lo + cnt, M)
         if radii:
-            _hit_beams_r(lo, end, cx, cy, rr, tr[k], use_origins, mx, my, ox, oy, ux, uy, out,
+            _hit_beams_r(lo, end, cx, cy, rr, tr[k], dx, dy, use_origins, ox, oy, ux, uy, out,
                          hit_r)
             if lo + cnt > M:
-                _hit_beams_r(0, lo + cnt - M, cx, cy, rr, tr[k], use_origins, mx, my, ox, oy,
+                _hit_beams_r(0, lo + cnt - M, cx, cy, rr, tr[k], dx, dy, use_origins, ox, oy,
                              ux, uy, out, hit_r)
             continue
         _hit_beams(lo, end, cx, cy, rr, dx, dy, use_origins, ox, oy, ux, uy, out)

@@ -155,6 +155,7 @@ class BatchWorld:
             return_model=bool(s.return_model), range_min=float(s.range_min_m),
             ret_full=float(s.return_range_full_m), ret_at_max=float(s.return_prob_at_max),
             ret_width_deg=float(s.return_width_full_deg),
+            ret_width_sin=float(np.sin(np.deg2rad(s.return_width_full_deg) / 2.0)),
             ret_ground_full=float(s.return_ground_full_m),
         )
 
