@@ -131,6 +131,8 @@ def main() -> None:
         ("default sensor, action_repeat=5", base.with_(action_repeat=5)),
         ("realistic sensor, action_repeat=5",
          base.with_(sensor=vars(realistic_sensor()), action_repeat=5)),
+        ("+ A2 return model, action_repeat=5", base.with_(
+            sensor={**vars(realistic_sensor()), "return_model": True}, action_repeat=5)),
     ]
     import numba
 
