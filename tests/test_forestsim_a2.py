@@ -227,18 +227,23 @@ def test_the_return_model_shifts_no_other_draw():
 
 
 def test_a_world_returns_the_same_alone_and_in_a_batch():
+    """... and in a batch spread over numba's threads."""
     cfg = GROUND.with_(sensor={"return_model": True})
     w1, w5 = BatchWorld(cfg, 1), BatchWorld(cfg, 5)
+    wt = BatchWorld(cfg, 5, threads=True)
     w1.reset_env(0, 3)
     w5.reset_envs(np.arange(5), [10, 11, 3, 12, 13])
+    wt.reset_envs(np.arange(5), [13, 12, 11, 10, 3])
     rng = np.random.default_rng(2)
     dropped = 0
     for _ in range(40):
         a = rng.uniform(-1, 1, (5, 2)) + np.array([0.8, 0.0])
         w1.step(a[2:3])
         w5.step(a)
-        np.testing.assert_array_equal(w1._rev_dist[0], w5._rev_dist[2])
-        np.testing.assert_array_equal(w1._rev_quality[0], w5._rev_quality[2])
+        wt.step(np.concatenate([a[[4, 3, 1, 0]], a[2:3]]))
+        for w, i in ((w5, 2), (wt, 4)):
+            np.testing.assert_array_equal(w1._rev_dist[0], w._rev_dist[i])
+            np.testing.assert_array_equal(w1._rev_quality[0], w._rev_quality[i])
         q = w1._rev_quality[0]
         assert ((q > 0) == (w1._rev_dist[0] > 0)).all()
         dropped += int(((q > 0) & (q < 4 * 63)).sum())
