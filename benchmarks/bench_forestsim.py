@@ -145,7 +145,7 @@ def main() -> None:
     if args.preset != "paper":
         from forestsim.presets import apply_preset, load_preset
 
-        real = configs[-1][1].to_dict()
+        real = configs[3][1].to_dict()  # the realistic sensor, action_repeat=5
         configs.append((f"realistic + {args.preset}, repeat=5"[:36],
                         WorldConfig.from_dict(apply_preset(real, load_preset(args.preset)))))
     if args.only_preset:
@@ -168,7 +168,7 @@ def main() -> None:
                     line += f"   {tps:12,.0f} {tps / ORIGINAL_STEPS_PER_S:7.1f}"
                 print(line, flush=True)
     print()
-    for name, cfg in configs[:2] + configs[4:]:
+    for name, cfg in configs[:2] + configs[5:]:
         t = reset_times_ms(cfg)
         med = statistics.median(t)
         print(f"reset ({name.split(',')[0]}): median {med:.2f} ms, min {min(t):.2f}, "
