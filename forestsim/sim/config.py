@@ -52,6 +52,55 @@ class ForestConfig:
     terrain_grade: float = 0.0  # ground rise per metre along a per-episode random direction
     terrain_undulation_m: float = 0.0  # amplitude of a sinusoid along another random direction
     terrain_wavelength_m: float = 20.0  # ... its wavelength (random phase per episode)
+    # Obstacle shapes at the LiDAR's height, each off by default: every obstacle is a set of
+    # circles (kind 0 trunk, 1 branch, 2 shrub), so the ray cast and collision are unchanged.
+    trunk_irregularity: float = 0.0  # outline within ±this × radius: lobed, elongated; 0 circle
+    trunk_lean_deg: float = 0.0  # max lean from vertical: section offset altitude·tan(lean)
+    cluster_prob: float = 0.0  # a trunk is 2–3 stems from one spot, inside its footprint
+    branch_prob: float = 0.0  # a trunk has one low branch in the scan plane
+    branch_length_m: tuple[float, float] = (0.3, 1.2)  # from the bark, uniform
+    branch_radius_m: tuple[float, float] = (0.01, 0.03)  # uniform per branch
+    shrubs_per_cell: tuple[int, int] = (0, 0)  # inclusive range, drawn per cell
+    shrub_radius_m: tuple[float, float] = (0.3, 1.0)  # the disc its twigs are scattered over
+    shrub_density_per_m2: float = 6.0  # twigs crossing the scan plane per m² of shrub
+    twig_radius_m: tuple[float, float] = (0.01, 0.03)  # uniform per twig
+
+    def __post_init__(self) -> None:
+        def number(name: str, lo: float, hi: float) -> None:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) \
+                    or not math.isfinite(v) or not lo <= v <= hi:
+                raise ValueError(f"forest.{name} must be a finite number in [{lo:g}, {hi:g}], "
+                                 f"not {v!r}")
+
+        def span(name: str, integer: bool = False) -> None:
+            v = getattr(self, name)
+            kind = int if integer else (int, float)
+            ok = isinstance(v, (tuple, list)) and len(v) == 2 and all(
+                isinstance(x, kind) and not isinstance(x, bool) and math.isfinite(x)
+                for x in v) and (v[0] >= 0 if integer else v[0] > 0) and v[0] <= v[1]
+            if not ok:
+                raise ValueError(f"forest.{name} must be a pair low ≤ high of "
+                                 f"{'integers ≥ 0' if integer else 'numbers > 0'}, not {v!r}")
+
+        number("trunk_irregularity", 0.0, 0.5)
+        number("trunk_lean_deg", 0.0, 45.0)
+        number("cluster_prob", 0.0, 1.0)
+        number("branch_prob", 0.0, 1.0)
+        number("shrub_density_per_m2", 0.1, 100.0)
+        for name in ("branch_length_m", "branch_radius_m", "shrub_radius_m", "twig_radius_m"):
+            span(name)
+        span("shrubs_per_cell", integer=True)
+        if self.branch_length_m[0] < 2 * self.branch_radius_m[1]:
+            raise ValueError(f"forest.branch_length_m must start at ≥ 2 × "
+                             f"forest.branch_radius_m's high end ({2 * self.branch_radius_m[1]:g} "
+                             f"m), not {self.branch_length_m[0]!r}")
+
+    @property
+    def shaped(self) -> bool:
+        """Whether any obstacle-shape switch is on (off: every obstacle is one circle)."""
+        return (self.trunk_irregularity > 0 or self.trunk_lean_deg > 0 or self.cluster_prob > 0
+                or self.branch_prob > 0 or self.shrubs_per_cell[1] > 0)
 
 
 @dataclass(frozen=True)

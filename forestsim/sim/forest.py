@@ -67,15 +67,24 @@ class GridSpec:
         return ix, iy
 
 
+TRUNK, BRANCH, SHRUB = 0, 1, 2  # the kind of an obstacle circle (Forest.kind)
+
+
 @dataclass
 class Forest:
-    """One world's trees, bucketed per cell and padded to ``max_per_cell``."""
+    """One world's obstacle circles, bucketed per cell (by each circle's own centre) and
+    padded to ``T`` slots: the trees per cell, or more when the obstacle shapes are on."""
 
     grid: GridSpec
     xy: np.ndarray  # (n_cells, T, 2), cell index = ix * ny + iy
     r: np.ndarray  # (n_cells, T)
-    count: np.ndarray  # (n_cells,) trees actually placed
+    count: np.ndarray  # (n_cells,) trees actually placed (their bases)
     trees_per_cell: int  # the count drawn for this episode
+    kind: np.ndarray | None = None  # (n_cells, T) int8 TRUNK / BRANCH / SHRUB; None: trunks
+
+    def __post_init__(self) -> None:
+        if self.kind is None:
+            self.kind = np.zeros(self.r.shape, dtype=np.int8)
 
     def flat(self) -> tuple[np.ndarray, np.ndarray]:
         m = self.r > 0
@@ -178,7 +187,8 @@ def generate_forest_reference(cfg: WorldConfig, rng: np.random.Generator) -> For
         placed_xy = np.concatenate([placed_xy, np.stack([cx[cell_ids, slots],
                                                          cy[cell_ids, slots]], axis=1)])
         placed_r = np.concatenate([placed_r, cr[cell_ids, slots]])
-    return Forest(grid=grid, xy=xy, r=r, count=count, trees_per_cell=target)
+    return shape_forest(cfg, Forest(grid=grid, xy=xy, r=r, count=count,
+                                    trees_per_cell=target), rng)
 
 
 # --------------------------------------------------------------------------------------
@@ -305,4 +315,213 @@ def generate_forest(cfg: WorldConfig, rng: np.random.Generator) -> Forest:
     stop_early = areach * (1.0 + 1e-6) + 1e-9 < s
     _place(u, grid.nx, grid.ny, grid.x0, grid.y0, s, r0, dr, gap, float(fc.clear_zone_m),
            areach, target, stop_early, xy, r, count)
-    return Forest(grid=grid, xy=xy, r=r, count=count, trees_per_cell=target)
+    return shape_forest(cfg, Forest(grid=grid, xy=xy, r=r, count=count,
+                                    trees_per_cell=target), rng)
+
+
+# --------------------------------------------------------------------------------------
+# Obstacle shapes (ForestConfig.trunk_irregularity … shrubs_per_cell). The trunks are
+# placed as above; each switch then draws from a stream of its own (seeded from one draw
+# the forest's rng makes after its placement draws), per trunk in placement order, so a
+# switch turned on changes neither the trunks nor another switch's draws.
+STREAMS = ("irregularity", "lean", "cluster", "branch", "shrubs")
+DRAW_WIDTH = {"irregularity": 8, "lean": 2, "cluster": 5, "branch": 4}  # uniforms per trunk
+LOBE = 0.6  # lobe radius of an irregular trunk, × its nominal radius
+CHAIN_STEP = 1.9  # centre spacing of a branch's circles, × their radius: they overlap
+SHRUB_TRIES = 16  # candidate spots per shrub; a shrub that fits in none is left out
+
+
+def trunk_circles(fc, height_m: float, base_xy: np.ndarray, base_r: np.ndarray,
+                  draws: dict[str, np.ndarray]):
+    """The circles of trunks with bases ``base_xy`` (n, 2), nominal radii ``base_r`` (n,)
+    in the scan plane ``height_m`` above their bases, from the switches' uniforms ``draws``
+    (name → (n, DRAW_WIDTH[name]); a switch that is off needs none). Returns
+    ``(xy (m, 2), r (m,), kind (m,), section_xy (n, 2))``: the leaned cross-sections' centres
+    last. Every circle stays within ``base_r·(1 + trunk_irregularity)`` of its section
+    centre, except the branches."""
+    n = len(base_r)
+    irr = float(fc.trunk_irregularity)
+    ext = base_r * (1.0 + irr)
+    centre = base_xy.astype(float).copy()
+    if fc.trunk_lean_deg > 0:
+        u = draws["lean"]
+        off = height_m * np.tan(np.deg2rad(fc.trunk_lean_deg * u[:, 0]))
+        off = off[:, None] * np.stack([np.cos(2 * np.pi * u[:, 1]),
+                                       np.sin(2 * np.pi * u[:, 1])], axis=1)
+        # a section leaning into the start's clear zone leans the other way (or stands)
+        ok = [np.hypot(*(base_xy + k * off).T) - ext >= fc.clear_zone_m for k in (1, -1)]
+        sign = np.where(ok[0], 1.0, np.where(ok[1], -1.0, 0.0))
+        centre = base_xy + sign[:, None] * off
+    # five circle slots per trunk (radius 0: none); slot 0 carries the branch
+    cx = np.repeat(centre[:, :1], 5, axis=1)
+    cy = np.repeat(centre[:, 1:], 5, axis=1)
+    cr = np.zeros((n, 5))
+    cr[:, 0] = base_r * (1.0 - irr)
+    if irr > 0:
+        u = draws["irregularity"]
+        th = 2 * np.pi * u[:, 0]
+        side = np.floor(3 * u[:, 3]).clip(0, 2)
+        ang = np.stack([th, th + np.pi, th + np.pi / 2 + (u[:, 4] - 0.5) * np.pi / 3,
+                        th - np.pi / 2 + (u[:, 5] - 0.5) * np.pi / 3], axis=1)
+        # elongated along th (both ends out to r(1 + irr·e), e ∈ [0.5, 1]), narrower across
+        reach = base_r[:, None] * np.stack([1 + irr * (0.5 + 0.5 * u[:, 1]),
+                                            1 + irr * (0.5 + 0.5 * u[:, 2]),
+                                            1 - irr * u[:, 6], 1 - irr * u[:, 7]], axis=1)
+        lr = np.minimum(LOBE * base_r[:, None], reach)
+        lr[:, 2] *= side >= 1
+        lr[:, 3] *= side >= 2
+        cx[:, 1:] += (reach - lr) * np.cos(ang)
+        cy[:, 1:] += (reach - lr) * np.sin(ang)
+        cr[:, 1:] = lr
+    if fc.cluster_prob > 0:
+        u = draws["cluster"]
+        on = u[:, 0] < fc.cluster_prob
+        stems = 2 + (u[:, 1] >= 0.5)
+        e = base_r * (0.85 + 0.15 * u[:, 2])  # the stems' outer extent
+        gap = np.minimum(0.05 * u[:, 3], 0.2 * e)  # touching to 5 cm apart
+        sn = np.sin(np.pi / stems)
+        rs = (2 * e * sn - gap) / (2 * sn + 2)  # neighbours' centres 2·rs + gap apart
+        ang = 2 * np.pi * u[:, 4:5] + 2 * np.pi * np.arange(3)[None, :] / stems[:, None]
+        sx = centre[:, :1] + (e - rs)[:, None] * np.cos(ang)
+        sy = centre[:, 1:] + (e - rs)[:, None] * np.sin(ang)
+        sr = np.where(np.arange(3)[None, :] < stems[:, None], rs[:, None], 0.0)
+        cx[on] = np.concatenate([sx, np.repeat(centre[:, :1], 2, axis=1)], axis=1)[on]
+        cy[on] = np.concatenate([sy, np.repeat(centre[:, 1:], 2, axis=1)], axis=1)[on]
+        cr[on] = np.concatenate([sr, np.zeros((n, 2))], axis=1)[on]
+    keep = cr > 0
+    xy = np.stack([cx[keep], cy[keep]], axis=1)
+    r = cr[keep]
+    kind = np.full(len(r), TRUNK, dtype=np.int8)
+    if fc.branch_prob > 0:
+        u = draws["branch"]
+        on = u[:, 0] < fc.branch_prob
+        lo, hi = fc.branch_length_m
+        length = (lo + u[:, 1] * (hi - lo))[on]
+        lo, hi = fc.branch_radius_m
+        rb = (lo + u[:, 2] * (hi - lo))[on]
+        d = 2 * np.pi * u[on, 3]
+        k = np.ceil(np.maximum(length - 2 * rb, 0.0) / (CHAIN_STEP * rb)).astype(np.int64) + 1
+        tree = np.repeat(np.arange(len(rb)), k)
+        first = np.repeat(np.cumsum(k) - k, k)
+        t = (np.arange(len(tree)) - first) / np.maximum(k[tree] - 1, 1)
+        # from slot 0's bark out to its bark + length, along d
+        s = cr[on, 0][tree] + rb[tree] + t * (length[tree] - 2 * rb[tree])
+        bxy = np.stack([cx[on, 0][tree] + s * np.cos(d[tree]),
+                        cy[on, 0][tree] + s * np.sin(d[tree])], axis=1)
+        xy = np.concatenate([xy, bxy])
+        r = np.concatenate([r, rb[tree]])
+        kind = np.concatenate([kind, np.full(len(tree), BRANCH, dtype=np.int8)])
+    return xy, r, kind, centre
+
+
+def _shrub_spots_py(sx, sy, outer, ok, pick):  # pragma: no cover - compiled
+    """Shrub by shrub, its first candidate spot (``ok``) clear of the shrubs placed before
+    it → ``pick`` (−1: none fits)."""
+    for j in range(sx.shape[0]):
+        for q in range(sx.shape[1]):
+            if not ok[j, q]:
+                continue
+            fits = True
+            for t in range(j):
+                if pick[t] >= 0:
+                    k = pick[t]
+                    if math.hypot(sx[j, q] - sx[t, k], sy[j, q] - sy[t, k]) \
+                            < outer[j, q] + outer[t, k]:
+                        fits = False
+                        break
+            if fits:
+                pick[j] = q
+                break
+
+
+_shrub_spots = (_numba.njit(cache=True, nogil=True)(_shrub_spots_py)
+                if _numba is not None else None)
+
+
+def shrub_circles(fc, grid: GridSpec, trunk_xy: np.ndarray, trunk_r: np.ndarray,
+                  rng: np.random.Generator):
+    """Shrubs: per cell a count drawn from ``shrubs_per_cell``, each a disc of radius drawn
+    from ``shrub_radius_m`` at a spot clear of every trunk circle, of the other shrubs and of
+    the start's clear zone, scattered with twigs — one per square of side
+    1/√``shrub_density_per_m2`` (a jittered grid), radius from ``twig_radius_m``, those inside
+    the disc. Returns ``(xy (m, 2), r (m,))``."""
+    lo, hi = fc.shrubs_per_cell
+    counts = rng.integers(lo, hi + 1, size=grid.n_cells)
+    cells = np.repeat(np.arange(grid.n_cells), counts)
+    u = rng.random((len(cells), SHRUB_TRIES, 3))
+    ix, iy = (cells // grid.ny)[:, None], (cells % grid.ny)[:, None]
+    sx = grid.x0 + (ix + u[..., 0]) * grid.cell
+    sy = grid.y0 + (iy + u[..., 1]) * grid.cell
+    rlo, rhi = fc.shrub_radius_m
+    sr = rlo + u[..., 2] * (rhi - rlo)
+    outer = sr + fc.twig_radius_m[1]
+    ok = np.hypot(sx, sy) - outer >= fc.clear_zone_m
+    if len(trunk_r):  # conservative: the nearest centre against the largest trunk circle
+        d, _ = cKDTree(trunk_xy).query(np.stack([sx.ravel(), sy.ravel()], axis=1))
+        ok &= d.reshape(sx.shape) >= outer + trunk_r.max()
+    pick = np.full(len(cells), -1, dtype=np.int64)
+    (_shrub_spots or _shrub_spots_py)(sx, sy, outer, ok, pick)
+    j = np.flatnonzero(pick >= 0)
+    if not len(j):
+        return np.zeros((0, 2)), np.zeros(0)
+    cxy = np.stack([sx[j, pick[j]], sy[j, pick[j]]], axis=1)
+    R = sr[j, pick[j]]
+    a = 1.0 / math.sqrt(fc.shrub_density_per_m2)
+    g = math.ceil(2 * rhi / a) + 1  # squares per side of the largest shrub
+    w = rng.random((len(R), g, g, 3))
+    k = np.arange(g) - 0.5 * g
+    tx = cxy[:, 0, None, None] + (k[:, None] + w[..., 0]) * a
+    ty = cxy[:, 1, None, None] + (k[None, :] + w[..., 1]) * a
+    tlo, thi = fc.twig_radius_m
+    tr = tlo + w[..., 2] * (thi - tlo)
+    inside = np.hypot(tx - cxy[:, 0, None, None], ty - cxy[:, 1, None, None]) <= R[:, None, None]
+    return np.stack([tx[inside], ty[inside]], axis=1), tr[inside]
+
+
+def shape_forest(cfg: WorldConfig, forest: Forest, rng: np.random.Generator) -> Forest:
+    """The placed trunks → the world's obstacle circles with the shape switches on
+    (``forest`` itself when they are all off: its draws and arrays untouched)."""
+    fc = cfg.forest
+    if not fc.shaped:
+        return forest
+    seed = int(rng.integers(0, 2**63))
+    streams = {name: np.random.default_rng(np.random.SeedSequence([seed, k]))
+               for k, name in enumerate(STREAMS)}
+    m = forest.r > 0
+    base_xy, base_r = forest.xy[m], forest.r[m]
+    on = {"irregularity": fc.trunk_irregularity > 0, "lean": fc.trunk_lean_deg > 0,
+          "cluster": fc.cluster_prob > 0, "branch": fc.branch_prob > 0}
+    draws = {name: streams[name].random((len(base_r), w))
+             for name, w in DRAW_WIDTH.items() if on[name]}
+    xy, r, kind, _ = trunk_circles(fc, cfg.sensor.altitude_m, base_xy, base_r, draws)
+    if fc.shrubs_per_cell[1] > 0:
+        trunk = kind == TRUNK
+        sxy, sr = shrub_circles(fc, forest.grid, xy[trunk], r[trunk], streams["shrubs"])
+        xy = np.concatenate([xy, sxy])
+        r = np.concatenate([r, sr])
+        kind = np.concatenate([kind, np.full(len(sr), SHRUB, dtype=np.int8)])
+    # nothing inside the start's clear zone (a lobe, a branch's tip, a twig)
+    clear = np.hypot(xy[:, 0], xy[:, 1]) - r >= fc.clear_zone_m
+    xy, r, kind = xy[clear], r[clear], kind[clear]
+    return bucket(forest, xy, r, kind)
+
+
+def bucket(forest: Forest, xy: np.ndarray, r: np.ndarray, kind: np.ndarray) -> Forest:
+    """Circles → ``forest``'s cells by their own centres, in order, padded to a common
+    ``T`` (at least the trees per cell, rounded up to a multiple of 16)."""
+    g = forest.grid
+    ix, iy = g.cell_of(xy[:, 0], xy[:, 1])
+    cell = ix * g.ny + iy
+    order = np.argsort(cell, kind="stable")
+    cell = cell[order]
+    per = np.bincount(cell, minlength=g.n_cells)
+    slot = np.arange(len(cell)) - np.repeat(np.cumsum(per) - per, per)
+    T = max(forest.r.shape[1], -(-int(per.max(initial=0)) // 16) * 16)
+    out_xy = np.full((g.n_cells, T, 2), PAD_XY)
+    out_r = np.zeros((g.n_cells, T))
+    out_kind = np.zeros((g.n_cells, T), dtype=np.int8)
+    out_xy[cell, slot] = xy[order]
+    out_r[cell, slot] = r[order]
+    out_kind[cell, slot] = kind[order]
+    return Forest(grid=g, xy=out_xy, r=out_r, count=forest.count,
+                  trees_per_cell=forest.trees_per_cell, kind=out_kind)

@@ -44,10 +44,14 @@ except ImportError as exc:  # pragma: no cover - numba is in the sim extra
     raise ImportError("forestsim needs numba (pip install -e '.[sim]')") from exc
 
 from flightd.control import lag_alpha
+from forestsim.sim.forest import PAD_XY
 from forestsim.sim.raycast import GRAVITY_M_S2, _cast_world, _ground_hits, _ground_wave_hits
 
 RUNNING, SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3, 4
 K_NEAR = 16  # trees kept per world for the per-step collision test
+# With the obstacle shapes on (many small circles: a branch, a shrub's twigs) the list keeps
+# the K_NEAR nearest plus every circle within Params.near_keep, up to this many
+K_NEAR_SHAPED = 256
 # One 64-bit draw per sample, split into four uniforms (see ``_sample_uniforms``)
 DRAWS_PER_SAMPLE = 1
 # The counters of the terrain's per-episode draws in the revolution stream (the grade's
@@ -103,6 +107,7 @@ class Params(NamedTuple):
     altitude: float  # the LiDAR's height above the ground, m
     tilt: bool  # the scan plane tilts with the latest physics step's acceleration
     undulation: float  # amplitude of the ground's sinusoid, m (0: a plane)
+    near_keep: float  # circles whose bark is within this of the drone stay near (−inf: none)
 
 
 class State(NamedTuple):
@@ -122,8 +127,8 @@ class State(NamedTuple):
     path30_m: np.ndarray
     tau_s: np.ndarray
     delay_steps: np.ndarray  # int64
-    near_xy: np.ndarray  # (n, K_NEAR, 2)
-    near_r: np.ndarray  # (n, K_NEAR)
+    near_xy: np.ndarray  # (n, K, 2), K = K_NEAR or K_NEAR_SHAPED
+    near_r: np.ndarray  # (n, K)
     tree_xy: np.ndarray  # (n, C, T, 2)
     tree_r: np.ndarray  # (n, C, T)
     mount_err_deg: np.ndarray
@@ -328,6 +333,8 @@ def _gather_trees(i: int, p: Params, s: State, x: float, y: float, reach: float,
             for t in range(T):
                 r = s.tree_r[i, c, t]
                 tx, ty = s.tree_xy[i, c, t, 0], s.tree_xy[i, c, t, 1]
+                if tx == PAD_XY:  # cells are filled from their first slot: the rest is padding
+                    break
                 lim = reach + r
                 if r > 0.0 and (tx - x) ** 2 + (ty - y) ** 2 < lim * lim:
                     cand_xy[0, n] = tx
@@ -338,28 +345,39 @@ def _gather_trees(i: int, p: Params, s: State, x: float, y: float, reach: float,
 
 
 @_jit
-def _keep_near_trees(i: int, s: State, x: float, y: float, cand_xy: np.ndarray,
+def _keep_near_trees(i: int, p: Params, s: State, x: float, y: float, cand_xy: np.ndarray,
                      cand_r: np.ndarray, n: int) -> None:
-    """The K_NEAR candidates with the least bark distance from ``(x, y)`` become world
-    ``i``'s near-tree list (padded with far, zero-radius trees)."""
-    best = np.full(K_NEAR, np.inf)
-    best_k = np.full(K_NEAR, -1)
+    """World ``i``'s near-tree list, sorted by bark distance from ``(x, y)``: the K_NEAR
+    nearest candidates and, up to the list's length K, every one within ``p.near_keep``
+    (padded with far, zero-radius trees). With K = K_NEAR that is the K_NEAR nearest."""
+    K = s.near_r.shape[1]
+    top = min(K, K_NEAR)
+    keep = p.near_keep
+    best = np.full(K, np.inf)
+    best_k = np.full(K, -1)
+    m = 0  # entries filled
     for k in range(n):
+        thr = best[K - 1] if m >= K else max(best[top - 1], keep)  # what gets in
         ex, ey = cand_xy[0, k] - x, cand_xy[1, k] - y
         e2 = ex * ex + ey * ey
-        worst = best[K_NEAR - 1] + cand_r[k]  # clearance < worst ⟺ distance < worst
+        worst = thr + cand_r[k]  # clearance < worst ⟺ distance < worst
         if worst <= 0.0 or e2 >= worst * worst:  # most candidates: no square root
             continue
         cl = math.sqrt(e2) - cand_r[k]
-        if cl < best[K_NEAR - 1]:  # insertion into the sorted list
-            q = K_NEAR - 1
+        if cl < thr:  # insertion into the sorted list
+            q = min(m, K - 1)
             while q > 0 and best[q - 1] > cl:
                 best[q] = best[q - 1]
                 best_k[q] = best_k[q - 1]
                 q -= 1
             best[q] = cl
             best_k[q] = k
-    for q in range(K_NEAR):
+            m = min(m + 1, K)
+            while m > top and best[m - 1] > keep:  # past the nearest: only the close ones
+                m -= 1
+                best[m] = np.inf
+                best_k[m] = -1
+    for q in range(K):
         k = best_k[q]
         if k >= 0:
             s.near_xy[i, q, 0] = cand_xy[0, k]
@@ -524,7 +542,7 @@ def scan_world(i: int, p: Params, s: State) -> None:
     geometry = _revolution(i, p, s, c0, s.rev_angle_cw[i], s.rev_dist[i])
     cand_xy, cand_r, n = geometry[0], geometry[1], geometry[2]
     sps = p.sps
-    _keep_near_trees(i, s, s.hist[i, sps, 0], s.hist[i, sps, 1], cand_xy, cand_r, n)
+    _keep_near_trees(i, p, s, s.hist[i, sps, 0], s.hist[i, sps, 1], cand_xy, cand_r, n)
     _sensor_ranges(p, geometry[10], s.rev_dist[i])
 
 
@@ -621,9 +639,11 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
         seg2 = max(sx * sx + sy * sy, 1e-18)
         collided = False
         clearance = np.inf
-        for q in range(K_NEAR):
+        for q in range(s.near_r.shape[1]):
             r = s.near_r[i, q]
             if r <= 0.0:
+                if q >= K_NEAR:  # a longer list is sorted: past the nearest, padding to its end
+                    break
                 continue
             wx, wy = s.near_xy[i, q, 0] - px, s.near_xy[i, q, 1] - py
             tt = min(max((wx * sx + wy * sy) / seg2, 0.0), 1.0)

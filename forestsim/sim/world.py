@@ -30,6 +30,7 @@ from forestsim.sim.forest import PAD_XY, GridSpec, generate_forest
 from forestsim.sim.kernel import (
     COLLISION,
     K_NEAR,
+    K_NEAR_SHAPED,
     OUT_OF_BOUNDS,
     RUNNING,
     SUCCESS,
@@ -72,13 +73,15 @@ class BatchWorld:
         M = s.samples_per_rev
         self.tree_xy = np.full((n, C, T, 2), PAD_XY)
         self.tree_r = np.zeros((n, C, T))
+        self.tree_kind = np.zeros((n, C, T), dtype=np.int8)  # forest.TRUNK / BRANCH / SHRUB
         self.pos = np.zeros((n, 2))
         self.vel = np.zeros((n, 2))
         self.vcmd = np.zeros((n, 2))
         self.hist = np.zeros((n, self.sps + 1, 2))  # poses over the current revolution
         self.steps = np.zeros(n, dtype=np.int64)
-        self.near_xy = np.full((n, K_NEAR, 2), PAD_XY)
-        self.near_r = np.zeros((n, K_NEAR))
+        K = K_NEAR_SHAPED if cfg.forest.shaped else K_NEAR
+        self.near_xy = np.full((n, K, 2), PAD_XY)
+        self.near_r = np.zeros((n, K))
         self.mount_err_deg = np.zeros(n)
         self.tau_s = np.full(n, float(cfg.drone.velocity_tau_s))
         self.delay_steps = np.zeros(n, dtype=np.int64)
@@ -148,7 +151,20 @@ class BatchWorld:
             ground=bool(s.ground_returns), altitude=float(s.altitude_m),
             tilt=bool(s.tilt_from_acceleration),
             undulation=float(cfg.forest.terrain_undulation_m),
+            near_keep=self._near_keep(),
         )
+
+    def _near_keep(self) -> float:
+        """With the obstacle shapes on, the near-tree list keeps every circle the drone's body
+        can reach before the next revolution, and within the near-tree reward's distance of
+        it: the speed limit twice over (margin for a flown velocity error) for one scan
+        period, plus its radius and ``near_tree_m``. Off: the K_NEAR nearest only."""
+        cfg = self.cfg
+        if not cfg.forest.shaped:
+            return -np.inf
+        d, t = cfg.drone, cfg.task
+        return float(2.0 * d.max_speed_m_s * cfg.sensor.scan_period_s + d.drone_radius_m
+                     + max(t.near_tree_m, 0.0) + 0.01)
 
     # the arrays the compiled kernel reads and writes in place (State's fields, in order)
     _KERNEL_ARRAYS = ("pos", "vel", "vcmd", "prev_v_req", "hist", "steps", "outcome",
@@ -213,8 +229,15 @@ class BatchWorld:
         ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
         forest_ss, noise_ss = ss.spawn(2)
         forest = generate_forest(self.cfg, np.random.default_rng(forest_ss))
-        self.tree_xy[i] = forest.xy
-        self.tree_r[i] = forest.r
+        slots = forest.r.shape[1]
+        if slots > self.tree_r.shape[2]:
+            self._grow_trees(slots + slots // 4)
+        self.tree_xy[i] = PAD_XY
+        self.tree_r[i] = 0.0
+        self.tree_kind[i] = 0
+        self.tree_xy[i, :, :slots] = forest.xy
+        self.tree_r[i, :, :slots] = forest.r
+        self.tree_kind[i, :, :slots] = forest.kind
         rng = np.random.default_rng(noise_ss)
         self.pos[i] = 0.0
         self.vel[i] = 0.0
@@ -255,9 +278,26 @@ class BatchWorld:
             self.est_key[i] = erng.integers(0, 2**64, dtype=np.uint64)
             kernel.start_velocity_error(i, self._estimate_state())  # at rest
 
+    def _grow_trees(self, T: int) -> None:
+        """Room for ``T`` circles per cell (the obstacle shapes need more than the trees per
+        cell): the tree arrays are reallocated and the kernel's view rebuilt."""
+        n, C, T0 = self.tree_r.shape
+        xy = np.full((n, C, T, 2), PAD_XY)
+        r = np.zeros((n, C, T))
+        kind = np.zeros((n, C, T), dtype=np.int8)
+        xy[:, :, :T0], r[:, :, :T0], kind[:, :, :T0] = self.tree_xy, self.tree_r, self.tree_kind
+        self.__dict__.update(tree_xy=xy, tree_r=r, tree_kind=kind)
+        self._s = None
+
     def forest_of(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """World ``i``'s obstacle circles: centres (m, 2) and radii (m,)."""
         m = self.tree_r[i] > 0
         return self.tree_xy[i][m], self.tree_r[i][m]
+
+    def kinds_of(self, i: int) -> np.ndarray:
+        """The kind of each circle of :meth:`forest_of` (same order): int8 ``forest.TRUNK``,
+        ``BRANCH`` or ``SHRUB``."""
+        return self.tree_kind[i][self.tree_r[i] > 0]
 
     # ------------------------------------------------------------------ sensing
     def _scan(self, idx: np.ndarray) -> None:
