@@ -331,87 +331,123 @@ CHAIN_STEP = 1.9  # centre spacing of a branch's circles, × their radius: they 
 SHRUB_TRIES = 16  # candidate spots per shrub; a shrub that fits in none is left out
 
 
+def _trunks_py(bx, by, br, h, irr, lean_max_deg, clear, cluster_p, branch_p, blen, brad,
+               u_irr, u_lean, u_cl, u_br):  # pragma: no cover - compiled
+    """:func:`trunk_circles`' loop: per trunk its section centre (lean), up to five circles
+    (core and lobes, or stems) and its branch's chain, each a pure function of its draws."""
+    n = br.shape[0]
+    cen = np.empty((n, 2))
+    slots = np.zeros((n, 5, 3))  # x, y, r (0: none)
+    nb = np.zeros(n, dtype=np.int64)  # circles of the trunk's branch
+    total = 0
+    for t in range(n):
+        r0 = br[t]
+        ext = r0 * (1.0 + irr)
+        cx, cy = bx[t], by[t]
+        if lean_max_deg > 0.0:
+            off = h * math.tan(math.radians(lean_max_deg * u_lean[t, 0]))
+            ox = off * math.cos(2.0 * math.pi * u_lean[t, 1])
+            oy = off * math.sin(2.0 * math.pi * u_lean[t, 1])
+            # a section leaning into the start's clear zone leans the other way (or stands)
+            if math.hypot(cx + ox, cy + oy) - ext >= clear:
+                cx, cy = cx + ox, cy + oy
+            elif math.hypot(cx - ox, cy - oy) - ext >= clear:
+                cx, cy = cx - ox, cy - oy
+        cen[t, 0], cen[t, 1] = cx, cy
+        for q in range(5):
+            slots[t, q, 0], slots[t, q, 1] = cx, cy
+        slots[t, 0, 2] = r0 * (1.0 - irr)
+        if cluster_p > 0.0 and u_cl[t, 0] < cluster_p:
+            stems = 3 if u_cl[t, 1] >= 0.5 else 2
+            e = r0 * (0.85 + 0.15 * u_cl[t, 2])  # the stems' outer extent
+            gap = min(0.05 * u_cl[t, 3], 0.2 * e)  # touching to 5 cm apart
+            sn = math.sin(math.pi / stems)
+            rs = (2.0 * e * sn - gap) / (2.0 * sn + 2.0)  # neighbours 2·rs + gap apart
+            for q in range(stems):
+                a = 2.0 * math.pi * u_cl[t, 4] + 2.0 * math.pi * q / stems
+                slots[t, q, 0] = cx + (e - rs) * math.cos(a)
+                slots[t, q, 1] = cy + (e - rs) * math.sin(a)
+                slots[t, q, 2] = rs
+        elif irr > 0.0:
+            th = 2.0 * math.pi * u_irr[t, 0]
+            side = min(math.floor(3.0 * u_irr[t, 3]), 2)
+            # elongated along th (both ends out to r(1 + irr·e), e ∈ [0.5, 1]), narrower across
+            for q in range(4):
+                if q == 0:
+                    a, reach = th, 1.0 + irr * (0.5 + 0.5 * u_irr[t, 1])
+                elif q == 1:
+                    a, reach = th + math.pi, 1.0 + irr * (0.5 + 0.5 * u_irr[t, 2])
+                elif q == 2:
+                    a = th + 0.5 * math.pi + (u_irr[t, 4] - 0.5) * math.pi / 3.0
+                    reach = 1.0 - irr * u_irr[t, 6]
+                else:
+                    a = th - 0.5 * math.pi + (u_irr[t, 5] - 0.5) * math.pi / 3.0
+                    reach = 1.0 - irr * u_irr[t, 7]
+                if q >= 2 and side < q - 1:
+                    continue
+                reach *= r0
+                lr = min(LOBE * r0, reach)
+                slots[t, q + 1, 0] = cx + (reach - lr) * math.cos(a)
+                slots[t, q + 1, 1] = cy + (reach - lr) * math.sin(a)
+                slots[t, q + 1, 2] = lr
+        for q in range(5):
+            total += slots[t, q, 2] > 0.0
+        if branch_p > 0.0 and u_br[t, 0] < branch_p:
+            length = blen[0] + u_br[t, 1] * (blen[1] - blen[0])
+            rb = brad[0] + u_br[t, 2] * (brad[1] - brad[0])
+            nb[t] = math.ceil(max(length - 2.0 * rb, 0.0) / (CHAIN_STEP * rb)) + 1
+            total += nb[t]
+    out = np.empty((total, 3))
+    kind = np.empty(total, dtype=np.int8)
+    m = 0
+    for t in range(n):
+        for q in range(5):
+            if slots[t, q, 2] > 0.0:
+                out[m, 0], out[m, 1], out[m, 2] = slots[t, q, 0], slots[t, q, 1], slots[t, q, 2]
+                kind[m] = TRUNK
+                m += 1
+    for t in range(n):
+        k = nb[t]
+        if k == 0:
+            continue
+        length = blen[0] + u_br[t, 1] * (blen[1] - blen[0])
+        rb = brad[0] + u_br[t, 2] * (brad[1] - brad[0])
+        d = 2.0 * math.pi * u_br[t, 3]
+        c, sn = math.cos(d), math.sin(d)
+        for j in range(k):
+            # from slot 0's bark out to its bark + length, along d
+            f = slots[t, 0, 2] + rb + j / max(k - 1, 1) * (length - 2.0 * rb)
+            out[m, 0], out[m, 1], out[m, 2] = slots[t, 0, 0] + f * c, slots[t, 0, 1] + f * sn, rb
+            kind[m] = BRANCH
+            m += 1
+    return out, kind, cen
+
+
+_trunks = (_numba.njit(cache=True, nogil=True)(_trunks_py) if _numba is not None
+           else _trunks_py)
+
+
 def trunk_circles(fc, height_m: float, base_xy: np.ndarray, base_r: np.ndarray,
                   draws: dict[str, np.ndarray]):
     """The circles of trunks with bases ``base_xy`` (n, 2), nominal radii ``base_r`` (n,)
     in the scan plane ``height_m`` above their bases, from the switches' uniforms ``draws``
     (name → (n, DRAW_WIDTH[name]); a switch that is off needs none). Returns
-    ``(xy (m, 2), r (m,), kind (m,), section_xy (n, 2))``: the leaned cross-sections' centres
-    last. Every circle stays within ``base_r·(1 + trunk_irregularity)`` of its section
-    centre, except the branches."""
+    ``(xy (m, 2), r (m,), kind (m,), section_xy (n, 2))``: each trunk's circles in turn,
+    then the branches'. Every trunk circle stays within ``base_r·(1 + trunk_irregularity)``
+    of its leaned section's centre; a branch starts at the bark of the first one (the
+    core, or a stem)."""
     n = len(base_r)
-    irr = float(fc.trunk_irregularity)
-    ext = base_r * (1.0 + irr)
-    centre = base_xy.astype(float).copy()
-    if fc.trunk_lean_deg > 0:
-        u = draws["lean"]
-        off = height_m * np.tan(np.deg2rad(fc.trunk_lean_deg * u[:, 0]))
-        off = off[:, None] * np.stack([np.cos(2 * np.pi * u[:, 1]),
-                                       np.sin(2 * np.pi * u[:, 1])], axis=1)
-        # a section leaning into the start's clear zone leans the other way (or stands)
-        ok = [np.hypot(*(base_xy + k * off).T) - ext >= fc.clear_zone_m for k in (1, -1)]
-        sign = np.where(ok[0], 1.0, np.where(ok[1], -1.0, 0.0))
-        centre = base_xy + sign[:, None] * off
-    # five circle slots per trunk (radius 0: none); slot 0 carries the branch
-    cx = np.repeat(centre[:, :1], 5, axis=1)
-    cy = np.repeat(centre[:, 1:], 5, axis=1)
-    cr = np.zeros((n, 5))
-    cr[:, 0] = base_r * (1.0 - irr)
-    if irr > 0:
-        u = draws["irregularity"]
-        th = 2 * np.pi * u[:, 0]
-        side = np.floor(3 * u[:, 3]).clip(0, 2)
-        ang = np.stack([th, th + np.pi, th + np.pi / 2 + (u[:, 4] - 0.5) * np.pi / 3,
-                        th - np.pi / 2 + (u[:, 5] - 0.5) * np.pi / 3], axis=1)
-        # elongated along th (both ends out to r(1 + irr·e), e ∈ [0.5, 1]), narrower across
-        reach = base_r[:, None] * np.stack([1 + irr * (0.5 + 0.5 * u[:, 1]),
-                                            1 + irr * (0.5 + 0.5 * u[:, 2]),
-                                            1 - irr * u[:, 6], 1 - irr * u[:, 7]], axis=1)
-        lr = np.minimum(LOBE * base_r[:, None], reach)
-        lr[:, 2] *= side >= 1
-        lr[:, 3] *= side >= 2
-        cx[:, 1:] += (reach - lr) * np.cos(ang)
-        cy[:, 1:] += (reach - lr) * np.sin(ang)
-        cr[:, 1:] = lr
-    if fc.cluster_prob > 0:
-        u = draws["cluster"]
-        on = u[:, 0] < fc.cluster_prob
-        stems = 2 + (u[:, 1] >= 0.5)
-        e = base_r * (0.85 + 0.15 * u[:, 2])  # the stems' outer extent
-        gap = np.minimum(0.05 * u[:, 3], 0.2 * e)  # touching to 5 cm apart
-        sn = np.sin(np.pi / stems)
-        rs = (2 * e * sn - gap) / (2 * sn + 2)  # neighbours' centres 2·rs + gap apart
-        ang = 2 * np.pi * u[:, 4:5] + 2 * np.pi * np.arange(3)[None, :] / stems[:, None]
-        sx = centre[:, :1] + (e - rs)[:, None] * np.cos(ang)
-        sy = centre[:, 1:] + (e - rs)[:, None] * np.sin(ang)
-        sr = np.where(np.arange(3)[None, :] < stems[:, None], rs[:, None], 0.0)
-        cx[on] = np.concatenate([sx, np.repeat(centre[:, :1], 2, axis=1)], axis=1)[on]
-        cy[on] = np.concatenate([sy, np.repeat(centre[:, 1:], 2, axis=1)], axis=1)[on]
-        cr[on] = np.concatenate([sr, np.zeros((n, 2))], axis=1)[on]
-    keep = cr > 0
-    xy = np.stack([cx[keep], cy[keep]], axis=1)
-    r = cr[keep]
-    kind = np.full(len(r), TRUNK, dtype=np.int8)
-    if fc.branch_prob > 0:
-        u = draws["branch"]
-        on = u[:, 0] < fc.branch_prob
-        lo, hi = fc.branch_length_m
-        length = (lo + u[:, 1] * (hi - lo))[on]
-        lo, hi = fc.branch_radius_m
-        rb = (lo + u[:, 2] * (hi - lo))[on]
-        d = 2 * np.pi * u[on, 3]
-        k = np.ceil(np.maximum(length - 2 * rb, 0.0) / (CHAIN_STEP * rb)).astype(np.int64) + 1
-        tree = np.repeat(np.arange(len(rb)), k)
-        first = np.repeat(np.cumsum(k) - k, k)
-        t = (np.arange(len(tree)) - first) / np.maximum(k[tree] - 1, 1)
-        # from slot 0's bark out to its bark + length, along d
-        s = cr[on, 0][tree] + rb[tree] + t * (length[tree] - 2 * rb[tree])
-        bxy = np.stack([cx[on, 0][tree] + s * np.cos(d[tree]),
-                        cy[on, 0][tree] + s * np.sin(d[tree])], axis=1)
-        xy = np.concatenate([xy, bxy])
-        r = np.concatenate([r, rb[tree]])
-        kind = np.concatenate([kind, np.full(len(tree), BRANCH, dtype=np.int8)])
-    return xy, r, kind, centre
+    u = {k: np.ascontiguousarray(draws[k], dtype=float) if k in draws else np.zeros((n, w))
+         for k, w in DRAW_WIDTH.items()}
+    out, kind, centre = _trunks(
+        np.ascontiguousarray(base_xy[:, 0], dtype=float),
+        np.ascontiguousarray(base_xy[:, 1], dtype=float),
+        np.ascontiguousarray(base_r, dtype=float), float(height_m),
+        float(fc.trunk_irregularity), float(fc.trunk_lean_deg), float(fc.clear_zone_m),
+        float(fc.cluster_prob), float(fc.branch_prob),
+        np.array(fc.branch_length_m, dtype=float), np.array(fc.branch_radius_m, dtype=float),
+        u["irregularity"], u["lean"], u["cluster"], u["branch"])
+    return out[:, :2], out[:, 2], kind, centre
 
 
 def _shrub_spots_py(sx, sy, outer, ok, pick):  # pragma: no cover - compiled
@@ -485,18 +521,20 @@ def shape_forest(cfg: WorldConfig, forest: Forest, rng: np.random.Generator) -> 
     if not fc.shaped:
         return forest
     seed = int(rng.integers(0, 2**63))
-    streams = {name: np.random.default_rng(np.random.SeedSequence([seed, k]))
-               for k, name in enumerate(STREAMS)}
+
+    def stream(name: str) -> np.random.Generator:
+        return np.random.default_rng(np.random.SeedSequence([seed, STREAMS.index(name)]))
+
     m = forest.r > 0
     base_xy, base_r = forest.xy[m], forest.r[m]
     on = {"irregularity": fc.trunk_irregularity > 0, "lean": fc.trunk_lean_deg > 0,
           "cluster": fc.cluster_prob > 0, "branch": fc.branch_prob > 0}
-    draws = {name: streams[name].random((len(base_r), w))
+    draws = {name: stream(name).random((len(base_r), w))
              for name, w in DRAW_WIDTH.items() if on[name]}
     xy, r, kind, _ = trunk_circles(fc, cfg.sensor.altitude_m, base_xy, base_r, draws)
     if fc.shrubs_per_cell[1] > 0:
         trunk = kind == TRUNK
-        sxy, sr = shrub_circles(fc, forest.grid, xy[trunk], r[trunk], streams["shrubs"])
+        sxy, sr = shrub_circles(fc, forest.grid, xy[trunk], r[trunk], stream("shrubs"))
         xy = np.concatenate([xy, sxy])
         r = np.concatenate([r, sr])
         kind = np.concatenate([kind, np.full(len(sr), SHRUB, dtype=np.int8)])
@@ -506,22 +544,43 @@ def shape_forest(cfg: WorldConfig, forest: Forest, rng: np.random.Generator) -> 
     return bucket(forest, xy, r, kind)
 
 
+def _bucket_py(xy, r, kind, x0, y0, s, nx, ny, t_min):  # pragma: no cover - compiled
+    """:func:`bucket`'s counting sort: circle ``k`` to its cell (as ``GridSpec.cell_of``),
+    in order."""
+    n = r.shape[0]
+    cell = np.empty(n, dtype=np.int64)
+    per = np.zeros(nx * ny, dtype=np.int64)
+    for k in range(n):
+        ix = min(max(int(np.floor((xy[k, 0] - x0) / s)), 0), nx - 1)
+        iy = min(max(int(np.floor((xy[k, 1] - y0) / s)), 0), ny - 1)
+        cell[k] = ix * ny + iy
+        per[cell[k]] += 1
+    T = max(t_min, -(-per.max() // 16) * 16) if n else t_min
+    out_xy = np.full((nx * ny, T, 2), PAD_XY)
+    out_r = np.zeros((nx * ny, T))
+    out_kind = np.zeros((nx * ny, T), dtype=np.int8)
+    per[:] = 0
+    for k in range(n):
+        c = cell[k]
+        out_xy[c, per[c], 0] = xy[k, 0]
+        out_xy[c, per[c], 1] = xy[k, 1]
+        out_r[c, per[c]] = r[k]
+        out_kind[c, per[c]] = kind[k]
+        per[c] += 1
+    return out_xy, out_r, out_kind
+
+
+_bucket = (_numba.njit(cache=True, nogil=True)(_bucket_py) if _numba is not None
+           else _bucket_py)
+
+
 def bucket(forest: Forest, xy: np.ndarray, r: np.ndarray, kind: np.ndarray) -> Forest:
     """Circles → ``forest``'s cells by their own centres, in order, padded to a common
     ``T`` (at least the trees per cell, rounded up to a multiple of 16)."""
     g = forest.grid
-    ix, iy = g.cell_of(xy[:, 0], xy[:, 1])
-    cell = ix * g.ny + iy
-    order = np.argsort(cell, kind="stable")
-    cell = cell[order]
-    per = np.bincount(cell, minlength=g.n_cells)
-    slot = np.arange(len(cell)) - np.repeat(np.cumsum(per) - per, per)
-    T = max(forest.r.shape[1], -(-int(per.max(initial=0)) // 16) * 16)
-    out_xy = np.full((g.n_cells, T, 2), PAD_XY)
-    out_r = np.zeros((g.n_cells, T))
-    out_kind = np.zeros((g.n_cells, T), dtype=np.int8)
-    out_xy[cell, slot] = xy[order]
-    out_r[cell, slot] = r[order]
-    out_kind[cell, slot] = kind[order]
+    out_xy, out_r, out_kind = _bucket(np.ascontiguousarray(xy, dtype=float),
+                                      np.ascontiguousarray(r, dtype=float),
+                                      np.ascontiguousarray(kind, dtype=np.int8), g.x0, g.y0,
+                                      float(g.cell), g.nx, g.ny, forest.r.shape[1])
     return Forest(grid=g, xy=out_xy, r=out_r, count=forest.count,
                   trees_per_cell=forest.trees_per_cell, kind=out_kind)
