@@ -450,21 +450,39 @@ def trunk_circles(fc, height_m: float, base_xy: np.ndarray, base_r: np.ndarray,
     return out[:, :2], out[:, 2], kind, centre
 
 
-def _shrub_spots_py(sx, sy, outer, ok, pick):  # pragma: no cover - compiled
-    """Shrub by shrub, its first candidate spot (``ok``) clear of the shrubs placed before
-    it → ``pick`` (−1: none fits)."""
+def _shrub_spots_py(sx, sy, outer, ok, tx, ty, tr, x0, y0, w, h, pick):  # pragma: no cover
+    """Shrub by shrub, its first candidate spot (``ok``) whose disc ``outer`` overlaps no
+    trunk circle (``tx``, ``ty``, ``tr``; a bucket grid of the largest conflict distance
+    finds them) and no shrub placed before it → ``pick`` (−1: none fits)."""
+    b = max(np.max(outer) + (np.max(tr) if tr.shape[0] else 0.0), w / 512.0, h / 512.0)
+    nbx, nby = int(w / b) + 1, int(h / b) + 1
+    head = np.full(nbx * nby, -1, dtype=np.int64)
+    nxt = np.empty(tr.shape[0], dtype=np.int64)
+    for t in range(tr.shape[0]):
+        q = min(max(int((tx[t] - x0) / b), 0), nbx - 1) * nby \
+            + min(max(int((ty[t] - y0) / b), 0), nby - 1)
+        nxt[t] = head[q]
+        head[q] = t
     for j in range(sx.shape[0]):
         for q in range(sx.shape[1]):
             if not ok[j, q]:
                 continue
+            x, y, o = sx[j, q], sy[j, q], outer[j, q]
             fits = True
+            bx = min(max(int((x - x0) / b), 0), nbx - 1)
+            by = min(max(int((y - y0) / b), 0), nby - 1)
+            for qx in range(max(bx - 1, 0), min(bx + 2, nbx)):
+                for qy in range(max(by - 1, 0), min(by + 2, nby)):
+                    t = head[qx * nby + qy]
+                    while t >= 0 and fits:
+                        if math.hypot(tx[t] - x, ty[t] - y) < o + tr[t]:
+                            fits = False
+                        t = nxt[t]
             for t in range(j):
-                if pick[t] >= 0:
+                if fits and pick[t] >= 0:
                     k = pick[t]
-                    if math.hypot(sx[j, q] - sx[t, k], sy[j, q] - sy[t, k]) \
-                            < outer[j, q] + outer[t, k]:
+                    if math.hypot(x - sx[t, k], y - sy[t, k]) < o + outer[t, k]:
                         fits = False
-                        break
             if fits:
                 pick[j] = q
                 break
@@ -492,11 +510,11 @@ def shrub_circles(fc, grid: GridSpec, trunk_xy: np.ndarray, trunk_r: np.ndarray,
     sr = rlo + u[..., 2] * (rhi - rlo)
     outer = sr + fc.twig_radius_m[1]
     ok = np.hypot(sx, sy) - outer >= fc.clear_zone_m
-    if len(trunk_r):  # conservative: the nearest centre against the largest trunk circle
-        d, _ = cKDTree(trunk_xy).query(np.stack([sx.ravel(), sy.ravel()], axis=1))
-        ok &= d.reshape(sx.shape) >= outer + trunk_r.max()
     pick = np.full(len(cells), -1, dtype=np.int64)
-    (_shrub_spots or _shrub_spots_py)(sx, sy, outer, ok, pick)
+    (_shrub_spots or _shrub_spots_py)(
+        sx, sy, outer, ok, np.ascontiguousarray(trunk_xy[:, 0]),
+        np.ascontiguousarray(trunk_xy[:, 1]), np.ascontiguousarray(trunk_r, dtype=float),
+        grid.x0, grid.y0, grid.nx * grid.cell, grid.ny * grid.cell, pick)
     j = np.flatnonzero(pick >= 0)
     if not len(j):
         return np.zeros((0, 2)), np.zeros(0)
