@@ -352,3 +352,36 @@ def test_bad_shape_keys_get_one_precise_error(key, value, message):
     with pytest.raises(Exception, match=message) as e:
         world_from_dict({"forest": {key: value}}, flag="--world")
     assert str(e.value).startswith("--world: ") and "\n" not in str(e.value)
+
+
+def test_compiled_shapes_equal_their_python_loops_and_the_reference_placement():
+    from forestsim.sim import forest as F
+
+    cfg = WorldConfig().with_(forest={**FIELD, "branch_prob": 0.5, "cluster_prob": 0.3})
+    f = F.generate_forest(cfg, np.random.default_rng(21))
+    ref = F.generate_forest_reference(cfg, np.random.default_rng(21))
+    for a, b in ((f.xy, ref.xy), (f.r, ref.r), (f.kind, ref.kind)):
+        np.testing.assert_array_equal(a, b)
+    rng = np.random.default_rng(2)
+    base = F.generate_forest(WorldConfig(), np.random.default_rng(21))
+    bxy, br = base.flat()
+    u = {k: rng.random((len(br), w)) for k, w in DRAW_WIDTH.items()}
+    args = (bxy[:, 0].copy(), bxy[:, 1].copy(), br.copy(), 2.0, 0.15, 5.0, 2.5, 0.3, 0.5,
+            np.array([0.3, 1.2]), np.array([0.01, 0.03]), u["irregularity"], u["lean"],
+            u["cluster"], u["branch"])
+    for a, b in zip(F._trunks(*args), F._trunks_py(*args)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    xy, r, kind = np.c_[rng.uniform(-40, 50, 3000), rng.uniform(-32, 32, 3000)], \
+        rng.uniform(0.01, 0.5, 3000), rng.integers(0, 3, 3000).astype(np.int8)
+    g = base.grid
+    bargs = (xy, r, kind, g.x0, g.y0, float(g.cell), g.nx, g.ny, 60)
+    for a, b in zip(F._bucket(*bargs), F._bucket_py(*bargs)):
+        np.testing.assert_array_equal(a, b)
+    sx, sy = rng.uniform(-30, 40, (40, 16)), rng.uniform(-30, 30, (40, 16))
+    outer = rng.uniform(0.3, 1.0, (40, 16))
+    picks = [np.full(40, -1, dtype=np.int64) for _ in range(2)]
+    for fn, pick in zip((F._shrub_spots, F._shrub_spots_py), picks):
+        fn(sx, sy, outer, outer > 0.4, xy[:, 0].copy(), xy[:, 1].copy(), r, g.x0, g.y0,
+           g.nx * g.cell, g.ny * g.cell, pick)
+    np.testing.assert_array_equal(*picks)
+    assert (picks[0] >= 0).any() and (picks[0] < 0).any()

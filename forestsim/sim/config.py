@@ -55,7 +55,9 @@ class ForestConfig:
     # Obstacle shapes at the LiDAR's height, each off by default: every obstacle is a set of
     # circles (kind 0 trunk, 1 branch, 2 shrub), so the ray cast and collision are unchanged.
     trunk_irregularity: float = 0.0  # outline within ±this × radius: lobed, elongated; 0 circle
-    trunk_lean_deg: float = 0.0  # max lean from vertical: section offset altitude·tan(lean)
+    # max lean from vertical (per tree uniform, random direction): the section moves by
+    # sensor.altitude_m·tan(lean) — the nominal altitude, not the terrain under the tree
+    trunk_lean_deg: float = 0.0
     cluster_prob: float = 0.0  # a trunk is 2–3 stems from one spot, inside its footprint
     branch_prob: float = 0.0  # a trunk has one low branch in the scan plane
     branch_length_m: tuple[float, float] = (0.3, 1.2)  # from the bark, uniform

@@ -21,6 +21,12 @@ Two implementations of the same process, fed by the same two draws (the count, t
   ``hypot``, same comparisons — the tests compare both over hundreds of seeds and
   configs). Without numba it *is* the reference.
 
+Obstacle shapes (``ForestConfig.trunk_irregularity`` … ``shrubs_per_cell``, off by default):
+the trunks are placed as above, then :func:`shape_forest` turns each into circles — a lobed
+outline, a leaning section, stems, a branch's chain — and scatters shrubs' twigs, every
+circle bucketed by its own centre with its kind (``Forest.kind``). The ray cast and the
+swept-disc collision see circles, whatever they make up.
+
 Layout: cell ``(ix, iy)`` spans ``x0 + ix·s ≤ x < x0 + (ix+1)·s`` and likewise in y.
 The grid covers the corridor plus one cell of sensing margin on every side, so the
 drone's cell always has all eight neighbours while it is in bounds.
