@@ -92,7 +92,8 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
             lag = np.where(world.tau_s > 0,
                            1.0 - np.exp(-step_s / np.maximum(world.tau_s, 1e-9)), 1.0)
         lag = lag[:, None, None]
-    tx, ty, tr = world.near_xy[..., 0], world.near_xy[..., 1], world.near_r  # (n, K)
+    k = max(int(np.flatnonzero((world.near_r > 0).any(axis=0)).max(initial=0)) + 1, 1)
+    tx, ty, tr = world.near_xy[:, :k, 0], world.near_xy[:, :k, 1], world.near_r[:, :k]  # filled
     valid = tr > 0
     min_clear = np.full((n, C), np.inf)
     first_hit = np.full((n, C), H, dtype=np.int64)
