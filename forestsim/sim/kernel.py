@@ -50,7 +50,8 @@ from forestsim.sim.raycast import GRAVITY_M_S2, _cast_world, _ground_hits, _grou
 RUNNING, SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3, 4
 K_NEAR = 16  # trees kept per world for the per-step collision test
 # With the obstacle shapes on (many small circles: a branch, a shrub's twigs) the list keeps
-# the K_NEAR nearest plus every circle within Params.near_keep, up to this many
+# the K_NEAR nearest plus every circle within Params.near_keep: at least this long
+# (BatchWorld._near_len sizes it to the config)
 K_NEAR_SHAPED = 256
 # One 64-bit draw per sample, split into four uniforms (see ``_sample_uniforms``)
 DRAWS_PER_SAMPLE = 1

@@ -19,6 +19,7 @@ the velocity input is the controller's (biased, noisy, delayed) estimate.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,7 +27,7 @@ import numpy as np
 from flightd.perception import PerceptionConfig, scan_to_observation
 from forestsim.sim import kernel
 from forestsim.sim.config import WorldConfig
-from forestsim.sim.forest import PAD_XY, GridSpec, generate_forest
+from forestsim.sim.forest import CHAIN_STEP, PAD_XY, GridSpec, generate_forest
 from forestsim.sim.kernel import (
     COLLISION,
     K_NEAR,
@@ -79,7 +80,7 @@ class BatchWorld:
         self.vcmd = np.zeros((n, 2))
         self.hist = np.zeros((n, self.sps + 1, 2))  # poses over the current revolution
         self.steps = np.zeros(n, dtype=np.int64)
-        K = K_NEAR_SHAPED if cfg.forest.shaped else K_NEAR
+        K = self._near_len()
         self.near_xy = np.full((n, K, 2), PAD_XY)
         self.near_r = np.zeros((n, K))
         self.mount_err_deg = np.zeros(n)
@@ -153,6 +154,22 @@ class BatchWorld:
             undulation=float(cfg.forest.terrain_undulation_m),
             near_keep=self._near_keep(),
         )
+
+    def _near_len(self) -> int:
+        """The near-tree list's length: K_NEAR, or with the obstacle shapes on room for every
+        circle within :meth:`_near_keep` — a shrub's twigs over that disc (one per grid
+        square, so at most the squares it touches) and two branches' chains across it."""
+        fc = self.cfg.forest
+        if not fc.shaped:
+            return K_NEAR
+        keep = self._near_keep()
+        twigs = 0.0
+        if fc.shrubs_per_cell[1] > 0:
+            side = 1.0 / math.sqrt(fc.shrub_density_per_m2)
+            twigs = math.pi * (keep + side * math.sqrt(2.0)) ** 2 / side ** 2
+        chains = 2.0 * (2.0 * keep / (CHAIN_STEP * fc.branch_radius_m[0]) + 1.0) \
+            if fc.branch_prob > 0 else 0.0
+        return max(K_NEAR_SHAPED, K_NEAR + math.ceil(twigs + chains))
 
     def _near_keep(self) -> float:
         """With the obstacle shapes on, the near-tree list keeps every circle the drone's body
