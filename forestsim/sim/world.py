@@ -19,6 +19,7 @@ the velocity input is the controller's (biased, noisy, delayed) estimate.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,10 +27,11 @@ import numpy as np
 from flightd.perception import PerceptionConfig, scan_to_observation
 from forestsim.sim import kernel
 from forestsim.sim.config import WorldConfig
-from forestsim.sim.forest import PAD_XY, GridSpec, generate_forest
+from forestsim.sim.forest import CHAIN_STEP, PAD_XY, GridSpec, generate_forest
 from forestsim.sim.kernel import (
     COLLISION,
     K_NEAR,
+    K_NEAR_SHAPED,
     OUT_OF_BOUNDS,
     RUNNING,
     SUCCESS,
@@ -75,13 +77,15 @@ class BatchWorld:
         M = s.samples_per_rev
         self.tree_xy = np.full((n, C, T, 2), PAD_XY)
         self.tree_r = np.zeros((n, C, T))
+        self.tree_kind = np.zeros((n, C, T), dtype=np.int8)  # forest.TRUNK / BRANCH / SHRUB
         self.pos = np.zeros((n, 2))
         self.vel = np.zeros((n, 2))
         self.vcmd = np.zeros((n, 2))
         self.hist = np.zeros((n, self.sps + 1, 2))  # poses over the current revolution
         self.steps = np.zeros(n, dtype=np.int64)
-        self.near_xy = np.full((n, K_NEAR, 2), PAD_XY)
-        self.near_r = np.zeros((n, K_NEAR))
+        K = self._near_len()
+        self.near_xy = np.full((n, K, 2), PAD_XY)
+        self.near_r = np.zeros((n, K))
         self.mount_err_deg = np.zeros(n)
         self.tau_s = np.full(n, float(cfg.drone.velocity_tau_s))
         self.delay_steps = np.zeros(n, dtype=np.int64)
@@ -157,7 +161,36 @@ class BatchWorld:
             ret_width_deg=float(s.return_width_full_deg),
             ret_width_sin=float(np.sin(np.deg2rad(s.return_width_full_deg) / 2.0)),
             ret_ground_full=float(s.return_ground_full_m),
+            near_keep=self._near_keep(),
         )
+
+    def _near_len(self) -> int:
+        """The near-tree list's length: K_NEAR, or with the obstacle shapes on room for every
+        circle within :meth:`_near_keep` — a shrub's twigs over that disc (one per grid
+        square, so at most the squares it touches) and two branches' chains across it."""
+        fc = self.cfg.forest
+        if not fc.shaped:
+            return K_NEAR
+        keep = self._near_keep()
+        twigs = 0.0
+        if fc.shrubs_per_cell[1] > 0:
+            side = 1.0 / math.sqrt(fc.shrub_density_per_m2)
+            twigs = math.pi * (keep + side * math.sqrt(2.0)) ** 2 / side ** 2
+        chains = 2.0 * (2.0 * keep / (CHAIN_STEP * fc.branch_radius_m[0]) + 1.0) \
+            if fc.branch_prob > 0 else 0.0
+        return max(K_NEAR_SHAPED, K_NEAR + math.ceil(twigs + chains))
+
+    def _near_keep(self) -> float:
+        """With the obstacle shapes on, the near-tree list keeps every circle the drone's body
+        can reach before the next revolution, and within the near-tree reward's distance of
+        it: the speed limit twice over (margin for a flown velocity error) for one scan
+        period, plus its radius and ``near_tree_m``. Off: the K_NEAR nearest only."""
+        cfg = self.cfg
+        if not cfg.forest.shaped:
+            return -np.inf
+        d, t = cfg.drone, cfg.task
+        return float(2.0 * d.max_speed_m_s * cfg.sensor.scan_period_s + d.drone_radius_m
+                     + max(t.near_tree_m, 0.0) + 0.01)
 
     # the arrays the compiled kernel reads and writes in place (State's fields, in order)
     _KERNEL_ARRAYS = ("pos", "vel", "vcmd", "prev_v_req", "hist", "steps", "outcome",
@@ -222,8 +255,15 @@ class BatchWorld:
         ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
         forest_ss, noise_ss = ss.spawn(2)
         forest = generate_forest(self.cfg, np.random.default_rng(forest_ss))
-        self.tree_xy[i] = forest.xy
-        self.tree_r[i] = forest.r
+        slots = forest.r.shape[1]
+        if slots > self.tree_r.shape[2]:
+            self._grow_trees(slots + slots // 4)
+        self.tree_xy[i] = PAD_XY
+        self.tree_r[i] = 0.0
+        self.tree_kind[i] = 0
+        self.tree_xy[i, :, :slots] = forest.xy
+        self.tree_r[i, :, :slots] = forest.r
+        self.tree_kind[i, :, :slots] = forest.kind
         rng = np.random.default_rng(noise_ss)
         self.pos[i] = 0.0
         self.vel[i] = 0.0
@@ -264,9 +304,26 @@ class BatchWorld:
             self.est_key[i] = erng.integers(0, 2**64, dtype=np.uint64)
             kernel.start_velocity_error(i, self._estimate_state())  # at rest
 
+    def _grow_trees(self, T: int) -> None:
+        """Room for ``T`` circles per cell (the obstacle shapes need more than the trees per
+        cell): the tree arrays are reallocated and the kernel's view rebuilt."""
+        n, C, T0 = self.tree_r.shape
+        xy = np.full((n, C, T, 2), PAD_XY)
+        r = np.zeros((n, C, T))
+        kind = np.zeros((n, C, T), dtype=np.int8)
+        xy[:, :, :T0], r[:, :, :T0], kind[:, :, :T0] = self.tree_xy, self.tree_r, self.tree_kind
+        self.__dict__.update(tree_xy=xy, tree_r=r, tree_kind=kind)
+        self._s = None
+
     def forest_of(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """World ``i``'s obstacle circles: centres (m, 2) and radii (m,)."""
         m = self.tree_r[i] > 0
         return self.tree_xy[i][m], self.tree_r[i][m]
+
+    def kinds_of(self, i: int) -> np.ndarray:
+        """The kind of each circle of :meth:`forest_of` (same order): int8 ``forest.TRUNK``,
+        ``BRANCH`` or ``SHRUB``."""
+        return self.tree_kind[i][self.tree_r[i] > 0]
 
     # ------------------------------------------------------------------ sensing
     def _scan(self, idx: np.ndarray) -> None:
