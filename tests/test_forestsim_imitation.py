@@ -72,3 +72,22 @@ def test_dagger_round_trip_writes_a_student_that_exports(tmp_path):
     other = ort.InferenceSession(str(tmp_path / "l.onnx")).run(None, {"obs": obs})[0]
     np.testing.assert_allclose(both, (one + other) / 2, atol=1e-5)
     assert RUNNING == 0
+
+
+def test_with_obstacle_shapes_the_expert_knows_every_circle_its_look_ahead_reaches():
+    from forestsim.learn.expert import obstacles_within
+    from forestsim.sim.config import WorldConfig
+
+    cfg = WorldConfig.from_dict({"forest": {"shrubs_per_cell": [3, 3], "branch_prob": 0.5,
+                                            "trunk_irregularity": 0.2}})
+    w = BatchWorld(cfg, 3)
+    w.reset_envs(np.arange(3), [1, 2, 3])
+    for _ in range(10):
+        w.step(np.tile([0.5, 0.0], (3, 1)))
+    xy, r = obstacles_within(w, 6.0)
+    for i in range(3):
+        fx, fr = w.forest_of(i)
+        near = np.hypot(fx[:, 0] - w.pos[i, 0], fx[:, 1] - w.pos[i, 1]) - fr < 6.0
+        got = {(round(a, 9), round(b, 9), round(c, 9)) for (a, b), c in zip(xy[i], r[i]) if c > 0}
+        want = {(round(a, 9), round(b, 9), round(c, 9)) for (a, b), c in zip(fx[near], fr[near])}
+        assert got == want and len(want) > 16  # more than the 16 nearest

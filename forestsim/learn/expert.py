@@ -9,7 +9,8 @@ only labels states.
 At each decision the expert tries a fan of constant velocity commands, rolls each one
 forward ``horizon_s`` with the simulator's own acceleration limit, and keeps the one that
 makes the most progress along +x with a safe clearance from the trunks it knows about
-(the world's near-tree list: the 16 nearest trunks, refreshed every revolution).
+(the world's near-tree list: the 16 nearest trunks, refreshed every revolution; with obstacle
+shapes on, every circle within its look-ahead's reach).
 """
 
 from __future__ import annotations
@@ -62,6 +63,33 @@ def _towards(v: np.ndarray, target: np.ndarray, step: float) -> np.ndarray:
     return v + dv * np.minimum(1.0, step / np.maximum(norm, 1e-9))[..., None]
 
 
+def obstacles_within(world: BatchWorld, reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every circle whose centre is within ``reach`` of each world's drone, padded:
+    ``(xy (n, K, 2), r (n, K))``, zero radius = padding. Why: with obstacle shapes on, the
+    world's near list (the 16 nearest circles) can be one shrub's twigs or one branch's
+    chain, hiding the trunk a metre behind them from a 2 s look-ahead."""
+    from forestsim.sim.forest import GridSpec
+
+    g = GridSpec.for_config(world.cfg)
+    ix, iy = g.cell_of(world.pos[:, 0], world.pos[:, 1])
+    picks = []
+    for i in range(world.n):
+        cx = np.clip(ix[i] + np.arange(-1, 2), 0, g.nx - 1)
+        cy = np.clip(iy[i] + np.arange(-1, 2), 0, g.ny - 1)
+        cells = np.unique((cx[:, None] * g.ny + cy[None, :]).ravel())
+        xy, r = world.tree_xy[i, cells].reshape(-1, 2), world.tree_r[i, cells].ravel()
+        d = np.hypot(xy[:, 0] - world.pos[i, 0], xy[:, 1] - world.pos[i, 1])
+        m = (r > 0) & (d - r < reach)
+        picks.append((xy[m], r[m]))
+    k = max(1, max(len(r) for _, r in picks))
+    out_xy = np.full((world.n, k, 2), 1.0e6)
+    out_r = np.zeros((world.n, k))
+    for i, (xy, r) in enumerate(picks):
+        out_xy[i, :len(r)] = xy
+        out_r[i, :len(r)] = r
+    return out_xy, out_r
+
+
 def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.1,
                    margin_m: float = 0.25, planner: Planner | None = None,
                    model_vehicle: bool = False) -> np.ndarray:
@@ -92,8 +120,13 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
             lag = np.where(world.tau_s > 0,
                            1.0 - np.exp(-step_s / np.maximum(world.tau_s, 1e-9)), 1.0)
         lag = lag[:, None, None]
-    k = max(int(np.flatnonzero((world.near_r > 0).any(axis=0)).max(initial=0)) + 1, 1)
-    tx, ty, tr = world.near_xy[:, :k, 0], world.near_xy[:, :k, 1], world.near_r[:, :k]  # filled
+    if world.cfg.forest.shaped:  # every circle the look-ahead can reach, not the near list
+        near_xy, tr = obstacles_within(world, horizon_s * dc.max_speed_m_s
+                                       + dc.drone_radius_m + margin_m + 0.5)
+        tx, ty = near_xy[..., 0], near_xy[..., 1]
+    else:
+        k = max(int(np.flatnonzero((world.near_r > 0).any(axis=0)).max(initial=0)) + 1, 1)
+        tx, ty, tr = world.near_xy[:, :k, 0], world.near_xy[:, :k, 1], world.near_r[:, :k]
     valid = tr > 0
     min_clear = np.full((n, C), np.inf)
     first_hit = np.full((n, C), H, dtype=np.int64)
