@@ -64,3 +64,28 @@ def test_mismatches_are_one_line_each(tmp_path):
 def test_only_onnx_specs_take_this_path():
     assert is_onnx_spec("a/b.onnx#3") and is_onnx_spec("p.onnx")
     assert not is_onnx_spec("runs/x/best.zip") and not is_onnx_spec(None)
+
+
+def test_a_shipped_ensembles_members_written_out_export_back_to_the_same_policy(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    import onnxruntime as ort
+
+    from forestsim.learn.warmstart import extract_member, main
+    from forestsim.runs import onnx_metadata
+
+    names = json.loads(onnx_metadata(POLICY)["forestsim.ensemble"])
+    zips = [str(extract_member(f"{POLICY}#{n}", tmp_path / n) / "best.zip") for n in names]
+    out = tmp_path / "again.onnx"
+    res = subprocess.run([sys.executable, "-m", "forestsim.cli", "export", *zips, "--out",
+                          str(out), "--shield"], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    x = np.random.default_rng(0).uniform(-1, 1, (256, 362)).astype(np.float32)
+    a = ort.InferenceSession(POLICY).run(None, {"obs": x})[0]
+    b = ort.InferenceSession(str(out)).run(None, {"obs": x})[0]
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    assert json.loads(onnx_metadata(str(out))["forestsim.ensemble"]) == names
+    assert json.loads((tmp_path / names[0] / "best.json").read_text())["samples"] == 0
+    assert main([f"{POLICY}#nope", "--out", str(tmp_path / "x")]) == 2
