@@ -1,5 +1,6 @@
-"""The field world's speed-ups change nothing it computes: its revolutions, near-tree lists,
-collisions and episodes hash as before, and its cast equals brute force over every circle."""
+"""The field world's grouped gather and nearest-first cast change nothing it computes: its
+revolutions, near-tree lists, collisions and episodes hash as before, its groups bound their
+circles, and its cast equals brute force over every circle."""
 
 from __future__ import annotations
 
@@ -8,7 +9,10 @@ import hashlib
 import numpy as np
 
 from forestsim.presets import apply_preset, load_preset
+from forestsim.sim import kernel
 from forestsim.sim.config import WorldConfig, realistic_sensor
+from forestsim.sim.forest import PAD_XY
+from forestsim.sim.raycast import cast_brute
 from forestsim.sim.world import COLLISION, RUNNING, BatchWorld
 
 # ``_field_hash`` of the code before the field world's scan was made faster
@@ -51,3 +55,45 @@ def test_field_episodes_are_those_of_before_bit_for_bit():
     digest, ends = _field_hash()
     assert ends.count(COLLISION) >= 10  # many episodes, ended by crashes into the shapes
     assert digest == FIELD_HASH
+
+
+def test_groups_partition_each_cell_and_bound_their_circles():
+    w = BatchWorld(_field_cfg(), 2)
+    w.reset_envs(range(2), [3, 4])
+    sizes = []
+    for i in range(2):
+        for c in range(w.tree_r.shape[1]):
+            filled = int((w.tree_xy[i, c, :, 0] != PAD_XY).sum())
+            ends = w.group_end[i, c][w.group_end[i, c] > 0]
+            assert ends.tolist() == sorted(ends.tolist())
+            assert (ends[-1] if len(ends) else 0) == filled
+            first = 0
+            for g, last in enumerate(ends):
+                d = np.hypot(*(w.tree_xy[i, c, first:last] - w.group_xy[i, c, g]).T)
+                assert (d + w.tree_r[i, c, first:last] <= w.group_r[i, c, g]).all()
+                sizes.append(last - first)
+                first = last
+    assert max(sizes) > 10  # a branch's chain is one group
+
+
+def test_the_grouped_cast_is_brute_force_over_every_circle():
+    """Field worlds in flight: each revolution's exact ranges (before the ground) equal every
+    beam cast against every circle of the forest."""
+    cfg = _field_cfg().with_(sensor={"ground_returns": False, "tilt_from_acceleration": False},
+                             forest={"terrain_grade": 0.0, "terrain_undulation_m": 0.0})
+    w = BatchWorld(cfg, 8)
+    w.reset_envs(range(8), list(range(8)))
+    for _ in range(30):
+        w.step(np.tile([0.6, 0.0], (8, 1)))
+    p, s = w._params(), w._state()
+    checked = 0
+    for i in np.flatnonzero(w.outcome == RUNNING):
+        _, exact, ux, uy, ox, oy, *_ = kernel.exact_revolution(i, p, s, int(s.rev_count[i]))
+        xy, r = w.forest_of(i)
+        brute = cast_brute(np.stack([ox, oy], axis=1)[None], np.arctan2(uy, ux)[None], xy[None],
+                           r[None])[0]
+        brute[brute > p.range_max] = np.inf
+        assert np.isfinite(exact).sum() > 100
+        np.testing.assert_allclose(exact, brute, rtol=0, atol=1e-9)
+        checked += 1
+    assert checked >= 3

@@ -179,7 +179,8 @@ _hit_beams = (_numba.njit(cache=True, nogil=True)(_hit_beams_py)
 def _hit_beams_r_py(j0, j1, cx, cy, rr, r, dx, dy, use_origins, ox, oy, ux, uy, out,
                     hit_r):  # pragma: no cover - compiled
     """:func:`_hit_beams` that also keeps the radius ``r`` of the nearest circle hit per
-    beam in ``hit_r`` (a separate loop, so the plain cast keeps its own)."""
+    beam in ``hit_r`` (a separate loop, so the plain cast keeps its own; selects, not
+    branches, as there)."""
     if use_origins:
         for j in range(j0, j1):
             wx, wy = cx - ox[j], cy - oy[j]
@@ -187,23 +188,185 @@ def _hit_beams_r_py(j0, j1, cx, cy, rr, r, dx, dy, use_origins, ox, oy, ux, uy, 
             qq = wx * wx + wy * wy - rr
             disc = b * b - qq
             t = b - np.sqrt(max(disc, 0.0))
-            hit = (disc >= 0.0) & ((t >= 0.0) | (qq < 0.0))
-            if hit and t < out[j]:
-                out[j] = max(t, 0.0)
-                hit_r[j] = r
+            nearer = (disc >= 0.0) & ((t >= 0.0) | (qq < 0.0)) & (t < out[j])
+            out[j] = max(t, 0.0) if nearer else out[j]
+            hit_r[j] = r if nearer else hit_r[j]
     else:
         qq = dx * dx + dy * dy - rr
         for j in range(j0, j1):
             b = dx * ux[j] + dy * uy[j]
             disc = b * b - qq
             t = b - np.sqrt(max(disc, 0.0))
-            hit = (disc >= 0.0) & ((t >= 0.0) | (qq < 0.0))
-            if hit and t < out[j]:
-                out[j] = max(t, 0.0)
-                hit_r[j] = r
+            nearer = (disc >= 0.0) & ((t >= 0.0) | (qq < 0.0)) & (t < out[j])
+            out[j] = max(t, 0.0) if nearer else out[j]
+            hit_r[j] = r if nearer else hit_r[j]
 
 
 _hit_beams_r = (_numba.njit(cache=True, nogil=True)(_hit_beams_r_py)
+                if _numba is not None else None)
+
+
+CULL_SLACK_M = 1e-6  # >> the rounding of a computed range (≈ 1e-14 m): a cull is exact
+CULL_BINS = 64  # distance bins of the nearest-first order
+
+
+def _nearest_first_py(near, cnt, n, range_max):  # pragma: no cover - compiled
+    """The trees with beams (``cnt > 0``) in order of ``near`` (their nearest bark), to
+    within a bin of range_max / CULL_BINS (a counting sort: linear, in index order within
+    a bin)."""
+    per = np.zeros(CULL_BINS + 1, dtype=np.int64)
+    scale = CULL_BINS / range_max
+    b = np.empty(n, dtype=np.int64)
+    for k in range(n):
+        b[k] = min(max(int(near[k] * scale), 0), CULL_BINS - 1) if cnt[k] > 0 else CULL_BINS
+        per[b[k]] += 1
+    start = np.empty(CULL_BINS + 1, dtype=np.int64)
+    acc = 0
+    for q in range(CULL_BINS + 1):
+        start[q] = acc
+        acc += per[q]
+    order = np.empty(n - per[CULL_BINS], dtype=np.int64)
+    for k in range(n):
+        if b[k] < CULL_BINS:
+            order[start[b[k]]] = k
+            start[b[k]] += 1
+    return order
+
+
+_nearest_first = (_numba.njit(cache=True, nogil=True)(_nearest_first_py)
+                  if _numba is not None else None)
+
+
+def _farther_hit_py(lo, end, cnt, near, out):  # pragma: no cover - compiled
+    """Whether any beam of ``lo .. lo+cnt−1`` (wrapping at ``end``) still ranges beyond
+    ``near``."""
+    for j in range(lo, end):
+        if out[j] > near:
+            return True
+    hit = False
+    for j in range(0, lo + cnt - out.shape[0]):
+        hit |= out[j] > near
+    return hit
+
+
+_farther_hit = (_numba.njit(cache=True, nogil=True)(_farther_hit_py)
+                if _numba is not None else None)
+
+
+def _interval_py(r, dx, dy, move, range_max, k_ang, k0, widen, M):  # pragma: no cover
+    """A tree's beams (radius ``r``, centre ``dx, dy`` from the common origin, every origin
+    within ``move`` of it): ``(lo, cnt, near)`` — the first of its ``cnt`` beams (0: out of
+    range) and a lower bound of any hit's range."""
+    d2 = dx * dx + dy * dy
+    reach = r + move
+    lim = range_max + reach
+    # the beams that can reach the trunk: bearing ± (an upper bound of) its angular
+    # radius. Both only ever widen the interval: the bearing's error (< 2e-6 rad) is
+    # covered by the slack, and tan α = reach/√(d² − reach²) ≥ α. The exact test per
+    # beam decides the hit.
+    phi = _atan2_approx(dy, dx)
+    alpha = min(reach / np.sqrt(max(d2 - reach * reach, 1e-300)), np.pi)
+    ia = (phi - alpha) * k_ang + k0
+    ib = (phi + alpha) * k_ang + k0
+    lo = np.ceil(min(ia, ib) - widen)
+    cnt = min(np.floor(max(ia, ib) + widen) - lo + 1.0, M)
+    inside = d2 <= reach * reach  # the origin may be inside/at the tree: every beam
+    lo = 0.0 if inside else lo
+    cnt = M if inside else cnt
+    visible = (r > 0.0) & (d2 < lim * lim)
+    return int(lo), int(cnt) if visible else 0, np.sqrt(d2) - reach - CULL_SLACK_M
+
+
+_interval = (_numba.njit(cache=True, nogil=True, inline="always")(_interval_py)
+             if _numba is not None else _interval_py)
+
+
+def _cast_one_py(lo, cnt, near, cx, cy, r, mx, my, use_origins, ox, oy, ux, uy, out,
+                 hit_r):  # pragma: no cover - compiled
+    """One tree's beams ``lo .. lo+cnt−1`` (wrapping at M: at most two contiguous runs),
+    skipped when every one of them already hits nearer than ``near``."""
+    M = out.shape[0]
+    while lo < 0:
+        lo += M
+    while lo >= M:
+        lo -= M
+    end = min(lo + cnt, M)
+    if not _farther_hit(lo, end, cnt, near, out):
+        return  # hidden: every beam of it already hits nearer
+    dx, dy = cx - mx, cy - my
+    rr = r * r
+    if hit_r.shape[0] > 0:
+        _hit_beams_r(lo, end, cx, cy, rr, r, dx, dy, use_origins, ox, oy, ux, uy, out, hit_r)
+        if lo + cnt > M:
+            _hit_beams_r(0, lo + cnt - M, cx, cy, rr, r, dx, dy, use_origins, ox, oy, ux, uy,
+                         out, hit_r)
+        return
+    _hit_beams(lo, end, cx, cy, rr, dx, dy, use_origins, ox, oy, ux, uy, out)
+    if lo + cnt > M:
+        _hit_beams(0, lo + cnt - M, cx, cy, rr, dx, dy, use_origins, ox, oy, ux, uy, out)
+
+
+_cast_one = (_numba.njit(cache=True, nogil=True)(_cast_one_py)
+             if _numba is not None else None)
+
+
+def _cast_groups_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_deg, sign,
+                    res_deg, margin, tx, ty, tr, gx, gy, gr, gend, n_groups, range_max, out,
+                    hit_r):  # pragma: no cover
+    """:func:`_cast_world` over trees in ``n_groups`` groups: group ``g`` holds the trees
+    ``gend[g−1] .. gend[g]−1`` (from 0), all inside its bounding circle (centre ``gx[g],
+    gy[g]``, radius ``gr[g]``).
+
+    Two passes: every group's beam interval in a loop the compiler vectorises (atan2 /
+    asin are replaced by cheap bounds), then, nearest groups first, the exact test for each
+    beam of each tree of each visible group: a group or tree none of whose beams has a hit
+    farther than its nearest bark is skipped — exact, since a beam keeps its nearest hit
+    (only which of two circles hit at exactly the same range names ``hit_r`` may
+    differ)."""
+    M = out.shape[0]
+    # nominal index of body angle a (rad): (a·to_deg − mount)·sign − phase) / res = a·k + k0
+    k_ang = 180.0 / np.pi * sign / res_deg
+    k0 = (-mount_deg * sign - phase_deg) / res_deg
+    widen = margin + ANGLE_SLACK_DEG / res_deg
+    lo_a = np.empty(n_groups, dtype=np.int64)
+    cnt_a = np.empty(n_groups, dtype=np.int64)
+    near_a = np.empty(n_groups)
+    for g in range(n_groups):
+        lo_a[g], cnt_a[g], near_a[g] = _interval(gr[g], gx[g] - mx, gy[g] - my, move,
+                                                 range_max, k_ang, k0, widen, M)
+    order = _nearest_first(near_a, cnt_a, n_groups, range_max)
+    for j in range(M):
+        out[j] = np.inf
+    for j in range(hit_r.shape[0]):
+        hit_r[j] = 0.0
+    for q in range(order.shape[0]):
+        g = order[q]
+        if near_a[g] >= range_max:
+            break  # in order: every hit from here on is out of range
+        first, last = gend[g - 1] if g > 0 else 0, gend[g]
+        if last - first == 1:  # a lone tree: its group's interval is its own
+            _cast_one(lo_a[g], cnt_a[g], near_a[g], tx[first], ty[first], tr[first], mx, my,
+                      use_origins, ox, oy, ux, uy, out, hit_r)
+            continue
+        lo, cnt = lo_a[g], cnt_a[g]
+        while lo < 0:
+            lo += M
+        while lo >= M:
+            lo -= M
+        if not _farther_hit(lo, min(lo + cnt, M), cnt, near_a[g], out):
+            continue  # the whole group hidden
+        for k in range(first, last):
+            lo, cnt, near = _interval(tr[k], tx[k] - mx, ty[k] - my, move, range_max, k_ang,
+                                      k0, widen, M)
+            if cnt > 0 and near < range_max:
+                _cast_one(lo, cnt, near, tx[k], ty[k], tr[k], mx, my, use_origins, ox, oy,
+                          ux, uy, out, hit_r)
+    for j in range(M):
+        if out[j] > range_max:
+            out[j] = np.inf
+
+
+_cast_groups = (_numba.njit(cache=True, nogil=True)(_cast_groups_py)
                 if _numba is not None else None)
 
 
