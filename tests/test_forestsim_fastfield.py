@@ -1,6 +1,6 @@
-"""The field world's grouped gather and nearest-first cast change nothing it computes: its
-revolutions, near-tree lists, collisions and episodes hash as before, its groups bound their
-circles, and its cast equals brute force over every circle."""
+"""The field world's faster scan changes nothing it computes: its revolutions, near-tree
+lists, collisions and episodes hash as before, and its cast equals brute force over every
+circle."""
 
 from __future__ import annotations
 
@@ -11,7 +11,6 @@ import numpy as np
 from forestsim.presets import apply_preset, load_preset
 from forestsim.sim import kernel
 from forestsim.sim.config import WorldConfig, realistic_sensor
-from forestsim.sim.forest import PAD_XY
 from forestsim.sim.raycast import cast_brute
 from forestsim.sim.world import COLLISION, RUNNING, BatchWorld
 
@@ -57,26 +56,7 @@ def test_field_episodes_are_those_of_before_bit_for_bit():
     assert digest == FIELD_HASH
 
 
-def test_groups_partition_each_cell_and_bound_their_circles():
-    w = BatchWorld(_field_cfg(), 2)
-    w.reset_envs(range(2), [3, 4])
-    sizes = []
-    for i in range(2):
-        for c in range(w.tree_r.shape[1]):
-            filled = int((w.tree_xy[i, c, :, 0] != PAD_XY).sum())
-            ends = w.group_end[i, c][w.group_end[i, c] > 0]
-            assert ends.tolist() == sorted(ends.tolist())
-            assert (ends[-1] if len(ends) else 0) == filled
-            first = 0
-            for g, last in enumerate(ends):
-                d = np.hypot(*(w.tree_xy[i, c, first:last] - w.group_xy[i, c, g]).T)
-                assert (d + w.tree_r[i, c, first:last] <= w.group_r[i, c, g]).all()
-                sizes.append(last - first)
-                first = last
-    assert max(sizes) > 10  # a branch's chain is one group
-
-
-def test_the_grouped_cast_is_brute_force_over_every_circle():
+def test_the_field_cast_is_brute_force_over_every_circle():
     """Field worlds in flight: each revolution's exact ranges (before the ground) equal every
     beam cast against every circle of the forest."""
     cfg = _field_cfg().with_(sensor={"ground_returns": False, "tilt_from_acceleration": False},

@@ -168,5 +168,4 @@ def place_trees(
     world.vel[i] = vel
     world.vcmd[i] = vel
     world.hist[i] = pos
-    world.group_trees([i])
     world._scan(np.array([i]))

@@ -45,13 +45,7 @@ except ImportError as exc:  # pragma: no cover - numba is in the sim extra
 
 from flightd.control import lag_alpha
 from forestsim.sim.forest import PAD_XY
-from forestsim.sim.raycast import (
-    GRAVITY_M_S2,
-    _cast_groups,
-    _cast_world,
-    _ground_hits,
-    _ground_wave_hits,
-)
+from forestsim.sim.raycast import GRAVITY_M_S2, _cast_world, _ground_hits, _ground_wave_hits
 
 RUNNING, SUCCESS, COLLISION, OUT_OF_BOUNDS, TIMEOUT = 0, 1, 2, 3, 4
 K_NEAR = 16  # trees kept per world for the per-step collision test
@@ -70,11 +64,6 @@ TERRAIN_DRAW = -1
 RETURN_DRAW = 1 << 62
 GROUND_HIT = -1.0  # the hit radius of a beam that met the ground
 QUALITY_MAX = 252  # the RPLIDAR's 6-bit quality on the SDK's 0..255 scale (63 << 2)
-# With the obstacle shapes on, a cell's consecutive circles within this of the first of them
-# (a trunk's lobes, a branch's chain, a shrub's twigs) form a group, at most GROUP_MAX long,
-# that the gather and the cast test by its bounding circle first
-GROUP_SPAN_M = 2.0
-GROUP_MAX = 64
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -132,7 +121,6 @@ class Params(NamedTuple):
     ret_width_sin: float  # sin(return_width_full_deg / 2): a target narrower returns less
     ret_ground_full: float  # return_ground_full_m
     near_keep: float  # circles whose bark is within this of the drone stay near (−inf: none)
-    grouped: bool  # gather and cast by the groups of State.group_* (the obstacle shapes on)
 
 
 class State(NamedTuple):
@@ -167,9 +155,6 @@ class State(NamedTuple):
     terrain_grad: np.ndarray  # (n, 2) the ground's rise per metre along x and y
     terrain_wave: np.ndarray  # (n, 3) the sinusoid's wave vector (rad/m along x, y), phase
     rev_quality: np.ndarray  # (n, M) uint8, the latest revolution's quality (return model)
-    group_xy: np.ndarray  # (n, C, T, 2) each cell's groups (group_trees): bounding centre,
-    group_r: np.ndarray  # (n, C, T) ... radius,
-    group_end: np.ndarray  # (n, C, T) int64 ... and the slot after its last (0: no more)
 
 
 class Estimate(NamedTuple):
@@ -374,76 +359,6 @@ def _gather_trees(i: int, p: Params, s: State, x: float, y: float, reach: float,
 
 
 @_jit
-def group_trees(xy: np.ndarray, r: np.ndarray, gxy: np.ndarray, gr: np.ndarray,
-                gend: np.ndarray) -> None:
-    """One world's circles (``xy`` (C, T, 2), ``r`` (C, T)) → its groups, per cell in slot
-    order: consecutive circles within GROUP_SPAN_M of the group's first, each group's
-    bounding circle about that first centre (a lone circle's is itself)."""
-    C, T = r.shape
-    for c in range(C):
-        g = 0
-        t = 0
-        while t < T and xy[c, t, 0] != PAD_XY:
-            x0, y0 = xy[c, t, 0], xy[c, t, 1]
-            rad = r[c, t]
-            e = t + 1
-            while e < T and e - t < GROUP_MAX and xy[c, e, 0] != PAD_XY:
-                d = math.hypot(xy[c, e, 0] - x0, xy[c, e, 1] - y0)
-                if d > GROUP_SPAN_M:
-                    break
-                rad = max(rad, d + r[c, e] + 1e-9)  # > rounding: every member inside
-                e += 1
-            gxy[c, g, 0], gxy[c, g, 1], gr[c, g], gend[c, g] = x0, y0, rad, e
-            g += 1
-            t = e
-        for q in range(g, T):
-            gend[c, q] = 0
-
-
-@_jit
-def _gather_groups(i: int, p: Params, s: State, x: float, y: float, reach: float,
-                   cand_xy: np.ndarray, cand_r: np.ndarray, cand_g: np.ndarray,
-                   cand_gend: np.ndarray) -> tuple[int, int]:
-    """:func:`_gather_trees` by groups: a group whose bounding circle is out of ``reach`` is
-    skipped whole; the candidates are the same, in the same order. Also each gathered
-    group's bounding circle → ``cand_g`` (3, ·) and its candidates' end → ``cand_gend``;
-    returns (candidates, groups)."""
-    ix = min(max(math.floor((x - p.x0) / p.cell), 0), p.nx - 1)
-    iy = min(max(math.floor((y - p.y0) / p.cell), 0), p.ny - 1)
-    T = s.tree_r.shape[2]
-    n = 0
-    ng = 0
-    for ddx in range(-1, 2):
-        cx = min(max(ix + ddx, 0), p.nx - 1)
-        for ddy in range(-1, 2):
-            c = cx * p.ny + min(max(iy + ddy, 0), p.ny - 1)
-            first = 0
-            for g in range(T):
-                last = s.group_end[i, c, g]
-                if last == 0:
-                    break
-                gx, gy = s.group_xy[i, c, g, 0], s.group_xy[i, c, g, 1]
-                glim = reach + s.group_r[i, c, g]
-                if (gx - x) ** 2 + (gy - y) ** 2 < glim * glim:
-                    n0 = n
-                    for t in range(first, last):
-                        r = s.tree_r[i, c, t]
-                        tx, ty = s.tree_xy[i, c, t, 0], s.tree_xy[i, c, t, 1]
-                        lim = reach + r
-                        if r > 0.0 and (tx - x) ** 2 + (ty - y) ** 2 < lim * lim:
-                            cand_xy[0, n] = tx
-                            cand_xy[1, n] = ty
-                            cand_r[n] = r
-                            n += 1
-                    if n > n0:
-                        cand_g[0, ng], cand_g[1, ng], cand_g[2, ng] = gx, gy, s.group_r[i, c, g]
-                        cand_gend[ng] = n
-                        ng += 1
-                first = last
-    return n, ng
-
-
-@_jit
 def _keep_near_trees(i: int, p: Params, s: State, x: float, y: float, cand_xy: np.ndarray,
                      cand_r: np.ndarray, n: int) -> None:
     """World ``i``'s near-tree list, sorted by bark distance from ``(x, y)``: the K_NEAR
@@ -599,13 +514,7 @@ def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
     T = s.tree_r.shape[2]
     cand_xy = np.empty((2, 9 * T))  # x row, y row
     cand_r = np.empty(9 * T)
-    cand_g = np.empty((3, 9 * T if p.grouped else 0))
-    cand_gend = np.empty(9 * T if p.grouped else 0, dtype=np.int64)
-    if p.grouped:
-        n, ng = _gather_groups(i, p, s, midx, midy, p.range_max + move, cand_xy, cand_r,
-                               cand_g, cand_gend)
-    else:
-        n, ng = _gather_trees(i, p, s, midx, midy, p.range_max + move, cand_xy, cand_r), 0
+    n = _gather_trees(i, p, s, midx, midy, p.range_max + move, cand_xy, cand_r)
     phase = revolution_phase(p, key, c0)
     mount_true = p.mount_yaw_deg + s.mount_err_deg[i]
     ux = np.empty(M)
@@ -618,14 +527,9 @@ def _revolution(i: int, p: Params, s: State, c0: int, angle_out: np.ndarray,
     # jitter/2 from it
     margin = 0.5 * p.jitter_deg / p.res_deg + 1e-9
     hit_r = np.empty(M if p.return_model else 0)  # the radius each beam hit (return model)
-    if p.grouped:
-        _cast_groups(midx, midy, move, ox, oy, p.per_rev_timing, ux, uy, mount_true, phase,
-                     p.sign, p.res_deg, margin, cand_xy[0], cand_xy[1], cand_r, cand_g[0],
-                     cand_g[1], cand_g[2], cand_gend, ng, p.range_max, exact_out, hit_r)
-    else:
-        _cast_world(midx, midy, move, ox, oy, p.per_rev_timing, ux, uy, mount_true, phase,
-                    p.sign, p.res_deg, margin, cand_xy[0], cand_xy[1], cand_r, n, p.range_max,
-                    exact_out, hit_r)
+    _cast_world(midx, midy, move, ox, oy, p.per_rev_timing, ux, uy, mount_true, phase,
+                p.sign, p.res_deg, margin, cand_xy[0], cand_xy[1], cand_r, n, p.range_max,
+                exact_out, hit_r)
     if p.ground:
         trunk = exact_out.copy() if p.return_model else exact_out
         # the ground's rise towards a beam per metre: the terrain's, plus the descent of

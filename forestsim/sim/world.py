@@ -78,9 +78,6 @@ class BatchWorld:
         self.tree_xy = np.full((n, C, T, 2), PAD_XY)
         self.tree_r = np.zeros((n, C, T))
         self.tree_kind = np.zeros((n, C, T), dtype=np.int8)  # forest.TRUNK / BRANCH / SHRUB
-        self.group_xy = np.zeros((n, C, T, 2))  # the circles' groups (kernel.group_trees)
-        self.group_r = np.zeros((n, C, T))
-        self.group_end = np.zeros((n, C, T), dtype=np.int64)
         self.pos = np.zeros((n, 2))
         self.vel = np.zeros((n, 2))
         self.vcmd = np.zeros((n, 2))
@@ -164,7 +161,7 @@ class BatchWorld:
             ret_width_deg=float(s.return_width_full_deg),
             ret_width_sin=float(np.sin(np.deg2rad(s.return_width_full_deg) / 2.0)),
             ret_ground_full=float(s.return_ground_full_m),
-            near_keep=self._near_keep(), grouped=bool(cfg.forest.shaped),
+            near_keep=self._near_keep(),
         )
 
     def _near_len(self) -> int:
@@ -201,7 +198,7 @@ class BatchWorld:
                       "delay_steps", "near_xy", "near_r", "tree_xy", "tree_r", "mount_err_deg",
                       "noise_key", "rev_count", "_rev_angle", "_rev_dist", "_ray_cos",
                       "_ray_sin", "accel", "terrain_grad",
-                      "terrain_wave", "_rev_quality", "group_xy", "group_r", "group_end")
+                      "terrain_wave", "_rev_quality")
     # ... and those of its Estimate (after its scalars), when the estimate errors are on
     _ESTIMATE_ARRAYS = ("heading_err_deg", "vel_bias", "vel_meas", "vel_hist", "est_key",
                         "vel_err")
@@ -249,7 +246,6 @@ class BatchWorld:
         idx = np.asarray(idx, dtype=np.int64).reshape(-1)
         for i, seed in zip(idx.tolist(), seeds):
             self._reset_state(i, seed)
-        self.group_trees(idx)
         if len(idx):
             self._scan(idx)
             if self._estimate:
@@ -308,14 +304,6 @@ class BatchWorld:
             self.est_key[i] = erng.integers(0, 2**64, dtype=np.uint64)
             kernel.start_velocity_error(i, self._estimate_state())  # at rest
 
-    def group_trees(self, idx) -> None:
-        """Index worlds ``idx``' circles by group for the shaped worlds' gather and cast: done
-        at reset; after writing ``tree_xy`` / ``tree_r`` by hand, call it again."""
-        if self.cfg.forest.shaped:
-            for i in np.asarray(idx, dtype=np.int64).reshape(-1).tolist():
-                kernel.group_trees(self.tree_xy[i], self.tree_r[i], self.group_xy[i],
-                                   self.group_r[i], self.group_end[i])
-
     def _grow_trees(self, T: int) -> None:
         """Room for ``T`` circles per cell (the obstacle shapes need more than the trees per
         cell): the tree arrays are reallocated and the kernel's view rebuilt."""
@@ -324,11 +312,7 @@ class BatchWorld:
         r = np.zeros((n, C, T))
         kind = np.zeros((n, C, T), dtype=np.int8)
         xy[:, :, :T0], r[:, :, :T0], kind[:, :, :T0] = self.tree_xy, self.tree_r, self.tree_kind
-        gxy, gr, gend = np.zeros((n, C, T, 2)), np.zeros((n, C, T)), np.zeros((n, C, T), np.int64)
-        gxy[:, :, :T0], gr[:, :, :T0], gend[:, :, :T0] = \
-            self.group_xy, self.group_r, self.group_end
-        self.__dict__.update(tree_xy=xy, tree_r=r, tree_kind=kind, group_xy=gxy, group_r=gr,
-                             group_end=gend)
+        self.__dict__.update(tree_xy=xy, tree_r=r, tree_kind=kind)
         self._s = None
 
     def forest_of(self, i: int) -> tuple[np.ndarray, np.ndarray]:
