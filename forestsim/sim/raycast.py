@@ -225,8 +225,9 @@ def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_d
     k_ang = 180.0 / np.pi * sign / res_deg
     k0 = (-mount_deg * sign - phase_deg) / res_deg
     widen = margin + ANGLE_SLACK_DEG / res_deg
-    lo_a = np.empty(n_trees, dtype=np.int64)
-    cnt_a = np.empty(n_trees, dtype=np.int64)
+    # kept as floats: a float → int64 conversion would stop the loop vectorising
+    lo_a = np.empty(n_trees)
+    cnt_a = np.empty(n_trees)
     for k in range(n_trees):
         r = tr[k]
         dx, dy = tx[k] - mx, ty[k] - my
@@ -247,8 +248,8 @@ def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_d
         lo = 0.0 if inside else lo
         cnt = M if inside else cnt
         visible = (r > 0.0) & (d2 < lim * lim)
-        lo_a[k] = int(lo)
-        cnt_a[k] = int(cnt) if visible else 0
+        lo_a[k] = lo
+        cnt_a[k] = cnt if visible else 0.0
     for j in range(M):
         out[j] = np.inf
     radii = hit_r.shape[0] > 0
@@ -256,14 +257,14 @@ def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_d
         for j in range(M):
             hit_r[j] = 0.0
     for k in range(n_trees):
-        cnt = cnt_a[k]
-        if cnt <= 0:
+        if cnt_a[k] <= 0.0:
             continue
+        cnt = int(cnt_a[k])
         cx, cy = tx[k], ty[k]
         dx, dy = cx - mx, cy - my
         rr = tr[k] * tr[k]
         # the beams lo .. lo+cnt−1, wrapping at M: at most two contiguous runs
-        lo = lo_a[k]
+        lo = int(lo_a[k])
         while lo < 0:
             lo += M
         while lo >= M:
@@ -393,6 +394,7 @@ _ground_hits = (_numba.njit(cache=True, nogil=True)(_ground_hits_py)
 
 
 WAVE_MIN_STEP_M = 0.01  # the march's least step: a crest grazed by less is not seen
+WAVE_SKIP_SLACK_M = 1e-9  # >> the rounding of the clearance (≈ 1e-15 m): a skip is exact
 
 
 def _ground_wave_hits_py(height, kx, ky, amp, wx, wy, phase, ox, oy, ux, uy, range_max,
@@ -402,7 +404,9 @@ def _ground_wave_hits_py(height, kx, ky, amp, wx, wy, phase, ox, oy, ux, uy, ran
     ``height`` above the ground under each sample's origin ``ox[j], oy[j]``. The beam's
     clearance above the ground, f(r) = height − k·u·r − amp·(sin(w₀ + w·u·r) − sin w₀),
     falls by at most L = |k·u| + amp·|w·u| per metre, so steps of f/L never pass its
-    first zero; a sign change is then bisected to 1 µm."""
+    first zero; a sign change is then bisected to 1 µm. A beam whose clearance stays above
+    height − max(k·u, 0)·lim − amp·(1 − sin w₀) > 0 up to its limit is not marched (the
+    march would find nothing)."""
     for j in range(out.shape[0]):
         s = kx * ux[j] + ky * uy[j]
         wk = wx * ux[j] + wy * uy[j]
@@ -410,6 +414,8 @@ def _ground_wave_hits_py(height, kx, ky, amp, wx, wy, phase, ox, oy, ux, uy, ran
         z0 = amp * np.sin(w0)
         lip = abs(s) + amp * abs(wk) + 1e-12
         lim = min(out[j], range_max)
+        if height - max(s, 0.0) * lim - amp + z0 > WAVE_SKIP_SLACK_M:
+            continue
         r, f = 0.0, height
         while r < lim:
             r2 = min(r + max(f / lip, WAVE_MIN_STEP_M), lim)
