@@ -247,7 +247,8 @@ def cmd_render(a: argparse.Namespace) -> int:
         save_flight_png(a.out, xy, r, np.array(path), outcome, world_cfg.task.goal_x_m,
                         title=f"{Path(a.policy).name}: forest {a.seed}/{a.episode} — {outcome}, "
                               f"{w.steps[0] * world_cfg.drone.dt_s:.1f} s",
-                        radius=world_cfg.drone.drone_radius_m, rays=_rays(w, 0))
+                        radius=world_cfg.drone.drone_radius_m, rays=_rays(w, 0),
+                        kinds=w.kinds_of(0))
     print(f"{a.out}: {outcome} at x = {w.pos[0, 0]:.1f} m")
     return 0
 

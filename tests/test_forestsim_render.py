@@ -58,3 +58,25 @@ def test_render_cli_draws_the_field_preset(tmp_path):
                          cwd=ROOT)
     assert res.returncode == 0, res.stderr[-2000:]
     assert out.stat().st_size > 10_000
+
+
+def test_obstacle_kinds_are_drawn_apart():
+    from matplotlib.colors import to_rgb
+
+    from forestsim.sim.render import KIND_STYLE
+
+    def count(im, name):
+        rgb = np.array(to_rgb(name)) * 255
+        return (np.abs(im.astype(int) - rgb).sum(axis=2) < 25).sum()
+
+    plain = BatchWorld(WorldConfig(), 1)
+    plain.reset_env(0, 4)
+    shrubs = BatchWorld(WorldConfig.from_dict({"forest": {"shrubs_per_cell": [6, 6],
+                                                          "branch_prob": 1.0}}), 1)
+    shrubs.reset_env(0, 4)
+    assert (shrubs.kinds_of(0) == 2).any() and (shrubs.kinds_of(0) == 1).any()
+    twig, branch = KIND_STYLE[2][0], KIND_STYLE[1][0]
+    a, b = render_frame(plain, 0, dpi=200), render_frame(shrubs, 0, dpi=200)
+    # (the goal line and the path are greens too: the shapes add to them)
+    assert count(b, twig) > count(a, twig) + 10
+    assert count(b, branch) > count(a, branch) + 500

@@ -29,7 +29,7 @@ OUTCOME_COLOURS = {"success": "tab:green", "collision": "tab:red", "out_of_bound
 
 # obstacle kinds (forestsim.sim.forest): face colour, edge colour, label
 KIND_STYLE = {0: ("saddlebrown", "k", "trunk"), 1: ("darkolivegreen", "darkolivegreen", "branch"),
-              2: ("yellowgreen", "olivedrab", "shrub")}
+              2: ("limegreen", "darkgreen", "shrub twig")}
 GROUND = -1  # a return on no obstacle
 RETURN_COLOURS = {0: "tab:red", 1: "darkorange", 2: "gold", GROUND: "tab:cyan"}
 # a return this close to an outline is that obstacle's: range noise is cm, and a sample's
@@ -63,12 +63,15 @@ def _draw(ax, trees_xy, trees_r, path, pos, rays, goal_x, half_w, title, outcome
     xlo, xhi = -4.0, goal_x + 4.0
     m = (trees_xy[:, 0] > xlo - 1) & (trees_xy[:, 0] < xhi + 1) & (np.abs(trees_xy[:, 1]) < 14)
     kind = np.zeros(len(trees_r), dtype=np.int64) if kinds is None else np.asarray(kinds)
-    for k, (face, edge, _) in KIND_STYLE.items():
+    shaped = bool((kind[m] > 0).any())
+    for k, (face, edge, label) in KIND_STYLE.items():
         mk = m & (kind == k)
         if mk.any():
             ax.add_collection(PatchCollection(
                 [Circle(c, r) for c, r in zip(trees_xy[mk], trees_r[mk])], facecolor=face,
-                edgecolor=edge, lw=0.3, alpha=0.6 if k == 2 else 1.0))
+                edgecolor=edge, lw=0.6 if k == 2 else 0.3))
+            if shaped:  # a legend entry per kind, only where there is more than trunks
+                ax.scatter([], [], s=12, c=face, edgecolors=edge, label=label)
     if rays is not None and len(rays):
         hit, ends = rays
         segs = [[pos, p] for p in ends[~hit]]
@@ -82,8 +85,8 @@ def _draw(ax, trees_xy, trees_r, path, pos, rays, goal_x, half_w, title, outcome
                 ax.scatter(pts[:, 0], pts[:, 1], s=4 if k == GROUND else 2, c=colour,
                            marker="x" if k == GROUND else ".", zorder=4,
                            label="ground return" if k == GROUND else None)
-        if (what == GROUND).any():
-            ax.legend(loc="upper right", fontsize=7)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper right", fontsize=7)
     if path is not None and len(path) > 1:
         ax.plot(path[:, 0], path[:, 1], color=OUTCOME_COLOURS.get(outcome, "tab:blue"), lw=1.8)
     ax.add_patch(Circle(pos, radius, color="tab:blue", zorder=5))
@@ -120,7 +123,7 @@ def render_frame(world: BatchWorld, i: int, path: np.ndarray | None = None,
     _draw(ax, xy, r, path, world.pos[i], _rays(world, i), world.cfg.task.goal_x_m,
           world.cfg.task.corridor_half_width_m,
           f"t = {world.steps[i] * world.cfg.drone.dt_s:5.1f} s   {outcome}", outcome,
-          world.cfg.drone.drone_radius_m)
+          world.cfg.drone.drone_radius_m, world.kinds_of(i))
     fig.tight_layout()
     fig.canvas.draw()
     img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
