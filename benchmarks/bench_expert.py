@@ -17,13 +17,21 @@ import time
 import numpy as np
 
 
-def fly(n: int, margin: float, horizon: float, planned: bool, seed: int) -> dict:
+def fly(n: int, margin: float, horizon: float, planned: bool, seed: int,
+        preset: str | None = None) -> dict:
     from forestsim.learn.env import EVAL_DOMAIN
     from forestsim.learn.expert import Planner, expert_actions
     from forestsim.learn.train import DEFAULT_CONFIG, TrainConfig
     from forestsim.sim.world import OUTCOMES, RUNNING, BatchWorld
 
-    cfg = TrainConfig.load(DEFAULT_CONFIG, ["world.shield=null"]).world_config()
+    tc = TrainConfig.load(DEFAULT_CONFIG, ["world.shield=null"])
+    if preset is not None:
+        from dataclasses import replace
+
+        from forestsim.presets import apply_preset, load_preset
+
+        tc = replace(tc, world=apply_preset(tc.world, load_preset(preset)))
+    cfg = tc.world_config()
     w = BatchWorld(cfg, n)
     for i in range(n):
         w.reset_env(i, np.random.SeedSequence([EVAL_DOMAIN, seed, i]))
@@ -44,11 +52,13 @@ def main() -> int:
     ap.add_argument("--margin", type=float, default=0.5)
     ap.add_argument("--horizon", type=float, default=2.0)
     ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--preset", default=None, help="world preset, e.g. field")
+    ap.add_argument("--myopic-only", action="store_true", help="skip the planned expert")
     a = ap.parse_args()
     print(f"expert over {a.n} held-out forests (seed {a.seed}), margin {a.margin} m, "
-          f"horizon {a.horizon} s")
-    for name, planned in (("myopic", False), ("planned", True)):
-        r = fly(a.n, a.margin, a.horizon, planned, a.seed)
+          f"horizon {a.horizon} s, preset {a.preset or 'paper'}")
+    for name, planned in (("myopic", False), ("planned", True))[:1 if a.myopic_only else 2]:
+        r = fly(a.n, a.margin, a.horizon, planned, a.seed, a.preset)
         print(f"  {name:8s} success@30 m {100 * r['success30']:5.1f} %  collision "
               f"{r['collision']:3d}  timeout {r['timeout']:3d}  median clearance "
               f"{r['median_clearance_m']:.3f} m  ({r['wall_s']:.0f} s)")
