@@ -73,7 +73,7 @@ def test_a_shipped_ensembles_members_written_out_export_back_to_the_same_policy(
 
     import onnxruntime as ort
 
-    from forestsim.learn.warmstart import extract_member, main
+    from forestsim.learn.members import extract_member, main
     from forestsim.runs import onnx_metadata
 
     names = json.loads(onnx_metadata(POLICY)["forestsim.ensemble"])

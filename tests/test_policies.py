@@ -39,7 +39,9 @@ def test_model_card_carries_a_measured_table(policy):
     assert "<!-- eval:begin -->" in text and "<!-- eval:end -->" in text
     table = text.split("<!-- eval:begin -->")[1].split("<!-- eval:end -->")[0]
     assert "| 1000 |" in table and "success @30 m" in table
-    assert table.count("| shield only:") == 3 and table.count("| forward only:") == 3
+    n = len(modelcard.CONDITIONS)  # the policy's worlds, each with both reference pilots
+    assert table.count("| shield only:") == n and table.count("| forward only:") == n
+    assert "`--preset field`" in table
     assert f"{policy.stem} adds over shield-only: " in table and "not measured here" in table
 
 
