@@ -83,8 +83,15 @@ def approach(a: Approach, workdir: str | Path, px4_dir: str | None = None) -> di
             daemon = DaemonProcess(cfg, workdir, extra_args=("--bridge",)).start()
             _wait(lambda: len(px4.obstacle_distances()) >= 5, 40,
                   "flightd's first OBSTACLE_DISTANCE")
-        px4.run_script(TAKEOFF_SCRIPT)
-        _wait(lambda: px4.mode == "HOLD" and -px4.pose()[2] > 2.0, 60, "take-off and hold")
+        for attempt in range(3):  # a take-off command lost on UDP is sent once: send it again
+            px4.run_script(TAKEOFF_SCRIPT)
+            try:
+                _wait(lambda: px4.mode == "HOLD" and -px4.pose()[2] > 2.0, 40,
+                      "take-off and hold")
+                break
+            except TimeoutError:
+                if attempt == 2:
+                    raise
         px4.pilot("mode", "POSCTL")
         _wait(lambda: px4.mode == "POSCTL", 10, "POSCTL")
         time.sleep(1.0)
