@@ -26,11 +26,7 @@ def fly(n: int, margin: float, horizon: float, planned: bool, seed: int,
 
     tc = TrainConfig.load(DEFAULT_CONFIG, ["world.shield=null"])
     if preset is not None:
-        from dataclasses import replace
-
-        from forestsim.presets import apply_preset, load_preset
-
-        tc = replace(tc, world=apply_preset(tc.world, load_preset(preset)))
+        tc = tc.with_preset(preset)
     cfg = tc.world_config()
     w = BatchWorld(cfg, n)
     for i in range(n):

@@ -14,11 +14,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import tempfile
 import time
 from pathlib import Path
-
-import yaml
 
 from flightd.config import SHIPPED_POLICY
 from forestsim.baselines import baseline_file
@@ -82,28 +79,23 @@ def main() -> None:
     print(f"{'world':44s} {'policy @30':>10s} {'Δ':>6s} {'@48':>6s} {'coll':>5s} {'t/o':>4s}"
           f"   {'shield @30':>10s} {'Δ':>6s} {'@48':>6s} {'coll':>5s} {'t/o':>4s}")
     base: dict[str, float] = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        for name, part in rows_for(a.preset):
-            cells = []
-            for who, act in pilots.items():
-                pre = None
-                if part is not None:
-                    pre = str(Path(tmp) / "row.yaml")
-                    Path(pre).write_text(yaml.safe_dump(part))
-                t0 = time.time()
-                r = evaluate(act, world_for(a.policy, preset=pre), episodes=a.episodes,
-                             seed=a.seed)
-                base.setdefault(who, r["success_rate"])
-                cells.append(f"{100 * r['success_rate']:9.1f}% "
-                             f"{100 * (r['success_rate'] - base[who]):+6.1f} "
-                             f"{100 * r['success_rate_48m']:5.1f}% {r['collision']:5d} "
-                             f"{r['timeout']:4d}")
-                if a.json:
-                    print(json.dumps({"world": name, "pilot": who, "wall_s": time.time() - t0,
-                                      **{k: r[k] for k in ("episodes", "success_rate",
-                                                           "success_rate_48m", "collision",
-                                                           "timeout", "out_of_bounds")}}))
-            print(f"{name:44s} {cells[0]}   {cells[1]}", flush=True)
+    for name, part in rows_for(a.preset):
+        world = world_for(a.policy, preset=part)
+        cells = []
+        for who, act in pilots.items():
+            t0 = time.time()
+            r = evaluate(act, world, episodes=a.episodes, seed=a.seed)
+            base.setdefault(who, r["success_rate"])
+            cells.append(f"{100 * r['success_rate']:9.1f}% "
+                         f"{100 * (r['success_rate'] - base[who]):+6.1f} "
+                         f"{100 * r['success_rate_48m']:5.1f}% {r['collision']:5d} "
+                         f"{r['timeout']:4d}")
+            if a.json:
+                print(json.dumps({"world": name, "pilot": who, "wall_s": time.time() - t0,
+                                  **{k: r[k] for k in ("episodes", "success_rate",
+                                                       "success_rate_48m", "collision",
+                                                       "timeout", "out_of_bounds")}}))
+        print(f"{name:44s} {cells[0]}   {cells[1]}", flush=True)
 
 
 if __name__ == "__main__":

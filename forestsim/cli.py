@@ -48,16 +48,10 @@ def cmd_train(a: argparse.Namespace) -> int:
 
 def _train_config(a: argparse.Namespace):
     """The TrainConfig of ``--config``, its world under ``--preset``, then ``--set``."""
-    from dataclasses import replace
-
     from forestsim.learn.train import DEFAULT_CONFIG, TrainConfig
 
     cfg = TrainConfig.load(a.config or DEFAULT_CONFIG)
-    if a.preset is not None:
-        from forestsim.presets import apply_preset, load_preset
-
-        cfg = replace(cfg, world=apply_preset(cfg.world, load_preset(a.preset)))
-    return cfg.with_overrides(a.set)
+    return (cfg if a.preset is None else cfg.with_preset(a.preset)).with_overrides(a.set)
 
 
 def _fresh_run_dir(path: str, resumable: bool) -> Path:

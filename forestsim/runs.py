@@ -50,9 +50,10 @@ def onnx_metadata(path: str | Path) -> dict[str, str]:
 
 def world_for(policy: str | None, items: Iterable[str] | None = None,
               clean_sensor: bool = False, *, flag: str = "--world",
-              preset: str | None = None) -> WorldConfig:
+              preset: str | dict | None = None) -> WorldConfig:
     """The world a policy was trained in (its ONNX metadata, or its run's ``config.yaml``),
-    with a world preset laid over it (:mod:`forestsim.presets`), then ``KEY=VALUE``
+    with a world preset (a name, a file, or its mapping; :mod:`forestsim.presets`) laid over
+    it, then ``KEY=VALUE``
     overrides (``world.`` prefix optional); ``clean_sensor`` keeps only the beam count of
     the sensor."""
     world: dict = {}
@@ -65,7 +66,7 @@ def world_for(policy: str | None, items: Iterable[str] | None = None,
     if preset is not None:
         from forestsim.presets import apply_preset, load_preset
 
-        world = apply_preset(world, load_preset(preset))
+        world = apply_preset(world, load_preset(preset) if isinstance(preset, str) else preset)
     keyed = [i[len("world."):] if i.startswith("world.") else i for i in items or ()]
     wc = world_from_dict(overrides.apply_to_dict(world, keyed, flag=flag), flag=flag)
     if clean_sensor:

@@ -27,7 +27,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -102,6 +102,12 @@ class TrainConfig:
         if unknown:
             raise ValueError(f"{path}: unknown key {unknown[0]}; known: {', '.join(names)}")
         return cls(**data).with_overrides(items)
+
+    def with_preset(self, name: str) -> TrainConfig:
+        """This configuration with a world preset (:mod:`forestsim.presets`) over its world."""
+        from forestsim.presets import apply_preset, load_preset
+
+        return replace(self, world=apply_preset(self.world, load_preset(name)))
 
     def with_overrides(self, items: list[str] | None, flag: str = "--set") -> TrainConfig:
         """``key=value`` (YAML value); ``world.task.goal_x_m=48`` reaches into the world,
