@@ -18,7 +18,7 @@ import numpy as np
 
 
 def fly(n: int, margin: float, horizon: float, planned: bool, seed: int,
-        preset: str | None = None) -> dict:
+        preset: str | None = None, stall_m: float = 0.0) -> dict:
     from forestsim.learn.env import EVAL_DOMAIN
     from forestsim.learn.expert import Planner, expert_actions
     from forestsim.learn.train import DEFAULT_CONFIG, TrainConfig
@@ -35,7 +35,7 @@ def fly(n: int, margin: float, horizon: float, planned: bool, seed: int,
     t0 = time.perf_counter()
     while (w.outcome == RUNNING).any():
         w.step(expert_actions(w, horizon_s=horizon, margin_m=margin, planner=planner,
-                              model_vehicle=True))
+                              model_vehicle=True, stall_m=stall_m))
     counts = {OUTCOMES[k]: int(v) for k, v in enumerate(np.bincount(w.outcome, minlength=5))}
     return {"success30": float(w.crossed_30.mean()), **counts,
             "median_clearance_m": float(np.median(w.min_clearance)),
@@ -50,11 +50,14 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--preset", default=None, help="world preset, e.g. field")
     ap.add_argument("--myopic-only", action="store_true", help="skip the planned expert")
+    ap.add_argument("--stall", type=float, default=0.3,
+                    help="the stalled expert's threshold (m of progress over the horizon)")
     a = ap.parse_args()
     print(f"expert over {a.n} held-out forests (seed {a.seed}), margin {a.margin} m, "
           f"horizon {a.horizon} s, preset {a.preset or 'paper'}")
-    for name, planned in (("myopic", False), ("planned", True))[:1 if a.myopic_only else 2]:
-        r = fly(a.n, a.margin, a.horizon, planned, a.seed, a.preset)
+    rows = (("myopic", False, 0.0), ("stalled", True, a.stall), ("planned", True, 0.0))
+    for name, planned, stall in rows[:1 if a.myopic_only else 3]:
+        r = fly(a.n, a.margin, a.horizon, planned, a.seed, a.preset, stall)
         print(f"  {name:8s} success@30 m {100 * r['success30']:5.1f} %  collision "
               f"{r['collision']:3d}  timeout {r['timeout']:3d}  median clearance "
               f"{r['median_clearance_m']:.3f} m  ({r['wall_s']:.0f} s)")

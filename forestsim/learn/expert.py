@@ -42,17 +42,19 @@ class Planner:
         self.maps: dict[int, CostMap] = {}
         self._keys: dict[int, tuple[float, float]] = {}
 
-    def maps_for(self, world: BatchWorld) -> list[CostMap]:
+    def maps_for(self, world: BatchWorld, worlds: np.ndarray | None = None
+                 ) -> dict[int, CostMap]:
+        """The maps of ``worlds`` (default: every world), by world index."""
         t, dc = world.cfg.task, world.cfg.drone
-        out = []
-        for i in range(world.n):
+        out = {}
+        for i in range(world.n) if worlds is None else (int(k) for k in worlds):
             key = (float(world.tree_xy[i].sum()), float(world.tree_r[i].sum()))
             if self._keys.get(i) != key:
                 xy, r = world.forest_of(i)
                 self.maps[i] = plan(xy, r, t.goal_x_m, t.corridor_half_width_m,
                                     dc.drone_radius_m, self.cfg)
                 self._keys[i] = key
-            out.append(self.maps[i])
+            out[i] = self.maps[i]
         return out
 
 
@@ -92,7 +94,7 @@ def obstacles_within(world: BatchWorld, reach: float) -> tuple[np.ndarray, np.nd
 
 def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.1,
                    margin_m: float = 0.25, planner: Planner | None = None,
-                   model_vehicle: bool = False) -> np.ndarray:
+                   model_vehicle: bool = False, stall_m: float = 0.0) -> np.ndarray:
     """Best command (in [−1, 1]², body = world frame) for every world in the batch.
 
     ``model_vehicle``: the rollouts include each world's velocity lag (``world.tau_s``)
@@ -148,15 +150,17 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
         newly = (clear <= 0.0) & (first_hit == H)
         first_hit[newly] = h
         min_clear = np.minimum(min_clear, clear)
-    if planner is not None:
-        maps = planner.maps_for(world)
-        progress = np.stack([
-            m.lookup(np.array([world.pos[i, 0]]), np.array([world.pos[i, 1]]))
-            - m.lookup(p[i, :, 0], p[i, :, 1]) for i, m in enumerate(maps)])
-    else:
-        progress = p[..., 0] - world.pos[:, 0:1]
     # only what the student can also see: no use of the lateral offset y
-    score = progress - 4.0 * np.clip(margin_m - min_clear, 0.0, None)
+    penalty = 4.0 * np.clip(margin_m - min_clear, 0.0, None)
+    score = p[..., 0] - world.pos[:, 0:1] - penalty
+    if planner is not None:
+        # a collision within the horizon scores below every safe command (see below)
+        best_safe = np.where(first_hit < H, -np.inf, score).max(axis=1)
+        stalled = best_safe < stall_m if stall_m > 0 else np.ones(n, dtype=bool)
+        maps = planner.maps_for(world, np.flatnonzero(stalled))
+        for i, m in maps.items():
+            score[i] = (m.lookup(np.array([world.pos[i, 0]]), np.array([world.pos[i, 1]]))
+                        - m.lookup(p[i, :, 0], p[i, :, 1]) - penalty[i])
     # a collision within the horizon: the later, the less bad — but always worse than safe
     score = np.where(first_hit < H, -100.0 + first_hit, score)
     best = np.argmax(score, axis=1)
