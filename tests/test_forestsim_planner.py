@@ -116,3 +116,42 @@ def test_unknown_vehicle_model_is_refused():
 
     with pytest.raises(ValueError, match=r"drone\.vehicle"):
         DroneConfig(vehicle="gazebo")
+
+
+def _pocket_world() -> BatchWorld:
+    """One world whose only obstacles are a pocket around the drone at rest at the origin,
+    open behind it: a wall 1.2 m ahead and walls 1.2 m to each side, back to x = −1.5."""
+    cfg = WorldConfig(action_repeat=5, observe_velocity=True,
+                      drone=DroneConfig(velocity_tau_s=0.15))
+    w = BatchWorld(cfg, 1)
+    w.reset_env(0, 1)
+    xy = [(1.2, y) for y in (-0.9, -0.3, 0.3, 0.9)]
+    xy += [(x, s * 1.2) for x in (-1.5, -0.9, -0.3, 0.3, 0.9) for s in (-1, 1)]
+    w.tree_r[0] = 0.0
+    w.tree_xy[0, 0, :len(xy)] = xy
+    w.tree_r[0, 0, :len(xy)] = 0.3
+    w.near_r[0] = 0.0
+    w.near_xy[0, :len(xy)] = xy
+    w.near_r[0, :len(xy)] = 0.3
+    w.pos[0] = 0.0
+    w.vel[0] = 0.0
+    w.vcmd[0] = 0.0
+    return w
+
+
+def test_the_stalled_expert_backs_out_of_a_pocket_where_the_myopic_one_hovers():
+    w = _pocket_world()
+    kw = dict(horizon_s=2.0, margin_m=0.5, model_vehicle=True)
+    myopic = expert_actions(w, **kw)[0]
+    assert np.hypot(*myopic) < 1e-9  # every way on is into a wall: it hovers
+    pl = Planner()
+    stalled = expert_actions(w, planner=pl, stall_m=0.3, **kw)[0]
+    assert stalled[0] < -0.3  # the map's way out: back, out of the pocket's mouth
+    assert len(pl.maps) == 1
+    # where the look-ahead does not stall, the map is not consulted: the myopic choice
+    w.tree_r[0] = 0.0
+    w.near_r[0] = 0.0
+    pl = Planner()
+    free = expert_actions(w, planner=pl, stall_m=0.3, **kw)[0]
+    assert np.allclose(free, expert_actions(w, **kw)[0]) and free[0] > 0.9
+    assert not pl.maps

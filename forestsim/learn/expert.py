@@ -31,6 +31,9 @@ def candidate_commands(n_dirs: int = 19, speeds: tuple[float, ...] = (0.35, 0.7,
 
 
 CANDIDATES = candidate_commands()
+# the stalled expert's extra commands, backwards (the rest of the circle): a pocket is left
+# the way it was entered
+BACKWARDS = candidate_commands(17, max_angle_deg=80.0)[1:] * [[-1.0, 1.0]]
 
 
 class Planner:
@@ -109,9 +112,10 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
     93.5 %, same margin, 200 forests). DAgger therefore uses the myopic expert.
     """
     dc = world.cfg.drone
-    n, C = world.n, len(CANDIDATES)
+    cands = np.concatenate([CANDIDATES, BACKWARDS]) if planner and stall_m > 0 else CANDIDATES
+    n, C = world.n, len(cands)
     H = round(horizon_s / step_s)
-    v_req = CANDIDATES[None] * dc.max_speed_m_s  # (1, C, 2)
+    v_req = cands[None] * dc.max_speed_m_s  # (1, C, 2)
     v = np.repeat(world.vel[:, None, :], C, axis=1)  # (n, C, 2)
     p = np.repeat(world.pos[:, None, :], C, axis=1)
     dv_max = dc.max_acc_m_s2 * step_s
@@ -163,5 +167,7 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
                         - m.lookup(p[i, :, 0], p[i, :, 1]) - penalty[i])
     # a collision within the horizon: the later, the less bad — but always worse than safe
     score = np.where(first_hit < H, -100.0 + first_hit, score)
+    if len(cands) > len(CANDIDATES):
+        score[~stalled, len(CANDIDATES):] = -np.inf  # backwards only out of a stall
     best = np.argmax(score, axis=1)
-    return CANDIDATES[best]
+    return cands[best]

@@ -51,6 +51,7 @@ class ImitationConfig:
     expert_margin_m: float = 0.15  # the expert's clearance margin to trunks
     expert_models_vehicle: bool = True  # the expert's rollouts model the flown vehicle (lag)
     expert_plan: bool = False  # follow each forest's cost-to-go map: better pilot, worse teacher
+    expert_stall_m: float = 0.0  # > 0 with expert_plan: the map decides only where it stalls
     eval_episodes: int = 100  # held-out forests after each round
     seed: int = 7  # training forests and network initialisation
     init_from: str | None = None  # an earlier student's weights: a .zip, or P.onnx#MEMBER
@@ -128,7 +129,8 @@ def imitate(train_cfg: TrainConfig, icfg: ImitationConfig, run_dir: str | Path) 
             obs = env_observation(world)
             label = expert_actions(world, horizon_s=icfg.expert_horizon_s,
                                    margin_m=icfg.expert_margin_m, planner=planner,
-                                   model_vehicle=icfg.expert_models_vehicle)
+                                   model_vehicle=icfg.expert_models_vehicle,
+                                   stall_m=icfg.expert_stall_m)
             data_obs.append(obs.copy())
             data_act.append(label.astype(np.float32))
             use_expert = rng.random(icfg.n_envs) < beta
