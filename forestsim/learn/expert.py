@@ -95,6 +95,49 @@ def obstacles_within(world: BatchWorld, reach: float) -> tuple[np.ndarray, np.nd
     return out_xy, out_r
 
 
+def _rollouts(world: BatchWorld, rows: np.ndarray, cands: np.ndarray, H: int, step_s: float,
+              model_vehicle: bool, tx: np.ndarray, ty: np.ndarray, tr: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Worlds ``rows`` flying each command of ``cands`` for ``H`` steps: the end points
+    (r, C, 2), the smallest body-to-bark clearance (r, C) and the first step in contact
+    (r, C; ``H`` = none), against the circles ``tx, ty, tr`` (r, K)."""
+    dc = world.cfg.drone
+    C = len(cands)
+    v_req = cands[None] * dc.max_speed_m_s  # (1, C, 2)
+    v = np.repeat(world.vel[rows, None, :], C, axis=1)  # (r, C, 2)
+    p = np.repeat(world.pos[rows, None, :], C, axis=1)
+    dv_max = dc.max_acc_m_s2 * step_s
+    tau = world.tau_s[rows]
+    lagged = model_vehicle and bool((tau > 0).any())
+    if lagged:
+        vc = np.repeat(world.vcmd[rows, None, :], C, axis=1)
+        with np.errstate(divide="ignore", over="ignore"):
+            lag = np.where(tau > 0, 1.0 - np.exp(-step_s / np.maximum(tau, 1e-9)), 1.0)
+        lag = lag[:, None, None]
+    valid = tr > 0
+    min_clear = np.full((len(rows), C), np.inf)
+    first_hit = np.full((len(rows), C), H, dtype=np.int64)
+    px4 = dc.vehicle == "px4"
+    for h in range(H):
+        if lagged and px4:  # the command ramps at max_acc, the vehicle lags behind it
+            vc = _towards(vc, v_req, dv_max)
+            v = v + lag * (vc - v)
+        elif lagged:  # the paper's vehicle: a lagged request, then the acceleration limit
+            vc = vc + lag * (v_req - vc)
+            v = _towards(v, vc, dv_max)
+        else:
+            v = _towards(v, v_req, dv_max)
+        p = p + v * step_s
+        dx = p[..., 0:1] - tx[:, None, :]
+        dy = p[..., 1:2] - ty[:, None, :]
+        clear = np.hypot(dx, dy) - tr[:, None, :] - dc.drone_radius_m
+        clear = np.where(valid[:, None, :], clear, np.inf).min(-1)  # (r, C)
+        newly = (clear <= 0.0) & (first_hit == H)
+        first_hit[newly] = h
+        min_clear = np.minimum(min_clear, clear)
+    return p, min_clear, first_hit
+
+
 def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.1,
                    margin_m: float = 0.25, planner: Planner | None = None,
                    model_vehicle: bool = False, stall_m: float = 0.0) -> np.ndarray:
@@ -110,22 +153,17 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
     worse *teacher* — its choices depend on trunks the student cannot see, so the labels
     are harder to imitate (DAgger loss 0.03 vs 0.01) and its students fly worse (85 % vs
     93.5 %, same margin, 200 forests). DAgger therefore uses the myopic expert.
+
+    ``stall_m`` > 0 (with a ``planner``): progress along +x, except in the worlds where no
+    safe command makes ``stall_m`` of it within the horizon — there the cost-to-go map
+    decides, with backward commands added. Why: among branches and shrubs (the ``field``
+    preset) a pocket in front of the drone stalls the myopic expert until the episode times
+    out, and its students learn to hover in pockets; the map backs out of them, while
+    everywhere else the labels stay the myopic expert's, which students imitate well.
     """
     dc = world.cfg.drone
-    cands = np.concatenate([CANDIDATES, BACKWARDS]) if planner and stall_m > 0 else CANDIDATES
-    n, C = world.n, len(cands)
+    n = world.n
     H = round(horizon_s / step_s)
-    v_req = cands[None] * dc.max_speed_m_s  # (1, C, 2)
-    v = np.repeat(world.vel[:, None, :], C, axis=1)  # (n, C, 2)
-    p = np.repeat(world.pos[:, None, :], C, axis=1)
-    dv_max = dc.max_acc_m_s2 * step_s
-    lagged = model_vehicle and bool((world.tau_s > 0).any())
-    if lagged:
-        vc = np.repeat(world.vcmd[:, None, :], C, axis=1)
-        with np.errstate(divide="ignore", over="ignore"):
-            lag = np.where(world.tau_s > 0,
-                           1.0 - np.exp(-step_s / np.maximum(world.tau_s, 1e-9)), 1.0)
-        lag = lag[:, None, None]
     if world.cfg.forest.shaped:  # every circle the look-ahead can reach, not the near list
         near_xy, tr = obstacles_within(world, horizon_s * dc.max_speed_m_s
                                        + dc.drone_radius_m + margin_m + 0.5)
@@ -133,41 +171,33 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
     else:
         k = max(int(np.flatnonzero((world.near_r > 0).any(axis=0)).max(initial=0)) + 1, 1)
         tx, ty, tr = world.near_xy[:, :k, 0], world.near_xy[:, :k, 1], world.near_r[:, :k]
-    valid = tr > 0
-    min_clear = np.full((n, C), np.inf)
-    first_hit = np.full((n, C), H, dtype=np.int64)
-    px4 = dc.vehicle == "px4"
-    for h in range(H):
-        if lagged and px4:  # the command ramps at max_acc, the vehicle lags behind it
-            vc = _towards(vc, v_req, dv_max)
-            v = v + lag * (vc - v)
-        elif lagged:  # the paper's vehicle: a lagged request, then the acceleration limit
-            vc = vc + lag * (v_req - vc)
-            v = _towards(v, vc, dv_max)
+    every = np.arange(n)
+    p, min_clear, first_hit = _rollouts(world, every, CANDIDATES, H, step_s, model_vehicle,
+                                        tx, ty, tr)
+
+    def score_of(rows, p, min_clear, first_hit):
+        # only what the student can also see: no use of the lateral offset y
+        penalty = 4.0 * np.clip(margin_m - min_clear, 0.0, None)
+        if planner is None or (stall_m > 0 and rows is every):
+            score = p[..., 0] - world.pos[rows, 0:1] - penalty
         else:
-            v = _towards(v, v_req, dv_max)
-        p = p + v * step_s
-        dx = p[..., 0:1] - tx[:, None, :]
-        dy = p[..., 1:2] - ty[:, None, :]
-        clear = np.hypot(dx, dy) - tr[:, None, :] - dc.drone_radius_m
-        clear = np.where(valid[:, None, :], clear, np.inf).min(-1)  # (n, C)
-        newly = (clear <= 0.0) & (first_hit == H)
-        first_hit[newly] = h
-        min_clear = np.minimum(min_clear, clear)
-    # only what the student can also see: no use of the lateral offset y
-    penalty = 4.0 * np.clip(margin_m - min_clear, 0.0, None)
-    score = p[..., 0] - world.pos[:, 0:1] - penalty
-    if planner is not None:
-        # a collision within the horizon scores below every safe command (see below)
-        best_safe = np.where(first_hit < H, -np.inf, score).max(axis=1)
-        stalled = best_safe < stall_m if stall_m > 0 else np.ones(n, dtype=bool)
-        maps = planner.maps_for(world, np.flatnonzero(stalled))
-        for i, m in maps.items():
-            score[i] = (m.lookup(np.array([world.pos[i, 0]]), np.array([world.pos[i, 1]]))
-                        - m.lookup(p[i, :, 0], p[i, :, 1]) - penalty[i])
-    # a collision within the horizon: the later, the less bad — but always worse than safe
-    score = np.where(first_hit < H, -100.0 + first_hit, score)
-    if len(cands) > len(CANDIDATES):
-        score[~stalled, len(CANDIDATES):] = -np.inf  # backwards only out of a stall
-    best = np.argmax(score, axis=1)
-    return cands[best]
+            maps = planner.maps_for(world, rows)
+            score = np.stack([
+                maps[i].lookup(np.array([world.pos[i, 0]]), np.array([world.pos[i, 1]]))
+                - maps[i].lookup(p[k, :, 0], p[k, :, 1]) for k, i in enumerate(rows)]
+            ) - penalty if len(rows) else penalty
+        # a collision within the horizon: the later, the less bad — but always worse than safe
+        return np.where(first_hit < H, -100.0 + first_hit, score)
+
+    score = score_of(every, p, min_clear, first_hit)
+    best = CANDIDATES[np.argmax(score, axis=1)]
+    if planner is not None and stall_m > 0:
+        stalled = np.flatnonzero(np.where(first_hit < H, -np.inf, score).max(axis=1) < stall_m)
+        if len(stalled):
+            cands = np.concatenate([CANDIDATES, BACKWARDS])
+            rolled = _rollouts(world, stalled, BACKWARDS, H, step_s, model_vehicle,
+                               tx[stalled], ty[stalled], tr[stalled])
+            both = [np.concatenate([a[stalled], b], axis=1)
+                    for a, b in zip((p, min_clear, first_hit), rolled)]
+            best[stalled] = cands[np.argmax(score_of(stalled, *both), axis=1)]
+    return best
