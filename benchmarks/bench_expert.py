@@ -1,12 +1,14 @@
-"""How well the privileged DAgger expert flies, myopic vs planned (``forestsim.learn.expert``).
+"""How well the privileged DAgger expert flies: myopic, stalled, planned (forestsim.learn.expert).
 
 Flies ``expert_actions`` itself (it knows the trees) through N held-out forests of the
 training world (``configs/ppo.yaml`` with the velocity input, shield off: the expert's own
 flying) and prints success at 30 m and the outcome counts, for the myopic expert (progress
-along +x, what DAgger uses) and the planned one (progress on the forest's cost-to-go map,
+along +x, what DAgger uses by default), the stalled one (the myopic one, but the forest's
+cost-to-go map decides, backward commands included, where no safe command makes ``--stall``
+metres of progress) and the planned one (progress on the cost-to-go map everywhere,
 ``forestsim.learn.planner``). No peers: the original simulator has no expert.
 
-    python benchmarks/bench_expert.py [--n 100] [--margin 0.5] [--horizon 2.0]
+    python benchmarks/bench_expert.py [--n 100] [--margin 0.5] [--horizon 2.0] [--preset field]
 """
 
 from __future__ import annotations
