@@ -148,6 +148,10 @@ def cmd_export(a: argparse.Namespace) -> int:
     from forestsim.learn.export import export_onnx, max_abs_difference
     from forestsim.learn.train import TrainConfig
 
+    if a.world_of is not None and (a.baseline is not None
+                                   or any(c.endswith(".onnx") for c in a.checkpoint)):
+        raise UserError("export: --world-of is for checkpoints (.zip), not --baseline or an "
+                        ".onnx policy (which keep their own world)")
     if a.baseline is not None:
         return _export_baseline(a)
     if not a.checkpoint:
@@ -166,6 +170,14 @@ def cmd_export(a: argparse.Namespace) -> int:
     member = ckpts if len(ckpts) > 1 else ckpt
     shield = _shield(a) if a.shield or a.shield_set else None
     world = tc.world_config()
+    if a.world_of is not None:
+        from forestsim.runs import onnx_metadata
+
+        if not Path(a.world_of).exists():
+            raise UserError(f"--world-of: policy not found: {a.world_of}")
+        if "forestsim.world" not in onnx_metadata(a.world_of):
+            raise UserError(f"--world-of: {a.world_of} records no world (forestsim.world)")
+        world = world_for(a.world_of)
     contract = export_onnx(member, a.out, world, commit=commit, seed=tc.seed,
                            train_config=train_cfg or None, shield=shield)
     diff = max_abs_difference(member, a.out, shield=shield, world=world)
@@ -309,6 +321,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="append the velocity shield (forestsim.sim.shield) to the exported graph")
     x.add_argument("--shield-set", action="append", metavar="KEY=VALUE",
                    help="shield parameter (implies --shield), e.g. reaction_s=0.6")
+    # members fine-tuned in another world (--preset field) keep the policy's own world
+    x.add_argument("--world-of", metavar="POLICY.onnx",
+                   help="record this policy's world (what evaluate flies by default), not "
+                        "the first checkpoint's training world")
     x.set_defaults(func=cmd_export)
 
     r = sub.add_parser("render", help="PNG or GIF of one evaluation flight")

@@ -89,3 +89,27 @@ def test_a_shipped_ensembles_members_written_out_export_back_to_the_same_policy(
     assert json.loads(onnx_metadata(str(out))["forestsim.ensemble"]) == names
     assert json.loads((tmp_path / names[0] / "best.json").read_text())["samples"] == 0
     assert main([f"{POLICY}#nope", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_export_world_of_records_the_reference_policys_world_not_the_runs(tmp_path):
+    import json
+
+    import yaml
+
+    from forestsim.cli import main
+    from forestsim.learn.members import extract_member
+    from forestsim.runs import onnx_metadata, world_for
+
+    run = extract_member(f"{POLICY}#q1", tmp_path / "q1")
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    cfg["train"]["world"].setdefault("forest", {})["branch_prob"] = 0.2  # trained elsewhere
+    (run / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    own, kept = tmp_path / "own.onnx", tmp_path / "kept.onnx"
+    assert main(["export", str(run / "best.zip"), "--out", str(own), "--shield"]) == 0
+    assert main(["export", str(run / "best.zip"), "--out", str(kept), "--shield",
+                 "--world-of", POLICY]) == 0
+    assert json.loads(onnx_metadata(str(own))["forestsim.world"])["forest"]["branch_prob"] == 0.2
+    assert world_for(str(kept)) == world_for(POLICY) != world_for(str(own))
+    assert main(["export", str(run / "best.zip"), "--out", str(kept),
+                 "--world-of", str(tmp_path / "none.onnx")]) == 2
+    assert main(["export", POLICY, "--out", str(kept), "--world-of", POLICY]) == 2
