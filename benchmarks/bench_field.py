@@ -69,7 +69,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--preset", default="field")
-    ap.add_argument("--json", action="store_true", help="also one JSON line per row")
+    ap.add_argument("--json", action="store_true",
+                    help="also one JSON line per row (with the collisions by obstacle kind)")
     a = ap.parse_args()
     pilots = {"policy": load_policy(a.policy)}
     with baseline_file("shield", a.policy) as path:
@@ -94,7 +95,9 @@ def main() -> None:
                 print(json.dumps({"world": name, "pilot": who, "wall_s": time.time() - t0,
                                   **{k: r[k] for k in ("episodes", "success_rate",
                                                        "success_rate_48m", "collision",
-                                                       "timeout", "out_of_bounds")}}))
+                                                       "timeout", "out_of_bounds",
+                                                       "collision_by_kind",
+                                                       "contact_speed_m_s_median")}}))
         print(f"{name:44s} {cells[0]}   {cells[1]}", flush=True)
 
 

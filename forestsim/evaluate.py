@@ -102,6 +102,7 @@ def _fly(act: ActFn, cfg: WorldConfig, episodes: int, seed: int, batch: int,
                 "crossed30": bool(world.crossed_30[i]),
                 "t30": float(world.t30_s[i]), "path30": float(world.path30_m[i]),
                 "x": float(world.pos[i, 0]), "min_clearance": float(world.min_clearance[i]),
+                **(_contact(world, i) if o == COLLISION else {}),
             })
             if next_ep < episodes:
                 world.reset_env(i, np.random.SeedSequence([EVAL_DOMAIN, seed, next_ep]))
@@ -110,6 +111,17 @@ def _fly(act: ActFn, cfg: WorldConfig, episodes: int, seed: int, batch: int,
             else:
                 slot_ep[i] = -1
                 world.outcome[i] = SUCCESS  # parked: never stepped again
+
+
+KIND_NAMES = ("trunk", "branch", "shrub")  # forestsim.sim.forest.TRUNK, BRANCH, SHRUB
+
+
+def _contact(world: BatchWorld, i: int) -> dict:
+    """What world ``i`` collided with (the kind of the circle nearest its body) and how fast."""
+    xy, r = world.forest_of(i)
+    bark = np.hypot(xy[:, 0] - world.pos[i, 0], xy[:, 1] - world.pos[i, 1]) - r
+    return {"hit": KIND_NAMES[int(world.kinds_of(i)[np.argmin(bark)])] if len(r) else None,
+            "contact_speed": float(np.hypot(world.vel[i, 0], world.vel[i, 1]))}
 
 
 def summarise(results: list[dict], per_episode: bool = False) -> dict:
@@ -130,6 +142,9 @@ def summarise(results: list[dict], per_episode: bool = False) -> dict:
     succ = counts["success"]
     succ48 = sum(o == SUCCESS for o in outcomes)
     ok = [r for r in results if r["crossed30"]]
+    # the collisions that decided a verdict at the goal: by what was hit, and contact speed
+    hits = [r for r in results if not r["crossed30"] and r["outcome48"] == COLLISION]
+    by_kind = {k: sum(r.get("hit") == k for r in hits) for k in KIND_NAMES}
     extra = {"outcomes": ["success" if r["crossed30"] else names[r["outcome48"]]
                           for r in results]} if per_episode else {}
     return {
@@ -143,6 +158,10 @@ def summarise(results: list[dict], per_episode: bool = False) -> dict:
         "mean_path_m": float(np.mean([r["path30"] for r in ok])) if ok else None,
         "min_clearance_m_median": float(np.median([r["min_clearance"] for r in results]))
         if results else None,
+        "collision_by_kind": by_kind,
+        "contact_speed_m_s_median": float(np.median([r["contact_speed"] for r in hits
+                                                     if "contact_speed" in r]))
+        if any("contact_speed" in r for r in hits) else None,
     }
 
 
