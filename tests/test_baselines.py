@@ -22,6 +22,7 @@ from forestsim.sim.world import BatchWorld
 
 ROOT = Path(__file__).resolve().parents[1]
 V2 = ROOT / "policies" / "forest_v2.onnx"
+SHIPPED = ROOT / "policies" / "forest_v3.onnx"  # the reference pilots' default reference
 PPO = ROOT / "policies" / "forest_ppo_v1.onnx"
 
 
@@ -46,9 +47,9 @@ def test_the_files_pass_flightds_contract_check(files, name):
     assert p.contract.obs_size == 362 and p.needs_velocity
     meta = meta_of(files[name])
     assert json.loads(meta["forestsim.baseline"]) == name
-    assert json.loads(meta["forestsim.reference"]) == "forest_v2.onnx"
+    assert json.loads(meta["forestsim.reference"]) == SHIPPED.name
     # the world it flies in is the shipped policy's, not the defaults
-    assert world_for(str(files[name])) == world_for(str(V2))
+    assert world_for(str(files[name])) == world_for(str(SHIPPED)) == world_for(str(V2))
 
 
 def test_forward_only_asks_for_full_speed_ahead_on_any_observation(files):
