@@ -51,7 +51,8 @@ def main() -> int:
     ap.add_argument("--horizon", type=float, default=2.0)
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--preset", default=None, help="world preset, e.g. field")
-    ap.add_argument("--myopic-only", action="store_true", help="skip the planned expert")
+    ap.add_argument("--myopic-only", action="store_true",
+                    help="only the myopic expert (skip the stalled and planned)")
     ap.add_argument("--stall", type=float, default=0.3,
                     help="the stalled expert's threshold (m of progress over the horizon)")
     a = ap.parse_args()

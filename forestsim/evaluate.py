@@ -25,6 +25,7 @@ import numpy as np
 from forestsim.learn.env import EVAL_DOMAIN
 from forestsim.runs import ActFn
 from forestsim.sim.config import WorldConfig
+from forestsim.sim.forest import KIND_NAMES
 from forestsim.sim.world import COLLISION, OUT_OF_BOUNDS, RUNNING, SUCCESS, TIMEOUT, BatchWorld
 
 
@@ -111,9 +112,6 @@ def _fly(act: ActFn, cfg: WorldConfig, episodes: int, seed: int, batch: int,
             else:
                 slot_ep[i] = -1
                 world.outcome[i] = SUCCESS  # parked: never stepped again
-
-
-KIND_NAMES = ("trunk", "branch", "shrub")  # forestsim.sim.forest.TRUNK, BRANCH, SHRUB
 
 
 def _contact(world: BatchWorld, i: int) -> dict:

@@ -175,21 +175,21 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
     p, min_clear, first_hit = _rollouts(world, every, CANDIDATES, H, step_s, model_vehicle,
                                         tx, ty, tr)
 
-    def score_of(rows, p, min_clear, first_hit):
-        # only what the student can also see: no use of the lateral offset y
-        penalty = 4.0 * np.clip(margin_m - min_clear, 0.0, None)
-        if planner is None or (stall_m > 0 and rows is every):
-            score = p[..., 0] - world.pos[rows, 0:1] - penalty
-        else:
+    def score_of(rows, by_map, p, min_clear, first_hit):
+        """Progress along +x, or (``by_map``) metres saved on the cost-to-go map."""
+        if by_map:
             maps = planner.maps_for(world, rows)
-            score = np.stack([
+            progress = np.stack([
                 maps[i].lookup(np.array([world.pos[i, 0]]), np.array([world.pos[i, 1]]))
-                - maps[i].lookup(p[k, :, 0], p[k, :, 1]) for k, i in enumerate(rows)]
-            ) - penalty if len(rows) else penalty
+                - maps[i].lookup(p[k, :, 0], p[k, :, 1]) for k, i in enumerate(rows)])
+        else:
+            progress = p[..., 0] - world.pos[rows, 0:1]
+        # only what the student can also see: no use of the lateral offset y
+        score = progress - 4.0 * np.clip(margin_m - min_clear, 0.0, None)
         # a collision within the horizon: the later, the less bad — but always worse than safe
         return np.where(first_hit < H, -100.0 + first_hit, score)
 
-    score = score_of(every, p, min_clear, first_hit)
+    score = score_of(every, planner is not None and stall_m <= 0, p, min_clear, first_hit)
     best = CANDIDATES[np.argmax(score, axis=1)]
     if planner is not None and stall_m > 0:
         stalled = np.flatnonzero(np.where(first_hit < H, -np.inf, score).max(axis=1) < stall_m)
@@ -199,5 +199,5 @@ def expert_actions(world: BatchWorld, horizon_s: float = 2.5, step_s: float = 0.
                                tx[stalled], ty[stalled], tr[stalled])
             both = [np.concatenate([a[stalled], b], axis=1)
                     for a, b in zip((p, min_clear, first_hit), rolled)]
-            best[stalled] = cands[np.argmax(score_of(stalled, *both), axis=1)]
+            best[stalled] = cands[np.argmax(score_of(stalled, True, *both), axis=1)]
     return best

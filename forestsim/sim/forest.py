@@ -74,6 +74,7 @@ class GridSpec:
 
 
 TRUNK, BRANCH, SHRUB = 0, 1, 2  # the kind of an obstacle circle (Forest.kind)
+KIND_NAMES = ("trunk", "branch", "shrub")  # by kind
 
 
 @dataclass
