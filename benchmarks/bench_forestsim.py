@@ -20,8 +20,9 @@ The original was measured on one core, so the one-thread column is the like-for-
 Last, the whole evaluation loop with the shipped policy flying (its ONNX inference
 included), against the original's ≈ 1 k env-steps/s with its policy in the loop.
 
-The last row lays a world preset (``--preset``, default ``field``: the real forest's
-switches) over the realistic world, so its cost is measured in the same run.
+The last rows lay a world preset (``--preset``, default ``field``: the real forest's
+switches) over the realistic world, so its cost is measured in the same run, then add the
+shipped policy's gap closing (``flightd.perception.close_gaps``) to it.
 
 Run: ``python benchmarks/bench_forestsim.py [--seconds 0.7] [--repeat 3] [--sizes 1,16,64]
 [--preset field] [--only-preset]``.
@@ -143,13 +144,21 @@ def main() -> None:
             sensor={**vars(realistic_sensor()), "return_model": True}, action_repeat=5)),
     ]
     if args.preset != "paper":
+        from dataclasses import replace
+
         from forestsim.presets import apply_preset, load_preset
+        from forestsim.runs import world_for
 
         real = configs[3][1].to_dict()  # the realistic sensor, action_repeat=5
-        configs.append((f"realistic + {args.preset}, repeat=5"[:36],
-                        WorldConfig.from_dict(apply_preset(real, load_preset(args.preset)))))
+        field = WorldConfig.from_dict(apply_preset(real, load_preset(args.preset)))
+        configs.append((f"realistic + {args.preset}, repeat=5"[:36], field))
+        # the shipped policy's perception: its contract's gap closing
+        shipped = world_for(str(SHIPPED_POLICY), [], False)
+        configs.append((f"  + gap closing {shipped.close_gaps_m:g} m"[:36],
+                        replace(field, close_gaps_m=shipped.close_gaps_m,
+                                close_gaps_window_deg=shipped.close_gaps_window_deg)))
     if args.only_preset:
-        configs = configs[-1:]
+        configs = configs[-2:]
     import numba
 
     cores = numba.config.NUMBA_NUM_THREADS
@@ -168,7 +177,7 @@ def main() -> None:
                     line += f"   {tps:12,.0f} {tps / ORIGINAL_STEPS_PER_S:7.1f}"
                 print(line, flush=True)
     print()
-    for name, cfg in configs[:2] + configs[5:]:
+    for name, cfg in configs[:2] + configs[5:]:  # the preset rows' resets too
         t = reset_times_ms(cfg)
         med = statistics.median(t)
         print(f"reset ({name.split(',')[0]}): median {med:.2f} ms, min {min(t):.2f}, "

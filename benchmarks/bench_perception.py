@@ -20,7 +20,12 @@ Stages: ``frames`` (``lidar_cw_to_body_ccw_deg``), ``bin_min``, ``fill_invalid``
 validity mask and range clipping). Timing: best of ``--repeat`` rounds of a loop of
 ≈ ``--round-ms`` each, new and reference interleaved, so a noisy neighbour hurts both alike.
 
-Run: ``python benchmarks/bench_perception.py [--rows 1 16 64] [--repeat 5] [--forestsim]``.
+``--close-gaps M`` also times step 5, the gap closing (``close_gaps``, off in the reference
+and by default), on the filled ranges of the same input, against the peer "rest": the whole
+``scan_to_observation`` without it, measured in the same rounds.
+
+Run: ``python benchmarks/bench_perception.py [--rows 1 16 64] [--repeat 5] [--forestsim]
+[--close-gaps 0.6]``.
 Takes a few seconds. The machine is shared: the figures are a best case, the ratio is
 the robust number.
 """
@@ -40,6 +45,7 @@ from flightd.frames import lidar_cw_to_body_ccw_deg
 from flightd.perception import (
     PerceptionConfig,
     bin_min,
+    close_gaps,
     fill_invalid,
     in_sectors,
     normalise,
@@ -155,6 +161,8 @@ def main() -> int:
     ap.add_argument("--round-ms", type=float, default=20.0, help="length of one timing round")
     ap.add_argument("--forestsim", action="store_true",
                     help="real forestsim revolutions instead of synthetic ones")
+    ap.add_argument("--close-gaps", type=float, default=0.0, metavar="M",
+                    help="also time the gap closing of gaps under M metres (0: not timed)")
     args = ap.parse_args()
     cfg = PerceptionConfig(n_beams=args.beams)
     src = "forestsim (realistic sensor)" if args.forestsim else "synthetic"
@@ -181,6 +189,18 @@ def main() -> int:
                   for f in (scan_to_observation, ref.scan_to_observation)]
         print(f"      ({zeros:.0%} zero distances; observations identical to the reference; "
               f"minor page faults per call: new {faults[0]:.0f}, reference {faults[1]:.0f})")
+        if args.close_gaps > 0:
+            ranges = ref.fill_invalid(ref.bin_min(
+                ref.lidar_cw_to_body_ccw_deg(angle), dist, np.isfinite(dist) & (dist > 0.0),
+                cfg.n_beams), cfg.range_max_m, cfg.max_fill_gap_beams)
+            k = PerceptionConfig(close_gaps_m=args.close_gaps).close_gaps_window_beams
+            t_gap, t_rest = best_us([
+                lambda r=ranges, k=k: close_gaps(r, args.close_gaps, k, cfg.range_max_m),
+                lambda a=angle, d=dist: scan_to_observation(a, d, cfg)],
+                args.repeat, args.round_ms)
+            print(f"{rows:>4}  {'close_gaps':<13}{t_gap:12.1f}{t_gap / rows:9.2f}"
+                  f"{'rest':>12}{t_rest / rows:9.2f}{t_gap / t_rest:7.1f}x the rest "
+                  f"({args.close_gaps} m, {k} beams)")
     return 0
 
 

@@ -90,7 +90,9 @@ class Pipeline:
     def __init__(self, cfg: Config, policy: Policy | None,
                  supervisor: Supervisor | None = None) -> None:
         self.cfg = cfg
-        self.pcfg = cfg.perception_config()
+        # the policy's own perception steps (its contract was checked against the config)
+        self.pcfg = (policy.perception_for(cfg.perception_config()) if policy is not None
+                     else cfg.perception_config())
         self.policy = policy
         self.supervisor = supervisor or Supervisor(cfg)
         self.stats = Stats()

@@ -17,13 +17,14 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 
 from flightd import flightlog
+from flightd.contract import ContractError, PolicyContract
 from flightd.perception import PerceptionConfig, PerceptionError, normalise, scan_to_ranges
 from flightd.policy import Policy, PolicyError, PolicyFailure
 
@@ -201,6 +202,18 @@ def _segments(t: list[float], dv: list[float | None], threshold: float
     return out
 
 
+def _flown_perception(flight: flightlog.FlightLog, pcfg: PerceptionConfig) -> PerceptionConfig:
+    """``pcfg`` with the perception steps of the policy that flew (its contract, recorded in
+    the flight's policy metadata); a flight that records no contract: those steps off."""
+    meta = flight.metadata.get(flightlog.META_POLICY, {})
+    try:
+        c = PolicyContract.from_metadata(meta)
+    except ContractError:
+        c = PolicyContract()
+    return replace(pcfg, close_gaps_m=c.close_gaps_m,
+                   close_gaps_window_deg=c.close_gaps_window_deg)
+
+
 def compare_flight(log: flightlog.FlightLog, policy_path: str | Path, *,
                    threshold_m_s: float = THRESHOLD_M_S,
                    max_revolutions: int | None = None) -> Comparison:
@@ -217,6 +230,10 @@ def compare_flight(log: flightlog.FlightLog, policy_path: str | Path, *,
         policy = Policy(policy_path, pcfg)
     except PolicyError as e:
         raise CompareError(f"{e} (against the perception config of {log.path.name})") from None
+    # the other policy sees the scan its own way; the rebuilt observation is checked
+    # against the recorded one with the recorded policy's way
+    flown = _flown_perception(log, pcfg)
+    pcfg = policy.perception_for(pcfg)
     outputs, observations = _ByTime(log.topic(OUTPUT)), _ByTime(log.topic(OBSERVATION))
     all_t: list[float] = []
     all_dv: list[float | None] = []
@@ -248,7 +265,9 @@ def compare_flight(log: flightlog.FlightLog, policy_path: str | Path, *,
             raise CompareError(f"{log.path}: {REVOLUTION} at t={t:.3f}: {e}") from None
         obs = normalise(ranges, pcfg.range_max_m)
         seen = observations.at(t)
-        if seen is not None and not _same_obs(obs, seen.get("obs")):
+        rebuilt = obs if flown == pcfg else normalise(scan_to_ranges(angle, dist, flown),
+                                                      flown.range_max_m)
+        if seen is not None and not _same_obs(rebuilt, seen.get("obs")):
             c.rebuilt_differs += 1
         try:
             forward, left = policy.act(obs, _velocity(seen))

@@ -16,12 +16,13 @@ import json
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-from flightd.perception import PerceptionConfig
+from flightd.perception import CLOSE_GAPS_WINDOW_DEG, PerceptionConfig
 
 PREFIX = "flightd."
 SCHEMA = "flightd.policy/1"
 # keys added after schema 1 was first written; older files without them get the default
-OPTIONAL = {"obs_extra": "none"}
+OPTIONAL = {"obs_extra": "none", "close_gaps_m": 0.0,
+            "close_gaps_window_deg": CLOSE_GAPS_WINDOW_DEG}
 OBS_EXTRA_SIZE = {"none": 0, "body_velocity_xy": 2}
 
 
@@ -43,6 +44,10 @@ class PolicyContract:
     obs_offset_m: float = PerceptionConfig.range_max_m / 2  # obs = (r - offset) / scale
     obs_scale_m: float = PerceptionConfig.range_max_m / 2
     invalid_fill: str = "neighbour_then_max"
+    # gap closing (flightd.perception.close_gaps): 0 = off; the daemon's perception applies
+    # the policy's values
+    close_gaps_m: float = 0.0
+    close_gaps_window_deg: float = CLOSE_GAPS_WINDOW_DEG
     # inputs after the beams: "none", or "body_velocity_xy" = the measured body FLU
     # velocity (forward, left) / action_scale_m_s, clipped to [-1, 1]
     obs_extra: str = "none"
@@ -119,6 +124,8 @@ class PolicyContract:
         scan_rate_hz: float | None = None,
         max_speed_m_s: float | None = None,
         max_acc_m_s2: float | None = None,
+        close_gaps_m: float | None = None,
+        close_gaps_window_deg: float | None = None,
     ) -> None:
         """Raise :class:`ContractError` naming every mismatch with the sensor/config.
 
@@ -140,6 +147,16 @@ class PolicyContract:
         need(self.binning == "min_per_bin", "binning", f"unknown binning {self.binning!r}")
         need(self.invalid_fill == "neighbour_then_max", "invalid_fill",
              f"unknown invalid fill {self.invalid_fill!r} (flightd fills 'neighbour_then_max')")
+        need(0.0 <= self.close_gaps_m <= 2.0, "close_gaps_m",
+             f"must be in [0, 2] m, got {self.close_gaps_m}")
+        need(0.0 < self.close_gaps_window_deg <= 90.0, "close_gaps_window_deg",
+             f"must be in (0, 90] degrees, got {self.close_gaps_window_deg}")
+        for name, value in (("close_gaps_m", close_gaps_m),
+                            ("close_gaps_window_deg", close_gaps_window_deg)):
+            if value is not None:
+                need(abs(value - getattr(self, name)) <= 1e-6, name,
+                     f"policy was trained with perception.{name} {getattr(self, name)}, "
+                     f"config says {value} (leave it out to take the policy's)")
         need(self.obs_extra in OBS_EXTRA_SIZE, "obs_extra",
              f"unknown extra observation {self.obs_extra!r}")
         for name in ("obs_offset_m", "obs_scale_m"):

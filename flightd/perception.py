@@ -15,7 +15,11 @@ Steps (each documented where it is implemented):
 4. invalid filling: a bin with no valid return takes the nearer of its two valid
    neighbours when the gap is short (≤ ``max_fill_gap_beams``: a dropout on a trunk)
    or lies in a blanked sector; a longer run of empty bins is open space → range max;
-5. normalisation ``(r − h) / h`` with ``h = range_max / 2`` (the paper's eq. 4), so
+5. gap closing (``close_gaps_m`` > 0, the policy's contract sets it): a gap narrower than
+   the drone can fly, between two returns, reads as the wall joining them
+   (:func:`close_gaps`) — so a shrub's scattered twigs read as one bush, and two trunks
+   too close to pass between as one obstacle;
+6. normalisation ``(r − h) / h`` with ``h = range_max / 2`` (the paper's eq. 4), so
    16 m → +1 and 0 m → −1.
 
 All functions accept a leading batch dimension: ``(..., samples)`` → ``(..., n_beams)``.
@@ -36,6 +40,10 @@ from functools import lru_cache
 import numpy as np
 
 from flightd.frames import _mod360, lidar_cw_to_body_ccw_deg
+
+#: The widest angle between two returns whose gap :func:`close_gaps` closes, by default:
+#: a 0.6 m gap subtends 45° at 0.78 m, inside the velocity shield's stopping distance.
+CLOSE_GAPS_WINDOW_DEG = 45.0
 
 
 class PerceptionError(ValueError):
@@ -59,6 +67,11 @@ class PerceptionConfig:
     # (start, end) body CCW degrees, inclusive, may wrap through 0 (e.g. (350, 10)).
     blanked_sectors_deg: tuple[tuple[float, float], ...] = ()
     max_fill_gap_beams: int = 2
+    # Gap closing (step 5): gaps narrower than close_gaps_m between two returns at most
+    # close_gaps_window_deg apart read as closed. None: as the policy's contract says (the
+    # daemon resolves it when it loads the policy); here, None and 0 leave the scan as is.
+    close_gaps_m: float | None = None
+    close_gaps_window_deg: float | None = None
 
     def __post_init__(self) -> None:
         if self.n_beams < 4:
@@ -72,6 +85,13 @@ class PerceptionConfig:
         if self.max_fill_gap_beams < 0:
             raise PerceptionError(f"max_fill_gap_beams must be >= 0, got "
                                   f"{self.max_fill_gap_beams}", "max_fill_gap_beams")
+        if self.close_gaps_m is not None and not 0.0 <= self.close_gaps_m <= 2.0:
+            raise PerceptionError(f"close_gaps_m must be in [0, 2] m, got {self.close_gaps_m}",
+                                  "close_gaps_m")
+        w = self.close_gaps_window_deg
+        if w is not None and not 0.0 < w <= 90.0:
+            raise PerceptionError(f"close_gaps_window_deg must be in (0, 90], got {w}",
+                                  "close_gaps_window_deg")
         for sector in self.blanked_sectors_deg:
             if len(sector) != 2:
                 raise PerceptionError(f"blanked sector {sector!r} must be (start_deg, end_deg)",
@@ -92,6 +112,13 @@ class PerceptionConfig:
     def blanked_beams(self) -> np.ndarray:
         """Boolean mask of beams whose centre lies in a blanked sector."""
         return in_sectors(self.beam_angles_deg(), self.blanked_sectors_deg)
+
+    @property
+    def close_gaps_window_beams(self) -> int:
+        """The gap closing's window in beams (:data:`CLOSE_GAPS_WINDOW_DEG` when unset)."""
+        w = CLOSE_GAPS_WINDOW_DEG if self.close_gaps_window_deg is None \
+            else self.close_gaps_window_deg
+        return math.floor(w / self.beam_width_deg + 1e-9)
 
 
 def in_sectors(angle_deg: np.ndarray, sectors: Sequence[tuple[float, float]]) -> np.ndarray:
@@ -238,6 +265,86 @@ def _fill_rows(
     return r2
 
 
+def close_gaps(ranges: np.ndarray, width_m: float, window_beams: int,
+               range_max_m: float) -> np.ndarray:
+    """Close the gaps a drone cannot fly through. Beams ``(..., n)`` in metres, beam ``k``
+    at ``k·360/n`` degrees; a beam at ``range_max_m`` or beyond has no return.
+
+    For every two returns ``p``, ``q`` at most ``window_beams`` beams apart (CCW from ``p``)
+    and less than ``width_m`` apart in the plane, every beam between them reads at most the
+    range at which it crosses the segment ``pq``. Why: the nearest-return scan shows a gap
+    between two twigs of a shrub, or between two close trunks, as deep as whatever lies
+    behind it; a policy and the velocity shield then steer into it, and the drone sticks
+    there. Closed, the gap reads as the wall it is to a drone that needs ``width_m``. A
+    surface seen by consecutive beams is unchanged: the chord of two of its points lies
+    behind it. Pairs are judged on the ranges as given, not on ranges already closed.
+    """
+    r = np.asarray(ranges, dtype=np.float64)
+    n = r.shape[-1]
+    out = r.reshape(-1, n).copy()
+    return _close_rows(out, width_m, window_beams, range_max_m).reshape(r.shape)
+
+
+def _close_rows(r2: np.ndarray, width_m: float, window_beams: int,
+                range_max_m: float) -> np.ndarray:
+    """:func:`close_gaps` on ``(rows, n)``, in place. Pairs are visited by their CCW offset
+    ``k``, each return only up to the widest offset at which a partner can be nearer than
+    ``width_m`` — ``4·r·r'·sin²(α/2) ≤ width²`` with ``r' ≥ r − width`` — so far returns,
+    the most, cost a few offsets each."""
+    n = r2.shape[1]
+    K = min(window_beams, n // 2 - 1)
+    if K < 2 or width_m <= 0 or not r2.size:
+        return r2
+    dth = 2.0 * np.pi / n
+    th = np.arange(n + K) * dth
+    cos, sin = np.cos(th), np.sin(th)
+    L = n + K  # each row continued by its first K beams, so offsets never wrap
+    ext = np.concatenate([r2, r2[:, :K]], axis=1)
+    R = ext.reshape(-1)
+    X = (ext * cos).reshape(-1)
+    Y = (ext * sin).reshape(-1)
+    reff = np.sqrt(r2 * np.maximum(r2 - width_m, 0.0))
+    half = np.full(r2.shape, np.pi / 2)
+    far = reff > width_m / 2
+    half[far] = np.arcsin(width_m / (2.0 * reff[far]))
+    kmax = np.minimum(np.floor(2.0 * half / dth + 1e-9), K).astype(np.int64)
+    kmax[r2 >= range_max_m] = 0
+    kflat = kmax.reshape(-1)
+    order = np.argsort(-kflat, kind="stable")  # the returns with the widest reach first
+    e_all = (order // n) * L + order % n
+    reach = np.searchsorted(-kflat[order], -np.arange(K + 1), side="right")  # kmax ≥ k
+    xs, ys = X[e_all], Y[e_all]
+    deepest = R[e_all + 1]  # the farthest beam strictly between the pair, k = 2
+    w2 = width_m * width_m
+    flat = r2.reshape(-1)  # written; pairs are judged on ext, the ranges as given
+    for k in range(2, K + 1):
+        m = int(reach[k])
+        if m == 0:
+            break
+        e = e_all[:m]
+        if k > 2:
+            np.maximum(deepest[:m], R[e + (k - 1)], out=deepest[:m])
+        q = e + k
+        ex = X[q] - xs[:m]
+        ey = Y[q] - ys[:m]
+        d2 = ex * ex + ey * ey
+        cross = xs[:m] * ey - ys[:m] * ex  # |cross| / |pq|: the line's distance from the sensor
+        # a pair matters only if a beam between reads beyond the line joining it
+        hit = (d2 < w2) & (R[q] < range_max_m) & (deepest[:m] * np.sqrt(d2) > np.abs(cross))
+        if not hit.any():
+            continue
+        ex, ey, cross = ex[hit], ey[hit], cross[hit]
+        row, j = np.divmod(e[hit], L)
+        beams = j[:, None] + np.arange(1, k)
+        den = cos[beams] * ey[:, None] - sin[beams] * ex[:, None]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = cross[:, None] / den  # where beam's ray meets the line through p and q
+        s[~(s > 0.0)] = np.inf
+        beams[beams >= n] -= n
+        np.minimum.at(flat, (row[:, None] * n + beams).reshape(-1), s.reshape(-1))
+    return r2
+
+
 def normalise(ranges_m: np.ndarray, range_max_m: float) -> np.ndarray:
     """The paper's eq. (4): ``(r − h) / h`` with ``h = range_max/2``, clipped to [−1, 1]."""
     x = np.subtract(np.asarray(ranges_m, dtype=np.float64), range_max_m / 2.0)
@@ -261,7 +368,7 @@ def _normalise_inplace(x: np.ndarray, range_max_m: float, centred: bool = True) 
 def scan_to_ranges(
     angle_cw_deg: np.ndarray, distance_m: np.ndarray, cfg: PerceptionConfig
 ) -> np.ndarray:
-    """Steps 1–4: raw revolution (sensor CW angles, metres, 0 = invalid) → beam ranges (m)."""
+    """Steps 1–5: raw revolution (sensor CW angles, metres, 0 = invalid) → beam ranges (m)."""
     dist = np.asarray(distance_m, dtype=np.float64)
     angle_body = np.asarray(
         lidar_cw_to_body_ccw_deg(angle_cw_deg, cfg.mount_yaw_deg, cfg.upside_down)
@@ -288,6 +395,8 @@ def scan_to_ranges(
         else None
     )
     _fill_rows(ranges, cfg.range_max_m, cfg.max_fill_gap_beams, always)
+    if cfg.close_gaps_m:
+        _close_rows(ranges, cfg.close_gaps_m, cfg.close_gaps_window_beams, cfg.range_max_m)
     ranges.clip(cfg.range_min_m, cfg.range_max_m, out=ranges)
     return ranges.reshape(*dist.shape[:-1], cfg.n_beams)
 

@@ -148,10 +148,10 @@ def cmd_export(a: argparse.Namespace) -> int:
     from forestsim.learn.export import export_onnx, max_abs_difference
     from forestsim.learn.train import TrainConfig
 
-    if a.world_of is not None and (a.baseline is not None
-                                   or any(c.endswith(".onnx") for c in a.checkpoint)):
-        raise UserError("export: --world-of is for checkpoints (.zip), not --baseline or an "
-                        ".onnx policy (which keep their own world)")
+    for flag, given in (("--world-of", a.world_of is not None), ("--world", bool(a.world))):
+        if given and (a.baseline is not None or any(c.endswith(".onnx") for c in a.checkpoint)):
+            raise UserError(f"export: {flag} is for checkpoints (.zip), not --baseline or an "
+                            ".onnx policy (which keep their own world)")
     if a.baseline is not None:
         return _export_baseline(a)
     if not a.checkpoint:
@@ -178,6 +178,12 @@ def cmd_export(a: argparse.Namespace) -> int:
         if "forestsim.world" not in onnx_metadata(a.world_of):
             raise UserError(f"--world-of: {a.world_of} records no world (forestsim.world)")
         world = world_for(a.world_of)
+    if a.world:
+        from forestsim.runs import world_from_dict
+
+        keyed = [i.removeprefix("world.") for i in a.world]
+        world = world_from_dict(overrides.apply_to_dict(world.to_dict(), keyed, flag="--world"),
+                                flag="--world")
     contract = export_onnx(member, a.out, world, commit=commit, seed=tc.seed,
                            train_config=train_cfg or None, shield=shield)
     diff = max_abs_difference(member, a.out, shield=shield, world=world)
@@ -325,6 +331,9 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--world-of", metavar="POLICY.onnx",
                    help="record this policy's world (what evaluate flies by default), not "
                         "the first checkpoint's training world")
+    x.add_argument("--world", action="append", metavar="KEY=VALUE",
+                   help="change the recorded world (after --world-of), and with it the "
+                        "contract, e.g. close_gaps_m=0.6: the perception the policy flies with")
     x.set_defaults(func=cmd_export)
 
     r = sub.add_parser("render", help="PNG or GIF of one evaluation flight")

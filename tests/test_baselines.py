@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +23,7 @@ from forestsim.sim.world import BatchWorld
 
 ROOT = Path(__file__).resolve().parents[1]
 V2 = ROOT / "policies" / "forest_v2.onnx"
-SHIPPED = ROOT / "policies" / "forest_v3.onnx"  # the reference pilots' default reference
+SHIPPED = ROOT / "policies" / "forest_v4.onnx"  # the reference pilots' default reference
 PPO = ROOT / "policies" / "forest_ppo_v1.onnx"
 
 
@@ -48,8 +49,10 @@ def test_the_files_pass_flightds_contract_check(files, name):
     meta = meta_of(files[name])
     assert json.loads(meta["forestsim.baseline"]) == name
     assert json.loads(meta["forestsim.reference"]) == SHIPPED.name
-    # the world it flies in is the shipped policy's, not the defaults
-    assert world_for(str(files[name])) == world_for(str(SHIPPED)) == world_for(str(V2))
+    # the world it flies in is the shipped policy's, not the defaults: forest_v2's, seen
+    # through the shipped policy's gap closing
+    assert world_for(str(files[name])) == world_for(str(SHIPPED)) \
+        == replace(world_for(str(V2)), close_gaps_m=0.6)
 
 
 def test_forward_only_asks_for_full_speed_ahead_on_any_observation(files):

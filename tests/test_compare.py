@@ -51,12 +51,13 @@ def write_flight(path: Path, config_yaml: str | None = "{}\n", *,
     (``None``: no config metadata recorded)."""
     pcfg = parse_config(config_yaml or "{}").perception_config()
     policy = Policy(policy_path, pcfg)
+    pcfg = policy.perception_for(pcfg)  # as the daemon's pipeline does
     w = flightlog.FlightLogWriter(path)
     w.metadata(flightlog.META_FLIGHT, {"format": flightlog.FORMAT, "started_by": "test"})
     if config_yaml is not None:
         w.metadata(flightlog.META_CONFIG, {"yaml": config_yaml})
-    w.metadata(flightlog.META_POLICY, {
-        "path": str(policy_path),
+    w.metadata(flightlog.META_POLICY, {  # the contract too, as the daemon records it
+        **policy.session.get_modelmeta().custom_metadata_map, "path": str(policy_path),
         "sha256": hashlib.sha256(Path(policy_path).read_bytes()).hexdigest()})
     v = (0.0, 0.0)
     revs = list(open_replay(SAMPLE_RECORDING))

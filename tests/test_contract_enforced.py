@@ -30,6 +30,8 @@ BAD_FIELDS = {
     "action_high": -1.0,
     "action_scale_m_s": 0.0,
     "decision_rate_hz": 50.0,
+    "close_gaps_m": 3.0,
+    "close_gaps_window_deg": 120.0,
 }
 #: fields compared with an argument of ``check_against`` (sensor or config), with a bad one
 BAD_ARGUMENTS = {
@@ -38,6 +40,8 @@ BAD_ARGUMENTS = {
     "range_max_m": 12.0,
     "scan_rate_hz": 25.0,
     "max_acc_m_s2": 1.2,
+    "close_gaps_m": 0.6,
+    "close_gaps_window_deg": 30.0,
 }
 #: checked when the ONNX file is loaded (:mod:`flightd.policy`)
 AT_LOAD = {"schema", "obs_input", "action_output"}

@@ -113,3 +113,24 @@ def test_export_world_of_records_the_reference_policys_world_not_the_runs(tmp_pa
     assert main(["export", str(run / "best.zip"), "--out", str(kept),
                  "--world-of", str(tmp_path / "none.onnx")]) == 2
     assert main(["export", POLICY, "--out", str(kept), "--world-of", POLICY]) == 2
+
+
+def test_export_world_changes_the_recorded_world_and_the_contract_with_it(tmp_path):
+    import json
+
+    from flightd.contract import PolicyContract
+    from forestsim.cli import main
+    from forestsim.learn.members import extract_member
+    from forestsim.runs import onnx_metadata, world_for
+
+    run = extract_member(f"{POLICY}#q1", tmp_path / "q1")
+    out = tmp_path / "closed.onnx"
+    assert main(["export", str(run / "best.zip"), "--out", str(out), "--shield",
+                 "--world-of", POLICY, "--world", "close_gaps_m=0.6"]) == 0
+    meta = onnx_metadata(str(out))
+    assert PolicyContract.from_metadata(meta).close_gaps_m == 0.6
+    assert json.loads(meta["forestsim.world"])["close_gaps_m"] == 0.6
+    assert world_for(str(out)).close_gaps_m == 0.6 and world_for(POLICY).close_gaps_m == 0.0
+    assert main(["export", POLICY, "--out", str(out), "--world", "close_gaps_m=0.6"]) == 2
+    assert main(["export", str(run / "best.zip"), "--out", str(out),
+                 "--world", "close_gaps_m=9"]) == 2

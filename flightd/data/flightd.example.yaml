@@ -28,6 +28,9 @@ perception:                   # must match the policy's contract (checked at sta
   range_min_m: 0.15
   range_max_m: 16.0
   max_fill_gap_beams: 2       # empty runs up to this many beams take the nearer neighbour
+  close_gaps_m: null          # gaps narrower than this between two returns read as closed;
+  close_gaps_window_deg: null # ... returns at most this far apart. null: the policy's (its
+                              # contract says); a value here must equal the policy's
 
 policy:
   path: null                  # ONNX file; null = the policy shipped in the package

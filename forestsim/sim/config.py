@@ -37,7 +37,7 @@ import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
-from flightd.perception import PerceptionConfig
+from flightd.perception import CLOSE_GAPS_WINDOW_DEG, PerceptionConfig
 from forestsim.sim.shield import ShieldConfig
 
 
@@ -262,6 +262,11 @@ class WorldConfig:
     # graph (and takes it out of the world written into the metadata, so an evaluation of
     # the file does not apply it twice).
     shield: ShieldConfig | None = None
+    # Perception's gap closing (flightd.perception.close_gaps), which the exported policy's
+    # contract carries to the daemon: gaps narrower than close_gaps_m between two returns at
+    # most close_gaps_window_deg apart read as closed; 0 = off (the paper's observation).
+    close_gaps_m: float = 0.0
+    close_gaps_window_deg: float = CLOSE_GAPS_WINDOW_DEG
 
     def __post_init__(self) -> None:
         self.velocity_delay_steps  # noqa: B018 - validates the delay
@@ -274,6 +279,8 @@ class WorldConfig:
                 raise ValueError(f"forest.{name} must be a finite number "
                                  f"{'≥' if low == 0 else '>'} 0, not {v!r}")
         # the tilt and the terrain are seen only through the ground's returns
+        PerceptionConfig(close_gaps_m=self.close_gaps_m,  # its checks, once
+                         close_gaps_window_deg=self.close_gaps_window_deg)
         if not self.sensor.ground_returns and (self.sensor.tilt_from_acceleration
                                                or f.terrain_grade > 0
                                                or f.terrain_undulation_m > 0):
@@ -328,6 +335,8 @@ class WorldConfig:
             observe_velocity=bool(d.get("observe_velocity", False)),
             critic_state=bool(d.get("critic_state", False)),
             shield=None if d.get("shield") is None else ShieldConfig(**d["shield"]),
+            close_gaps_m=float(d.get("close_gaps_m", 0.0)),
+            close_gaps_window_deg=float(d.get("close_gaps_window_deg", CLOSE_GAPS_WINDOW_DEG)),
         )
 
     def with_(self, **sections: Any) -> WorldConfig:
@@ -335,7 +344,8 @@ class WorldConfig:
         section: ``cfg.with_(estimate=px4_estimate())``."""
         kw: dict[str, Any] = {}
         for name, changes in sections.items():
-            if name in ("action_repeat", "observe_velocity", "critic_state", "shield") \
+            if name in ("action_repeat", "observe_velocity", "critic_state", "shield",
+                        "close_gaps_m", "close_gaps_window_deg") \
                     or isinstance(changes, type(getattr(self, name))):
                 kw[name] = changes
             else:

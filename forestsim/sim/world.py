@@ -70,7 +70,8 @@ class BatchWorld:
         self.grid = GridSpec.for_config(cfg)
         s = cfg.sensor
         self.perception = perception or PerceptionConfig(
-            n_beams=360, range_min_m=s.range_min_m, range_max_m=s.range_max_m
+            n_beams=360, range_min_m=s.range_min_m, range_max_m=s.range_max_m,
+            close_gaps_m=cfg.close_gaps_m, close_gaps_window_deg=cfg.close_gaps_window_deg,
         )
         self.sps = cfg.steps_per_scan
         C, T = self.grid.n_cells, cfg.forest.trees_per_cell[1]
