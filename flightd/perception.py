@@ -287,10 +287,11 @@ def close_gaps(ranges: np.ndarray, width_m: float, window_beams: int,
 
 def _close_rows(r2: np.ndarray, width_m: float, window_beams: int,
                 range_max_m: float) -> np.ndarray:
-    """:func:`close_gaps` on ``(rows, n)``, in place. Pairs are visited by their CCW offset
-    ``k``, each return only up to the widest offset at which a partner can be nearer than
-    ``width_m`` — ``4·r·r'·sin²(α/2) ≤ width²`` with ``r' ≥ r − width`` — so far returns,
-    the most, cost a few offsets each."""
+    """:func:`close_gaps` on ``(rows, n)``, in place, all pairs at once. Each return is paired
+    only up to the widest CCW offset at which a partner can be nearer than ``width_m`` —
+    ``4·r·r'·sin²(α/2) ≤ width²`` with ``r' ≥ r − width`` — so far returns, the most, cost a
+    few pairs each; a pair is kept only where a beam between reads beyond the line joining it
+    (a range-maximum table over the row), and only those fill their beams."""
     n = r2.shape[1]
     K = min(window_beams, n // 2 - 1)
     if K < 2 or width_m <= 0 or not r2.size:
@@ -310,38 +311,51 @@ def _close_rows(r2: np.ndarray, width_m: float, window_beams: int,
     kmax = np.minimum(np.floor(2.0 * half / dth + 1e-9), K).astype(np.int64)
     kmax[r2 >= range_max_m] = 0
     kflat = kmax.reshape(-1)
-    order = np.argsort(-kflat, kind="stable")  # the returns with the widest reach first
-    e_all = (order // n) * L + order % n
-    reach = np.searchsorted(-kflat[order], -np.arange(K + 1), side="right")  # kmax ≥ k
-    xs, ys = X[e_all], Y[e_all]
-    deepest = R[e_all + 1]  # the farthest beam strictly between the pair, k = 2
-    w2 = width_m * width_m
-    flat = r2.reshape(-1)  # written; pairs are judged on ext, the ranges as given
-    for k in range(2, K + 1):
-        m = int(reach[k])
-        if m == 0:
-            break
-        e = e_all[:m]
-        if k > 2:
-            np.maximum(deepest[:m], R[e + (k - 1)], out=deepest[:m])
-        q = e + k
-        ex = X[q] - xs[:m]
-        ey = Y[q] - ys[:m]
-        d2 = ex * ex + ey * ey
-        cross = xs[:m] * ey - ys[:m] * ex  # |cross| / |pq|: the line's distance from the sensor
-        # a pair matters only if a beam between reads beyond the line joining it
-        hit = (d2 < w2) & (R[q] < range_max_m) & (deepest[:m] * np.sqrt(d2) > np.abs(cross))
-        if not hit.any():
-            continue
-        ex, ey, cross = ex[hit], ey[hit], cross[hit]
-        row, j = np.divmod(e[hit], L)
-        beams = j[:, None] + np.arange(1, k)
-        den = cos[beams] * ey[:, None] - sin[beams] * ex[:, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = cross[:, None] / den  # where beam's ray meets the line through p and q
-        s[~(s > 0.0)] = np.inf
-        beams[beams >= n] -= n
-        np.minimum.at(flat, (row[:, None] * n + beams).reshape(-1), s.reshape(-1))
+    j0 = np.flatnonzero(kflat >= 2)
+    if not len(j0):
+        return r2
+    cnt = kflat[j0] - 1  # its partners at offsets 2 … kmax
+    e = (j0 // n) * L + j0 % n
+    ends = np.cumsum(cnt)
+    ep = np.repeat(e, cnt)
+    kp = np.arange(ends[-1]) - np.repeat(ends - cnt, cnt) + 2
+    q = ep + kp
+    ex = X[q] - X[ep]
+    ey = Y[q] - Y[ep]
+    d2 = ex * ex + ey * ey
+    near = np.flatnonzero((d2 < width_m * width_m) & (R[q] < range_max_m))
+    if not len(near):
+        return r2
+    ep, kp, ex, ey, d2 = ep[near], kp[near], ex[near], ey[near], d2[near]
+    # the farthest beam strictly between each pair: a sparse table of maxima over R
+    levels = [R]
+    while 2 ** len(levels) <= K - 1:
+        h = 2 ** (len(levels) - 1)
+        prev = levels[-1]
+        nxt = prev.copy()
+        np.maximum(prev[:-h], prev[h:], out=nxt[:-h])
+        levels.append(nxt)
+    span = kp - 1
+    lev = np.floor(np.log2(span)).astype(np.int64)
+    table = np.stack(levels)
+    deepest = np.maximum(table[lev, ep + 1], table[lev, ep + 1 + span - (1 << lev)])
+    cross = X[ep] * ey - Y[ep] * ex  # |cross| / |pq|: the line's distance from the sensor
+    hit = np.flatnonzero(deepest * np.sqrt(d2) > np.abs(cross))
+    if not len(hit):
+        return r2
+    ep, kp, ex, ey, cross = ep[hit], kp[hit], ex[hit], ey[hit], cross[hit]
+    m = kp - 1
+    ends = np.cumsum(m)
+    rep = np.repeat(np.arange(len(ep)), m)
+    off = np.arange(ends[-1]) - np.repeat(ends - m, m) + 1
+    row, j = np.divmod(ep[rep], L)
+    beam = j + off
+    den = cos[beam] * ey[rep] - sin[beam] * ex[rep]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = cross[rep] / den  # where each beam's ray meets the line through p and q
+    s[~(s > 0.0)] = np.inf
+    beam[beam >= n] -= n
+    np.minimum.at(r2.reshape(-1), row * n + beam, s)
     return r2
 
 
