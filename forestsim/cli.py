@@ -254,13 +254,13 @@ def cmd_render(a: argparse.Namespace) -> int:
         frames.append(render_frame(w, 0, np.array(path), dpi=60))
         save_gif(a.out, frames)
     else:
-        from forestsim.sim.render import _rays
+        from forestsim.sim.render import _closed, _rays
 
         save_flight_png(a.out, xy, r, np.array(path), outcome, world_cfg.task.goal_x_m,
                         title=f"{Path(a.policy).name}: forest {a.seed}/{a.episode} — {outcome}, "
                               f"{w.steps[0] * world_cfg.drone.dt_s:.1f} s",
                         radius=world_cfg.drone.drone_radius_m, rays=_rays(w, 0),
-                        kinds=w.kinds_of(0))
+                        kinds=w.kinds_of(0), closed=_closed(w, 0))
     print(f"{a.out}: {outcome} at x = {w.pos[0, 0]:.1f} m")
     return 0
 

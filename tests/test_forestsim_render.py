@@ -80,3 +80,27 @@ def test_obstacle_kinds_are_drawn_apart():
     # (the goal line and the path are greens too: the shapes add to them)
     assert count(b, twig) > count(a, twig) + 10
     assert count(b, branch) > count(a, branch) + 500
+
+
+def test_the_beams_the_perception_closed_are_drawn_where_the_policy_saw_them():
+    from matplotlib.colors import to_rgb
+
+    from forestsim.sim.render import CLOSED_COLOUR, _closed
+
+    def count(im):
+        rgb = np.array(to_rgb(CLOSED_COLOUR)) * 255
+        return (np.abs(im.astype(int) - rgb).sum(axis=2) < 25).sum()
+
+    shrubs = {"forest": {"shrubs_per_cell": [6, 6]}}
+    imgs, points = [], []
+    for gap in (0.0, 0.6):
+        w = BatchWorld(WorldConfig.from_dict({**shrubs, "close_gaps_m": gap}), 1)
+        w.reset_env(0, 4)
+        for _ in range(10):
+            w.step(np.array([[0.3, 0.0]]))
+        points.append(_closed(w, 0))
+        imgs.append(render_frame(w, 0, dpi=200))
+    assert points[0] is None and len(points[1]) > 0
+    # each closed beam reads nearer than the LiDAR's return on it: inside the range limit
+    assert (np.hypot(*(points[1] - w.pos[0]).T) < w.cfg.sensor.range_max_m).all()
+    assert count(imgs[0]) == 0 and count(imgs[1]) > 0

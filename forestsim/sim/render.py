@@ -6,10 +6,13 @@ PNG of the whole flight or an animated GIF (Pillow) of it.
 What the LiDAR saw is drawn by what answered: each return is put on the obstacle whose
 outline it lies on (trunks, branches and shrubs in their own colours), and a return on no
 obstacle is the ground's (a tilted scan plane or rising terrain) — a phantom, drawn apart.
+Where the policy's perception closed a gap (``flightd.perception.close_gaps``), the range the
+policy was given instead is drawn as a magenta point: the wall it saw, not the LiDAR.
 """
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import matplotlib
@@ -20,7 +23,7 @@ import numpy as np
 from matplotlib.collections import LineCollection, PatchCollection
 from matplotlib.patches import Circle
 
-from flightd.perception import PerceptionConfig
+from flightd.perception import PerceptionConfig, scan_to_ranges
 from forestsim.sim.world import OUTCOMES, BatchWorld
 
 OUTCOME_COLOURS = {"success": "tab:green", "collision": "tab:red", "out_of_bounds": "tab:orange",
@@ -35,6 +38,7 @@ RETURN_COLOURS = {0: "tab:red", 1: "darkorange", 2: "gold", GROUND: "tab:cyan"}
 # a return this close to an outline is that obstacle's: range noise is cm, and a sample's
 # origin lags the drone's position now by up to one revolution's travel (0.1 m at 1 m/s)
 HIT_TOLERANCE_M = 0.2
+CLOSED_COLOUR = "magenta"  # a beam the perception closed: the range the policy was given
 
 
 def classify_returns(pos: np.ndarray, hits: np.ndarray, trees_xy: np.ndarray,
@@ -59,7 +63,7 @@ def classify_returns(pos: np.ndarray, hits: np.ndarray, trees_xy: np.ndarray,
 
 
 def _draw(ax, trees_xy, trees_r, path, pos, rays, goal_x, half_w, title, outcome, radius,
-          kinds=None):
+          kinds=None, closed=None):
     xlo, xhi = -4.0, goal_x + 4.0
     m = (trees_xy[:, 0] > xlo - 1) & (trees_xy[:, 0] < xhi + 1) & (np.abs(trees_xy[:, 1]) < 14)
     kind = np.zeros(len(trees_r), dtype=np.int64) if kinds is None else np.asarray(kinds)
@@ -85,6 +89,9 @@ def _draw(ax, trees_xy, trees_r, path, pos, rays, goal_x, half_w, title, outcome
                 ax.scatter(pts[:, 0], pts[:, 1], s=4 if k == GROUND else 2, c=colour,
                            marker="x" if k == GROUND else ".", zorder=4,
                            label="ground return" if k == GROUND else None)
+    if closed is not None and len(closed):
+        ax.scatter(closed[:, 0], closed[:, 1], s=2, c=CLOSED_COLOUR, marker=".", zorder=4,
+                   label="closed gap (as the policy saw it)")
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper right", fontsize=7)
     if path is not None and len(path) > 1:
@@ -114,6 +121,21 @@ def _rays(world: BatchWorld, i: int) -> tuple[np.ndarray, np.ndarray] | None:
     return hit, world.pos[i] + np.stack([d * np.cos(ang), d * np.sin(ang)], axis=1)
 
 
+def _closed(world: BatchWorld, i: int) -> np.ndarray | None:
+    """World ``i``'s beams that its perception closed in the latest revolution: the points
+    at the ranges the policy was given (``None``: no revolution, or no gap closing)."""
+    pc = world.perception
+    rev = world.last_rev
+    if not pc.close_gaps_m or rev is None or i not in list(world.last_rev_idx):
+        return None
+    k = list(world.last_rev_idx).index(i)
+    seen = scan_to_ranges(rev.angle_cw_deg[k], rev.distance_m[k], pc)
+    raw = scan_to_ranges(rev.angle_cw_deg[k], rev.distance_m[k], replace(pc, close_gaps_m=0.0))
+    beam = np.flatnonzero(seen < raw)
+    ang = np.deg2rad(pc.beam_angles_deg()[beam])
+    return world.pos[i] + seen[beam, None] * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+
+
 def render_frame(world: BatchWorld, i: int, path: np.ndarray | None = None,
                  dpi: int = 80) -> np.ndarray:
     """RGB uint8 image of world ``i`` now."""
@@ -123,7 +145,7 @@ def render_frame(world: BatchWorld, i: int, path: np.ndarray | None = None,
     _draw(ax, xy, r, path, world.pos[i], _rays(world, i), world.cfg.task.goal_x_m,
           world.cfg.task.corridor_half_width_m,
           f"t = {world.steps[i] * world.cfg.drone.dt_s:5.1f} s   {outcome}", outcome,
-          world.cfg.drone.drone_radius_m, world.kinds_of(i))
+          world.cfg.drone.drone_radius_m, world.kinds_of(i), _closed(world, i))
     fig.tight_layout()
     fig.canvas.draw()
     img = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
@@ -134,13 +156,14 @@ def render_frame(world: BatchWorld, i: int, path: np.ndarray | None = None,
 def save_flight_png(path_out: str | Path, trees_xy: np.ndarray, trees_r: np.ndarray,
                     path: np.ndarray, outcome: str, goal_x: float, title: str = "",
                     radius: float = 0.2, rays: tuple[np.ndarray, np.ndarray] | None = None,
-                    kinds: np.ndarray | None = None) -> Path:
+                    kinds: np.ndarray | None = None, closed: np.ndarray | None = None) -> Path:
     """A still picture of a whole flight (used by ``forestsim render`` and the SITL demo);
-    ``rays`` as :func:`_rays` gives them, ``kinds`` the obstacles' (default: all trunks)."""
+    ``rays`` as :func:`_rays` gives them, ``kinds`` the obstacles' (default: all trunks),
+    ``closed`` as :func:`_closed`."""
     fig, ax = plt.subplots(figsize=(12, 4.2), dpi=110)
     pos = path[-1] if len(path) else np.zeros(2)
     _draw(ax, trees_xy, trees_r, path, pos, rays, goal_x, PerceptionConfig.range_max_m,
-          title or f"outcome: {outcome}", outcome, radius, kinds)
+          title or f"outcome: {outcome}", outcome, radius, kinds, closed)
     fig.tight_layout()
     out = Path(path_out)
     fig.savefig(out)
