@@ -91,7 +91,7 @@ class Pipeline:
                  supervisor: Supervisor | None = None) -> None:
         self.cfg = cfg
         # the policy's own perception steps (its contract was checked against the config)
-        self.pcfg = (policy.perception_for(cfg.perception_config()) if policy is not None
+        self.pcfg = (policy.contract.perception(cfg.perception_config()) if policy is not None
                      else cfg.perception_config())
         self.policy = policy
         self.supervisor = supervisor or Supervisor(cfg)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -210,8 +210,7 @@ def _flown_perception(flight: flightlog.FlightLog, pcfg: PerceptionConfig) -> Pe
         c = PolicyContract.from_metadata(meta)
     except ContractError:
         c = PolicyContract()
-    return replace(pcfg, close_gaps_m=c.close_gaps_m,
-                   close_gaps_window_deg=c.close_gaps_window_deg)
+    return c.perception(pcfg)
 
 
 def compare_flight(log: flightlog.FlightLog, policy_path: str | Path, *,
@@ -233,7 +232,8 @@ def compare_flight(log: flightlog.FlightLog, policy_path: str | Path, *,
     # the other policy sees the scan its own way; the rebuilt observation is checked
     # against the recorded one with the recorded policy's way
     flown = _flown_perception(log, pcfg)
-    pcfg = policy.perception_for(pcfg)
+    pcfg = policy.contract.perception(pcfg)
+    same_perception = flown == pcfg
     outputs, observations = _ByTime(log.topic(OUTPUT)), _ByTime(log.topic(OBSERVATION))
     all_t: list[float] = []
     all_dv: list[float | None] = []
@@ -265,8 +265,8 @@ def compare_flight(log: flightlog.FlightLog, policy_path: str | Path, *,
             raise CompareError(f"{log.path}: {REVOLUTION} at t={t:.3f}: {e}") from None
         obs = normalise(ranges, pcfg.range_max_m)
         seen = observations.at(t)
-        rebuilt = obs if flown == pcfg else normalise(scan_to_ranges(angle, dist, flown),
-                                                      flown.range_max_m)
+        rebuilt = obs if same_perception else normalise(
+            scan_to_ranges(angle, dist, flown), flown.range_max_m)
         if seen is not None and not _same_obs(rebuilt, seen.get("obs")):
             c.rebuilt_differs += 1
         try:

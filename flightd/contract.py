@@ -13,10 +13,10 @@ Conventions (see :mod:`flightd.frames`): beam ``k`` of ``n_beams`` looks at
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-from flightd.perception import CLOSE_GAPS_WINDOW_DEG, PerceptionConfig
+from flightd.perception import CLOSE_GAPS_WINDOW_DEG, PerceptionConfig, PerceptionError
 
 PREFIX = "flightd."
 SCHEMA = "flightd.policy/1"
@@ -109,6 +109,12 @@ class PolicyContract:
             raise ContractError(f"policy contract schema {contract.schema!r} is not {SCHEMA!r}")
         return contract
 
+    def perception(self, base: PerceptionConfig) -> PerceptionConfig:
+        """``base`` with the perception steps this contract sets (gap closing) filled in: the
+        observation the policy was trained on."""
+        return replace(base, close_gaps_m=self.close_gaps_m,
+                       close_gaps_window_deg=self.close_gaps_window_deg)
+
     @property
     def obs_size(self) -> int:
         """Length of the policy's input vector."""
@@ -147,12 +153,12 @@ class PolicyContract:
         need(self.binning == "min_per_bin", "binning", f"unknown binning {self.binning!r}")
         need(self.invalid_fill == "neighbour_then_max", "invalid_fill",
              f"unknown invalid fill {self.invalid_fill!r} (flightd fills 'neighbour_then_max')")
-        need(0.0 <= self.close_gaps_m <= 2.0, "close_gaps_m",
-             f"must be in [0, 2] m, got {self.close_gaps_m}")
-        need(0.0 < self.close_gaps_window_deg <= 90.0, "close_gaps_window_deg",
-             f"must be in (0, 90] degrees, got {self.close_gaps_window_deg}")
         for name, value in (("close_gaps_m", close_gaps_m),
                             ("close_gaps_window_deg", close_gaps_window_deg)):
+            try:  # perception's own bounds on the setting, not a second copy of them
+                PerceptionConfig(**{name: getattr(self, name)})
+            except PerceptionError as e:
+                need(False, name, str(e))
             if value is not None:
                 need(abs(value - getattr(self, name)) <= 1e-6, name,
                      f"policy was trained with perception.{name} {getattr(self, name)}, "

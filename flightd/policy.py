@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -97,13 +96,6 @@ class Policy:
     @property
     def needs_velocity(self) -> bool:
         return self.contract.obs_extra == "body_velocity_xy"
-
-    def perception_for(self, perception: PerceptionConfig) -> PerceptionConfig:
-        """``perception`` with the steps the policy's contract sets (gap closing) filled in:
-        the observation this policy was trained on."""
-        c = self.contract
-        return replace(perception, close_gaps_m=c.close_gaps_m,
-                       close_gaps_window_deg=c.close_gaps_window_deg)
 
     def act(self, obs: np.ndarray,
             body_velocity: tuple[float, float] | None = None) -> tuple[float, float]:

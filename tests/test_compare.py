@@ -51,7 +51,7 @@ def write_flight(path: Path, config_yaml: str | None = "{}\n", *,
     (``None``: no config metadata recorded)."""
     pcfg = parse_config(config_yaml or "{}").perception_config()
     policy = Policy(policy_path, pcfg)
-    pcfg = policy.perception_for(pcfg)  # as the daemon's pipeline does
+    pcfg = policy.contract.perception(pcfg)  # as the daemon's pipeline does
     w = flightlog.FlightLogWriter(path)
     w.metadata(flightlog.META_FLIGHT, {"format": flightlog.FORMAT, "started_by": "test"})
     if config_yaml is not None:
