@@ -42,8 +42,8 @@ def start(name: str, out: Path, a: argparse.Namespace) -> subprocess.Popen:
             f"seed={a.seed}", "progress_bar=false"]
     cmd = [sys.executable, "-m", "forestsim.cli", "train", "--run-dir", str(out / name),
            *(x for s in sets for x in ("--set", s))]
-    log = open(out / f"{name}.log", "w")  # noqa: SIM115 - closed with the process
-    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    with open(out / f"{name}.log", "w") as log:  # the child keeps its own copy of the file
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
 
 
 def wait(p: subprocess.Popen, deadline: float) -> None:

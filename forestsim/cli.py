@@ -177,13 +177,9 @@ def cmd_export(a: argparse.Namespace) -> int:
             raise UserError(f"--world-of: policy not found: {a.world_of}")
         if "forestsim.world" not in onnx_metadata(a.world_of):
             raise UserError(f"--world-of: {a.world_of} records no world (forestsim.world)")
-        world = world_for(a.world_of)
-    if a.world:
-        from forestsim.runs import world_from_dict
-
-        keyed = [i.removeprefix("world.") for i in a.world]
-        world = world_from_dict(overrides.apply_to_dict(world.to_dict(), keyed, flag="--world"),
-                                flag="--world")
+        world = world_for(a.world_of, a.world, flag="--world")
+    elif a.world:  # the run's own training world, changed
+        world = world_for(str(ckpt), a.world, flag="--world")
     contract = export_onnx(member, a.out, world, commit=commit, seed=tc.seed,
                            train_config=train_cfg or None, shield=shield)
     diff = max_abs_difference(member, a.out, shield=shield, world=world)

@@ -107,13 +107,18 @@ def _draw(ax, trees_xy, trees_r, path, pos, rays, goal_x, half_w, title, outcome
     ax.set_title(title)
 
 
+def _rev_row(world: BatchWorld, i: int) -> int | None:
+    """World ``i``'s row in the latest revolution batch (``None``: it had none)."""
+    rows = list(world.last_rev_idx)
+    return rows.index(i) if world.last_rev is not None and i in rows else None
+
+
 def _rays(world: BatchWorld, i: int) -> tuple[np.ndarray, np.ndarray] | None:
     """World ``i``'s latest revolution: (returned?, ray end points) — a beam without a
     return drawn to the range limit."""
-    rev = world.last_rev
-    if rev is None or i not in list(world.last_rev_idx):
+    rev, k = world.last_rev, _rev_row(world, i)
+    if k is None:
         return None
-    k = list(world.last_rev_idx).index(i)
     d = rev.distance_m[k]
     ang = np.deg2rad(np.mod(-rev.angle_cw_deg[k], 360.0))
     hit = d > 0
@@ -124,11 +129,9 @@ def _rays(world: BatchWorld, i: int) -> tuple[np.ndarray, np.ndarray] | None:
 def _closed(world: BatchWorld, i: int) -> np.ndarray | None:
     """World ``i``'s beams that its perception closed in the latest revolution: the points
     at the ranges the policy was given (``None``: no revolution, or no gap closing)."""
-    pc = world.perception
-    rev = world.last_rev
-    if not pc.close_gaps_m or rev is None or i not in list(world.last_rev_idx):
+    pc, rev, k = world.perception, world.last_rev, _rev_row(world, i)
+    if not pc.close_gaps_m or k is None:
         return None
-    k = list(world.last_rev_idx).index(i)
     seen = scan_to_ranges(rev.angle_cw_deg[k], rev.distance_m[k], pc)
     raw = scan_to_ranges(rev.angle_cw_deg[k], rev.distance_m[k], replace(pc, close_gaps_m=0.0))
     beam = np.flatnonzero(seen < raw)
