@@ -68,6 +68,11 @@ def world_for(policy: str | None, items: Iterable[str] | None = None,
 
         world = apply_preset(world, load_preset(preset) if isinstance(preset, str) else preset)
     keyed = [i[len("world."):] if i.startswith("world.") else i for i in items or ()]
+    if any(i.partition("=")[0].strip() == "estimate.preset" for i in keyed):
+        # as with a preset file: the named estimate replaces the section, so the zeros a
+        # policy's metadata spells out do not override it; the section's other keys in
+        # ``items`` still apply on top
+        world = {**world, "estimate": {}}
     wc = world_from_dict(overrides.apply_to_dict(world, keyed, flag=flag), flag=flag)
     if clean_sensor:
         wc = replace(wc, sensor=SensorConfig(samples_per_rev=wc.sensor.samples_per_rev))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -409,6 +410,11 @@ def test_the_cli_world_overrides_reach_the_section(capsys):
                      False)
     assert got == base.with_(estimate={**vars(px4_estimate(matched=False)),
                                        "velocity_delay_s": 0.1})
+    # a policy whose metadata spells the section out (all zeros) gets the preset too
+    v4 = str(Path(__file__).resolve().parents[1] / "policies" / "forest_v4.onnx")
+    assert world_for(v4, [], False).estimate == EstimateConfig()
+    got = world_for(v4, ["estimate.preset=px4_matched", "estimate.velocity_delay_s=0.1"], False)
+    assert got.estimate == replace(px4_estimate(matched=True), velocity_delay_s=0.1)
     assert main(["evaluate", policy, "--world", "estimate.bias=0.1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "unknown world key estimate.bias" in err[0]
