@@ -9,6 +9,9 @@ For each forest ``k`` of ``--seed`` (the forests ``forestsim evaluate --seed`` f
   ground truth; auto engagement;
 * **stock** — the same with PX4's stock EKF2 settings (a stress row: a poor estimate);
 * **virtual** — the same daemon and LiDAR against the virtual PX4 (``forestsim.sitl.px4``);
+* **fitted** — the virtual PX4 fitted to PX4 SITL: SIH's velocity response
+  (``PX4_SIH_RESPONSE``, ``tools/fit_px4_response.py``) and PX4's estimate errors flown
+  (``px4_matched``, ``tools/fit_px4_estimate.py``);
 * **sim** — ``forestsim.evaluate`` of the same ONNX file on the same forests and goal.
 
 Each flight is appended to ``OUT/<vehicle>.jsonl`` as it ends, so an interrupted run keeps
@@ -19,6 +22,7 @@ Also reported: scan → setpoint latency at the vehicle and PX4 boot → OFFBOAR
 
     python benchmarks/bench_px4_closed_loop.py --vehicle real --n 30 --out runs/px4bench
     python benchmarks/bench_px4_closed_loop.py --vehicle virtual --n 30 --out runs/px4bench
+    python benchmarks/bench_px4_closed_loop.py --vehicle fitted --n 30 --out runs/px4bench
     python benchmarks/bench_px4_closed_loop.py --vehicle stock --n 10 --out runs/px4bench
     python benchmarks/bench_px4_closed_loop.py --report runs/px4bench
 
@@ -36,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-VEHICLES = ("real", "stock", "virtual")
+VEHICLES = ("real", "stock", "virtual", "fitted")
 
 
 def _world(policy: str, goal: float, max_time: float):
@@ -47,13 +51,18 @@ def _world(policy: str, goal: float, max_time: float):
 
 
 def fly_one(vehicle: str, k: int, a: argparse.Namespace, world) -> dict:
+    from forestsim.sim.config import px4_estimate
     from forestsim.sitl.demo import Flight
     from forestsim.sitl.pilot import PilotPlan
     from forestsim.sitl.world import SitlOptions
 
+    virtual = vehicle in ("virtual", "fitted")
+    fitted = {"response": "sih", "estimate": px4_estimate(matched=True)} \
+        if vehicle == "fitted" else {}
     opts = SitlOptions(seed=a.seed, episode=k, goal_m=a.goal, world=world, max_time_s=a.max_time,
-                       px4="virtual" if vehicle == "virtual" else "real",
-                       ekf2="stock" if vehicle == "stock" else "matched", engage_timeout_s=90.0)
+                       px4="virtual" if virtual else "real",
+                       ekf2="stock" if vehicle == "stock" else "matched", engage_timeout_s=90.0,
+                       **fitted)
     config = {"policy": {"path": str(Path(a.policy).resolve())}}
     t0 = time.monotonic()
     with Flight(opts, PilotPlan(engagement="auto"), config=config) as f:
@@ -61,7 +70,7 @@ def fly_one(vehicle: str, k: int, a: argparse.Namespace, world) -> dict:
         r = f.world.result()
         lat = f.setpoint_latencies_ms()
         first = next((m.t for m in f.world.vehicle.mode_log() if m.mode == "OFFBOARD"), None)
-        est_err = None if vehicle == "virtual" else f.world.vehicle.estimate_errors()
+        est_err = None if virtual else f.world.vehicle.estimate_errors()
         f.daemon.stop()
         events = [f"{e['kind']}: {e['reason']}" for e in f.daemon.events()]
     return {"episode": k, **r, "reason": reason, "latency_ms": lat,
@@ -110,6 +119,19 @@ def report(out: Path, a: argparse.Namespace) -> int:
             yaw = [e["yaw_deg_p50"] for e in errs]
             print(f"{v}: PX4 estimate vs truth (per-flight medians): velocity "
                   f"{min(vel):.2f}–{max(vel):.2f} m/s, heading {min(yaw):.1f}–{max(yaw):.1f}°")
+            axes = [e for e in errs if "forward_std_m_s" in e]
+            if axes:
+                from forestsim.sitl.estimate_fit import fit_estimate
+
+                f = fit_estimate(axes)
+                print(f"{v}: velocity error per axis of the command frame (std, per flight): "
+                      f"forward {min(e['forward_std_m_s'] for e in axes):.3f}–"
+                      f"{max(e['forward_std_m_s'] for e in axes):.3f}, left "
+                      f"{min(e['left_std_m_s'] for e in axes):.3f}–"
+                      f"{max(e['left_std_m_s'] for e in axes):.3f} m/s; fitted (tools/"
+                      f"fit_px4_estimate.py): noise {f.velocity_noise_std_m_s} m/s × "
+                      f"{f.velocity_noise_lateral_scale} across, τ {f.velocity_error_tau_s} s, "
+                      f"bias {f.velocity_bias_std_m_s} m/s, heading {f.heading_error_std_deg}°")
     return 0
 
 
@@ -134,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if a.report:
         return report(a.report, a)
-    if a.vehicle != "virtual":
+    if a.vehicle not in ("virtual", "fitted"):
         from forestsim.sitl.real_px4 import Px4SitlError, find_px4
 
         try:

@@ -255,6 +255,22 @@ def test_a_flown_error_lives_in_the_command_frame():
     np.testing.assert_allclose(obs[0, NB:], (0.5, 0.0), rtol=0, atol=1e-6)
 
 
+def test_the_lateral_noise_is_the_scale_times_the_forward():
+    """``velocity_noise_lateral_scale`` 3: the Gauss–Markov noise's std along the command
+    frame's y is 3× that along x, at the start (stationary law) and 150 steps later."""
+    n = 400
+    w = BatchWorld(on(velocity_noise_std_m_s=0.05, velocity_noise_lateral_scale=3.0,
+                      velocity_error_tau_s=0.5, flown=True), n)
+    w.reset_envs(np.arange(n), list(range(n)))
+    g = [w.vel_err.copy()]
+    for _ in range(150):
+        w.step(np.zeros((n, 2)))
+    g.append(w.vel_err.copy())
+    for e in g:
+        assert e[:, 0].std() == pytest.approx(0.05, rel=0.15)
+        assert e[:, 1].std() == pytest.approx(0.15, rel=0.15)
+
+
 def test_correlated_noise_is_gauss_markov_with_the_set_std_and_time():
     """τ = 0.5 s, std 0.1: over 400 worlds (2 axes each) the noise has std 0.1 at the
     start (stationary law) and 3 s later, mean 0, correlation exp(−Δt/τ) one step
@@ -376,8 +392,11 @@ def test_estimate_round_trips_and_presets():
     assert m.enabled and s.enabled
     for f in ("velocity_bias_std_m_s", "velocity_noise_std_m_s", "heading_error_std_deg"):
         assert getattr(s, f) > getattr(m, f)  # stock EKF2 is the worse estimate
-    for p in (m, s):  # PX4 flies its estimate; the noise's correlation time is assumed
-        assert p.flown and p.velocity_error_tau_s == 2.0
+    assert m.flown and s.flown  # PX4 flies its estimate
+    # matched: fitted per axis (worse across than along, correlated over about a second);
+    # stock: isotropic, its correlation time assumed
+    assert m.velocity_noise_lateral_scale > 2 and 0.5 < m.velocity_error_tau_s < 2.0
+    assert s.velocity_noise_lateral_scale == 1.0 and s.velocity_error_tau_s == 2.0
     assert not EstimateConfig(flown=True, velocity_error_tau_s=1.0).enabled  # no error alone
     got = estimate_from_dict({"preset": "px4_stock", "velocity_delay_s": 0.1})
     assert got == EstimateConfig(**{**vars(s), "velocity_delay_s": 0.1})

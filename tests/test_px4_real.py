@@ -147,6 +147,14 @@ def test_auto_engages_after_the_takeoff_when_started_before_px4_boots(make_fligh
     time.sleep(3.0)
     assert not _offboard_entries(f, hold.t), "re-engaged after the breach"
     assert f.daemon.events()[-1]["to"] == "locked_out"
+    # PX4's estimate against SIH's truth in OFFBOARD, per axis of the command frame: what
+    # tools/fit_px4_estimate.py fits the simulator's estimate model to
+    est = f.world.vehicle.estimate_errors()
+    assert est is not None and est["samples"] >= 20, est
+    for k in ("forward_std_m_s", "left_std_m_s"):
+        assert 0.0 < est[k] < 0.5, est
+    assert abs(est["forward_mean_m_s"]) < 0.5 and abs(est["left_mean_m_s"]) < 0.5, est
+    assert 0.0 <= est["velocity_m_s_p50"] < 0.5 and abs(est["yaw_mean_deg"]) < 45.0, est
 
 
 @needs_px4

@@ -214,6 +214,9 @@ class EstimateConfig:
     # noise per axis of the velocity error: white per decision, or (velocity_error_tau_s > 0)
     # a first-order Gauss–Markov process with this stationary std
     velocity_noise_std_m_s: float = 0.0
+    # the left axis's noise std is this × velocity_noise_std_m_s: an airframe's estimate can
+    # be worse across than along (SIH's lateral accelerometer is 3.4× noisier than its forward)
+    velocity_noise_lateral_scale: float = 1.0
     velocity_error_tau_s: float = 0.0  # > 0: the noise's correlation time, else white
     velocity_delay_s: float = 0.0  # the velocity input is this old (whole physics steps)
     heading_error_std_deg: float = 0.0  # per-episode constant heading error e, N(0, std)
@@ -234,7 +237,8 @@ class EstimateConfig:
     def enabled(self) -> bool:
         """Whether any error is there (``flown`` and the correlation time alone add none)."""
         return any(getattr(self, f.name) != 0 for f in fields(self)
-                   if f.name not in ("flown", "velocity_error_tau_s"))
+                   if f.name not in ("flown", "velocity_error_tau_s",
+                                     "velocity_noise_lateral_scale"))
 
 
 @dataclass(frozen=True)
@@ -366,13 +370,17 @@ def realistic_sensor() -> SensorConfig:
     )
 
 
-# PX4's estimate errors, fitted to flights of PX4 SITL (SIH quadrotor, EKF2) against the
-# simulator's truth, with EKF2's noise matched to the simulator or stock; the 40 ms delay,
-# zero drift and 2 s correlation time are assumed (the error follows GPS), not fitted.
+# PX4's estimate errors against SIH's truth in PX4 SITL (SIH quadrotor, EKF2). "matched"
+# (EKF2's inertial noise matched to SIH's): fitted per axis of the command frame by
+# tools/fit_px4_estimate.py to forest flights of benchmarks/bench_px4_closed_loop.py — the
+# error across is 2.3× that along (SIH's lateral accelerometer noise is 3.4× its forward),
+# correlated over 1.2 s, with no bias beyond what that noise puts into a flight's mean; the
+# 40 ms delay is assumed. "stock": per-flight medians of earlier flights, isotropic, the
+# 2 s correlation time assumed.
 PX4_ESTIMATE = {
-    "matched": EstimateConfig(velocity_bias_std_m_s=0.06, velocity_noise_std_m_s=0.06,
-                              velocity_delay_s=0.04, heading_error_std_deg=1.5,
-                              velocity_error_tau_s=2.0, flown=True),
+    "matched": EstimateConfig(velocity_bias_std_m_s=0.0, velocity_noise_std_m_s=0.061,
+                              velocity_noise_lateral_scale=2.34, velocity_error_tau_s=1.22,
+                              velocity_delay_s=0.04, heading_error_std_deg=4.5, flown=True),
     "stock": EstimateConfig(velocity_bias_std_m_s=0.2, velocity_noise_std_m_s=0.12,
                             velocity_delay_s=0.04, heading_error_std_deg=8.0,
                             velocity_error_tau_s=2.0, flown=True),

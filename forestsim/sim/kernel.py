@@ -169,13 +169,15 @@ class Estimate(NamedTuple):
     instead and is compiled without them (``est is not None`` is decided at compile time),
     so they cost nothing — not even the call's unboxing of these arrays."""
 
-    vel_noise: float  # noise std of the velocity error, m/s per axis
+    vel_noise: float  # noise std of the velocity error along the command frame's x, m/s
+    vel_noise_y: float  # ... and along its y (left)
     vel_delay: int  # the velocity input's age, physics steps
     heading_walk_deg: float  # heading error random walk: std per physics step, degrees
     flown: bool  # the vehicle's target is the command less the velocity error
     markov: bool  # the noise is Gauss–Markov (vel_err), not white per decision
     vel_phi: float  # its factor per physics step, exp(−dt/τ)
     vel_innov: float  # its innovation std per physics step, vel_noise·√(1 − vel_phi²)
+    vel_innov_y: float  # ... along y
     heading_err_deg: np.ndarray  # (n,) estimated − true heading (CCW)
     vel_bias: np.ndarray  # (n, 2) the velocity estimate's per-episode bias
     vel_meas: np.ndarray  # (n, 2) the velocity input of the current decision (command frame)
@@ -204,7 +206,7 @@ def start_velocity_error(i: int, est: Estimate) -> None:
     the velocity history (the truth 0 plus that noise)."""
     if est.markov:
         est.vel_err[i, 0] = est.vel_noise * normal(est.key[i], 1)
-        est.vel_err[i, 1] = est.vel_noise * normal(est.key[i], 2)
+        est.vel_err[i, 1] = est.vel_noise_y * normal(est.key[i], 2)
     else:
         est.vel_err[i, 0] = 0.0
         est.vel_err[i, 1] = 0.0
@@ -221,10 +223,10 @@ def measure_velocity(i: int, s: State, est: Estimate) -> None:
     old = (n + 1) % (est.vel_delay + 1)  # the ring's oldest entry: step n − vel_delay
     vx = est.vel_hist[i, old, 0] + est.vel_bias[i, 0]
     vy = est.vel_hist[i, old, 1] + est.vel_bias[i, 1]
-    if est.vel_noise > 0.0 and not est.markov:
+    if (est.vel_noise > 0.0 or est.vel_noise_y > 0.0) and not est.markov:
         c = ESTIMATE_DRAWS_PER_STEP * n
         vx += est.vel_noise * normal(est.key[i], c + 1)
-        vy += est.vel_noise * normal(est.key[i], c + 2)
+        vy += est.vel_noise_y * normal(est.key[i], c + 2)
     est.vel_meas[i, 0] = vx
     est.vel_meas[i, 1] = vy
 
@@ -720,7 +722,7 @@ def _estimate_step(i: int, s: State, est: Estimate, vx: float, vy: float, ch: fl
     if est.markov:
         c = ESTIMATE_DRAWS_PER_STEP * n
         ex = est.vel_phi * est.vel_err[i, 0] + est.vel_innov * normal(est.key[i], c + 1)
-        ey = est.vel_phi * est.vel_err[i, 1] + est.vel_innov * normal(est.key[i], c + 2)
+        ey = est.vel_phi * est.vel_err[i, 1] + est.vel_innov_y * normal(est.key[i], c + 2)
         est.vel_err[i, 0] = ex
         est.vel_err[i, 1] = ey
         hx += ex

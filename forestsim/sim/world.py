@@ -230,11 +230,13 @@ class BatchWorld:
             e, dt = self.cfg.estimate, self.cfg.drone.dt_s
             markov = e.velocity_error_tau_s > 0 and e.velocity_noise_std_m_s > 0
             phi = float(np.exp(-dt / e.velocity_error_tau_s)) if markov else 0.0
+            lat = float(e.velocity_noise_lateral_scale)
+            innov = float(e.velocity_noise_std_m_s * np.sqrt(1.0 - phi * phi)) if markov else 0.0
             self._est = kernel.Estimate(
-                float(e.velocity_noise_std_m_s), int(self.cfg.velocity_delay_steps),
+                float(e.velocity_noise_std_m_s), lat * float(e.velocity_noise_std_m_s),
+                int(self.cfg.velocity_delay_steps),
                 float(e.heading_drift_deg_per_sqrt_s * np.sqrt(dt)),
-                bool(e.flown), bool(markov), phi,
-                float(e.velocity_noise_std_m_s * np.sqrt(1.0 - phi * phi)) if markov else 0.0,
+                bool(e.flown), bool(markov), phi, innov, lat * innov,
                 *(getattr(self, name) for name in BatchWorld._ESTIMATE_ARRAYS))
         return self._est
 

@@ -200,7 +200,8 @@ class RealPX4:
         self._armed = False
         self._landed = "UNKNOWN"
         self._est = (math.nan,) * 7  # n, e, d, vn, ve, vd, yaw (PX4's estimate)
-        self._est_err: list[tuple[float, float]] = []  # |velocity error|, |heading error|
+        # in OFFBOARD: time, velocity error forward / left (PX4's heading), heading error (°)
+        self._est_err: list[tuple[float, float, float, float]] = []
         self._truth: _Truth | None = None
         self._origin: tuple[float, float, float] | None = None  # lat, lon rad, alt m
         self._modes: list[ModeChange] = []
@@ -340,17 +341,23 @@ class RealPX4:
 
     def estimate_errors(self) -> dict[str, float] | None:
         """PX4's estimate against the truth while in OFFBOARD: horizontal velocity error (m/s)
-        and heading error (°), median and p95; None before any OFFBOARD sample."""
+        and heading error (°), median and p95, and per axis of the command frame
+        (:func:`forestsim.sitl.estimate_fit.error_stats`, what ``tools/fit_px4_estimate.py``
+        fits the simulator's estimate to); None before any OFFBOARD sample."""
         with self._lock:
             errs = list(self._est_err)
         if not errs:
             return None
         import numpy as np
 
-        v, y = np.array(errs).T
+        from forestsim.sitl.estimate_fit import error_stats
+
+        t, f, le, y = np.array(errs).T
+        v, ya = np.hypot(f, le), np.abs(y)
         return {"velocity_m_s_p50": float(np.median(v)), "velocity_m_s_p95":
-                float(np.percentile(v, 95)), "yaw_deg_p50": float(np.median(y)),
-                "yaw_deg_p95": float(np.percentile(y, 95)), "samples": len(v)}
+                float(np.percentile(v, 95)), "yaw_deg_p50": float(np.median(ya)),
+                "yaw_deg_p95": float(np.percentile(ya, 95)), "samples": len(v),
+                **(error_stats(t, f, le, y) or {})}
 
     def snapshot(self) -> Snapshot:
         n, e, d, yaw = self.pose()
@@ -619,7 +626,9 @@ class RealPX4:
                 g = self._truth
                 if g is not None and self._mode == "OFFBOARD" and math.isfinite(yaw):
                     dyaw = (yaw - g.yaw_deg + 180.0) % 360.0 - 180.0
-                    self._est_err.append((math.hypot(m.vx - g.vn, m.vy - g.ve), abs(dyaw)))
+                    c, sn = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
+                    dn, de = m.vx - g.vn, m.vy - g.ve
+                    self._est_err.append((now, dn * c + de * sn, dn * sn - de * c, dyaw))
         elif ty == "ATTITUDE":
             with self._lock:
                 self._est = (*self._est[:6], math.degrees(m.yaw))

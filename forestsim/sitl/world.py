@@ -54,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from flightd.frames import lidar_cw_to_body_ccw_deg
-from forestsim.sim.config import WorldConfig
+from forestsim.sim.config import EstimateConfig, WorldConfig
 from forestsim.sim.forest import generate_forest
 from forestsim.sim.raycast import cast_brute
 from forestsim.sitl.px4 import VirtualPX4
@@ -124,8 +124,12 @@ class ForestPX4(VirtualPX4):
 def make_vehicle(o: SitlOptions, port: int):
     """The world's vehicle: the virtual PX4, or PX4 SITL itself (``o.px4 == "real"``)."""
     if o.px4 == "virtual":
-        return ForestPX4(port, script=o.script, params=o.params, tau_s=o.tau_s,
-                         yaw_deg=o.start_heading_deg)
+        from forestsim.sitl.px4.model import PX4_SIH_RESPONSE
+
+        response = PX4_SIH_RESPONSE if o.response == "sih" else {"tau_s": o.tau_s}
+        return ForestPX4(port, script=o.script, params=o.params, yaw_deg=o.start_heading_deg,
+                         estimate=o.estimate, estimate_seed=1000003 * o.seed + o.episode,
+                         **response)
     from forestsim.sitl.real_px4 import RealPX4
 
     return RealPX4(port, px4_dir=o.px4_dir, params={"MIS_TAKEOFF_ALT": o.takeoff_alt_m, **o.params},
@@ -157,6 +161,11 @@ class SitlOptions:
     px4: str = "virtual"  # "virtual": forestsim.sitl.px4; "real": PX4 SITL (SIH) as a child
     px4_dir: str | None = None  # the real PX4's build directory (default: $PX4_SITL_DIR)
     ekf2: str = "matched"  # real PX4: "matched" EKF2 inertial noise to SIH's, or "stock"
+    # virtual PX4: "plain" = a tau_s lag; "sih" = PX4 SITL SIH's fitted response (PX4_SIH_RESPONSE)
+    response: str = "plain"
+    # virtual PX4: its estimate errors, flown as PX4 flies them (None: it knows the truth);
+    # e.g. forestsim.sim.config.px4_estimate(matched=True), fitted to PX4 SITL
+    estimate: EstimateConfig | None = None
 
     def __post_init__(self) -> None:
         if self.personality not in PERSONALITIES:
@@ -170,6 +179,11 @@ class SitlOptions:
             raise ValueError(f"px4 must be 'virtual' or 'real', not {self.px4!r}")
         if self.ekf2 not in ("matched", "stock"):
             raise ValueError(f"ekf2 must be 'matched' or 'stock', not {self.ekf2!r}")
+        if self.response not in ("plain", "sih"):
+            raise ValueError(f"response must be 'plain' or 'sih', not {self.response!r}")
+        if self.px4 == "real" and (self.estimate is not None or self.response != "plain"):
+            raise ValueError("response and estimate are the virtual PX4's; the real one has "
+                             "its own")
 
 
 class SitlWorld:

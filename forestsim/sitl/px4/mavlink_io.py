@@ -256,26 +256,27 @@ class MavlinkIO:
             )
         if name == "LOCAL_POSITION_NED":
             return mavlink.MAVLink_local_position_ned_message(
-                ms, self.n, self.e, self.d, self.vn, self.ve, self.vd
+                ms, self.n, self.e, self.d, self.est_vn, self.est_ve, self.vd
             )
         if name == "ATTITUDE":
-            return mavlink.MAVLink_attitude_message(ms, 0.0, 0.0, self.yaw, 0.0, 0.0, self.yaw_rate)
+            return mavlink.MAVLink_attitude_message(ms, 0.0, 0.0, self.est_yaw, 0.0, 0.0,
+                                                    self.yaw_rate)
         if name == "ATTITUDE_QUATERNION":
-            h = self.yaw / 2.0
+            h = self.est_yaw / 2.0
             return mavlink.MAVLink_attitude_quaternion_message(
                 ms, math.cos(h), 0.0, 0.0, math.sin(h), 0.0, 0.0, self.yaw_rate
             )
         if name == "GLOBAL_POSITION_INT":
             lat, lon, alt = self._latlon()
-            hdg = int(math.degrees(self.yaw) % 360.0 * 100)
+            hdg = int(math.degrees(self.est_yaw) % 360.0 * 100)
             return mavlink.MAVLink_global_position_int_message(
                 ms,
                 lat,
                 lon,
                 alt,
                 int(-self.d * 1000),
-                int(self.vn * 100),
-                int(self.ve * 100),
+                int(self.est_vn * 100),
+                int(self.est_ve * 100),
                 int(self.vd * 100),
                 hdg,
             )
@@ -289,7 +290,7 @@ class MavlinkIO:
                 alt,
                 80,
                 120,
-                int(math.hypot(self.vn, self.ve) * 100),
+                int(math.hypot(self.est_vn, self.est_ve) * 100),
                 0,
                 14,
             )

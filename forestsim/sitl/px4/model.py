@@ -10,6 +10,8 @@ from collections.abc import Iterable
 from pymavlink.dialects.v20 import common as mavlink
 
 from flightd.control import lag_alpha
+from forestsim.sim.config import EstimateConfig
+from forestsim.sitl.px4.estimate import FlownEstimate
 from forestsim.sitl.px4.mavlink_io import MavlinkIO
 from forestsim.sitl.px4.protocol import (
     _AUTO_MODES,
@@ -94,6 +96,8 @@ class Px4Model(MavlinkIO):
         home: tuple[float, float, float] = (47.397742, 8.545594, 488.0),
         heartbeat_on_change: bool = True,
         max_log: int = 200_000,
+        estimate: EstimateConfig | None = None,
+        estimate_seed: int = 0,
     ) -> None:
         self.params = dict(DEFAULT_PARAMS)
         for k, v in (params or {}).items():
@@ -128,6 +132,11 @@ class Px4Model(MavlinkIO):
         self.n, self.e, self.d = (float(x) for x in ned)
         self.vn = self.ve = self.vd = 0.0
         self.yaw = math.radians(yaw_deg)
+        # PX4's estimate where it differs from the truth (None: exact); telemetry reports it,
+        # body setpoints are turned with its heading and the velocity loop flies it
+        self.estimate = (FlownEstimate(estimate, estimate_seed)
+                         if estimate is not None and estimate.enabled else None)
+        self.est_vn = self.est_ve = 0.0
         self.yaw_rate = 0.0
         self.armed = False
         self.mode = "HOLD"
@@ -173,6 +182,12 @@ class Px4Model(MavlinkIO):
     @property
     def in_air(self) -> bool:
         return self.d < -0.05
+
+    @property
+    def est_yaw(self) -> float:
+        """PX4's estimated heading (radians clockwise from north): the truth less the
+        estimate's counter-clockwise heading error."""
+        return self.yaw if self.estimate is None else _wrap_pi(self.yaw - self.estimate.heading_err)
 
     def landed_state(self) -> int:
         if not self.in_air:
@@ -323,21 +338,21 @@ class Px4Model(MavlinkIO):
         vn = ve = vd = 0.0
         if not sp.type_mask & _TYPE_VEL:
             if sp.frame in _BODY_FRAMES:
-                c, s = math.cos(self.yaw), math.sin(self.yaw)
+                c, s = math.cos(self.est_yaw), math.sin(self.est_yaw)
                 vn, ve, vd = sp.vx * c - sp.vy * s, sp.vx * s + sp.vy * c, sp.vz
             else:
                 vn, ve, vd = sp.vx, sp.vy, sp.vz
         elif not sp.type_mask & _TYPE_POS:
             tgt = (sp.x, sp.y, sp.z)
             if sp.frame in _BODY_FRAMES:
-                c, s = math.cos(self.yaw), math.sin(self.yaw)
+                c, s = math.cos(self.est_yaw), math.sin(self.est_yaw)
                 tgt = (self.n + sp.x * c - sp.y * s, self.e + sp.x * s + sp.y * c, self.d + sp.z)
             vn, ve, vd = self._hold_velocity(tgt, lim=5.0)
         yaw_rate = 0.0
         if not sp.type_mask & _TYPE_YAW_RATE:
             yaw_rate = sp.yaw_rate
         elif not sp.type_mask & _TYPE_YAW:
-            yaw_rate = _clip(2.0 * _wrap_pi(sp.yaw - self.yaw), math.radians(90))
+            yaw_rate = _clip(2.0 * _wrap_pi(sp.yaw - self.est_yaw), math.radians(90))
         return vn, ve, vd, yaw_rate
 
     def _target(self) -> tuple[float, float, float, float]:
@@ -362,7 +377,7 @@ class Px4Model(MavlinkIO):
             return 0.0, 0.0, p["MPC_LAND_SPEED"], 0.0
         if mode in _MANUAL_MODES:
             if self.t < self.sticks_until:  # pitch stick forward: 2 m/s along the heading
-                return 2.0 * math.cos(self.yaw), 2.0 * math.sin(self.yaw), 0.0, 0.0
+                return 2.0 * math.cos(self.est_yaw), 2.0 * math.sin(self.est_yaw), 0.0, 0.0
             return 0.0, 0.0, 0.0, 0.0
         return (*self._hold_velocity(self.hold_point), 0.0)  # HOLD and other auto modes
 
@@ -396,6 +411,10 @@ class Px4Model(MavlinkIO):
             self._targets.clear()  # the response starts afresh
         vn_t, ve_t, vd_t, yr_t = self._delayed(now, self._target())
         vn_t, ve_t = _clip_xy(vn_t, ve_t, p["MPC_XY_VEL_MAX"])
+        est = self.estimate
+        if est is not None and est.cfg.flown:  # the loop drives the estimate to the target
+            en, ee = est.velocity_error_ned(self.est_yaw)
+            vn_t, ve_t = vn_t - en, ve_t - ee
         vd_t = max(-p["MPC_Z_VEL_MAX_UP"], min(p["MPC_Z_VEL_MAX_DN"], vd_t))
         a = lag_alpha(dt, self.tau_s)
         self._horizontal(vn_t, ve_t, a, dt)
@@ -405,6 +424,11 @@ class Px4Model(MavlinkIO):
         self.e += self.ve * dt
         self.d += self.vd * dt
         self.yaw = _wrap_pi(self.yaw + self.yaw_rate * dt)
+        self.est_vn, self.est_ve = self.vn, self.ve
+        if est is not None:
+            est.step(dt)
+            en, ee = est.velocity_error_ned(self.est_yaw)
+            self.est_vn, self.est_ve = self.vn + en, self.ve + ee
         if self.d >= 0.0:  # the ground
             self.d = 0.0
             self.vd = min(self.vd, 0.0)
