@@ -31,7 +31,7 @@ def _fly_forward(m: Px4Model, speed: float, seconds: float) -> list[tuple[float,
     while t < 20.0 and m.mode != "HOLD":
         t += 0.02
         m.step(t)
-    for k in range(100):
+    for _ in range(100):
         t += 0.02
         m.handle(_sp(0.0), t)
         m.step(t)
