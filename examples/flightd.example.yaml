@@ -42,7 +42,7 @@ vehicle:
   target_altitude_m: 2.0      # local altitude held while the policy flies
   altitude_gain_per_s: 1.0    # vertical speed = gain × altitude error
   max_speed_m_s: 1.0          # horizontal speed limit on every command
-  max_acc_m_s2: 0.6           # horizontal acceleration limit on every command
+  max_acc_m_s2: null          # horizontal acceleration limit on every command (null: the policy's)
   max_vertical_speed_m_s: 0.5
   health_timeout_s: 30.0      # how long to wait for PX4 health at start-up
   link_timeout_s: 1.0         # no vehicle state for longer than this = link lost

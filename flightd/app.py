@@ -89,6 +89,10 @@ class Pipeline:
 
     def __init__(self, cfg: Config, policy: Policy | None,
                  supervisor: Supervisor | None = None) -> None:
+        if policy is not None and cfg.vehicle.max_acc_m_s2 is None:
+            # the command's acceleration limit the policy was trained with
+            cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(
+                cfg.vehicle, max_acc_m_s2=policy.contract.max_acc_m_s2))
         self.cfg = cfg
         # the policy's own perception steps (its contract was checked against the config)
         self.pcfg = (policy.contract.perception(cfg.perception_config()) if policy is not None
@@ -271,6 +275,7 @@ class Daemon:
             max_speed_m_s=cfg.vehicle.max_speed_m_s, max_acc_m_s2=cfg.vehicle.max_acc_m_s2,
             scan_rate_hz=cfg.lidar.scan_rate_hz)
         self.pipeline = Pipeline(cfg, self.policy)
+        self.cfg = cfg = self.pipeline.cfg  # with the policy's acceleration limit
         if opts.dry_run:
             detect_format(opts.replay or SAMPLE_RECORDING)  # a bad path fails here, clearly
         self.stats = self.pipeline.stats

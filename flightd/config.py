@@ -117,6 +117,10 @@ class PolicySection:
         return Path(self.path).expanduser() if self.path else SHIPPED_POLICY
 
 
+#: The command's acceleration limit where no policy says one (bridge mode): the paper's vehicle.
+DEFAULT_MAX_ACC_M_S2 = 0.6
+
+
 @dataclass(frozen=True)
 class VehicleConfig:
     """The MAVLink link and how the daemon may move the vehicle."""
@@ -128,10 +132,17 @@ class VehicleConfig:
     target_altitude_m: float = 2.0  # local altitude held while the policy flies
     altitude_gain_per_s: float = 1.0  # vertical speed = gain × altitude error
     max_speed_m_s: float = 1.0  # horizontal speed limit on every command
-    max_acc_m_s2: float = 0.6  # horizontal acceleration limit on every command
+    # horizontal acceleration limit on every command; None = the policy's (its contract's
+    # max_acc_m_s2), without a policy (bridge mode) DEFAULT_MAX_ACC_M_S2
+    max_acc_m_s2: float | None = None
     max_vertical_speed_m_s: float = 0.5
     health_timeout_s: float = 30.0  # wait this long for PX4 health at start-up
     link_timeout_s: float = 1.0  # no vehicle state for longer = link lost
+
+    @property
+    def acc_limit_m_s2(self) -> float:
+        """The acceleration limit in force: the configured one, else the default."""
+        return DEFAULT_MAX_ACC_M_S2 if self.max_acc_m_s2 is None else self.max_acc_m_s2
 
     def __post_init__(self) -> None:
         _check(self.url.startswith(URL_SCHEMES), "url",
@@ -143,8 +154,8 @@ class VehicleConfig:
                f"must be in (0, 5] 1/s, got {self.altitude_gain_per_s}")
         _check(0.0 < self.max_speed_m_s <= 15.0, "max_speed_m_s",
                f"must be in (0, 15] m/s, got {self.max_speed_m_s}")
-        _check(0.0 < self.max_acc_m_s2 <= 10.0, "max_acc_m_s2",
-               f"must be in (0, 10] m/s², got {self.max_acc_m_s2}")
+        _check(self.max_acc_m_s2 is None or 0.0 < self.max_acc_m_s2 <= 10.0, "max_acc_m_s2",
+               f"must be in (0, 10] m/s² or null (the policy's), got {self.max_acc_m_s2}")
         _check(0.0 < self.max_vertical_speed_m_s <= 5.0, "max_vertical_speed_m_s",
                f"must be in (0, 5] m/s, got {self.max_vertical_speed_m_s}")
         _check(self.health_timeout_s > 0, "health_timeout_s", "must be > 0")

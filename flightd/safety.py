@@ -614,7 +614,7 @@ class Supervisor:
         vc = self.cfg.vehicle
         want = limit_speed(s.desired[0], s.desired[1], vc.max_speed_m_s)
         dt = 0.0 if s.last_cmd_t is None else min(0.5, max(0.0, t - s.last_cmd_t))
-        s.cmd = limit_acceleration(want, s.cmd, dt, vc.max_acc_m_s2)
+        s.cmd = limit_acceleration(want, s.cmd, dt, vc.acc_limit_m_s2)
         s.last_cmd_t = t
         up = altitude_hold_up(-s.vehicle.down_m, vc.target_altitude_m, vc.altitude_gain_per_s,
                               vc.max_vertical_speed_m_s)

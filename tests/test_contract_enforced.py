@@ -116,3 +116,23 @@ def test_the_daemon_refuses_in_one_line_with_exit_2(tmp_path: Path, how: str,
 def test_a_fitting_policy_written_on_the_fly_flies(tmp_path: Path) -> None:
     r = _flightd("--policy", str(_write(tmp_path / "p.onnx", PolicyContract())), "--json")
     assert r.returncode == 0, r.stderr
+
+
+def test_the_acceleration_limit_is_the_policys_unless_the_config_names_one(tmp_path: Path):
+    """``vehicle.max_acc_m_s2: null`` (the default): the supervisor ramps commands at the
+    policy's trained limit; a config that names the same value is accepted, another refused."""
+    from flightd.app import Pipeline
+    from flightd.config import DEFAULT_MAX_ACC_M_S2, defaults
+    from flightd.policy import Policy
+
+    c = dataclasses.replace(PolicyContract(), max_acc_m_s2=1.5)
+    path = _write(tmp_path / "p.onnx", c)
+    cfg = defaults()
+    assert cfg.vehicle.max_acc_m_s2 is None
+    assert cfg.vehicle.acc_limit_m_s2 == DEFAULT_MAX_ACC_M_S2  # no policy: bridge mode
+    pol = Policy(path, cfg.perception_config(), max_acc_m_s2=cfg.vehicle.max_acc_m_s2)
+    p = Pipeline(cfg, pol)
+    assert p.cfg.vehicle.max_acc_m_s2 == 1.5 and p.supervisor.cfg.vehicle.acc_limit_m_s2 == 1.5
+    assert _flightd("--policy", str(path), "--set", "vehicle.max_acc_m_s2=1.5").returncode == 0
+    r = _flightd("--policy", str(path), "--set", "vehicle.max_acc_m_s2=0.6")
+    assert r.returncode == 2 and "max_acc_m_s2: policy was trained with max_acc 1.5" in r.stderr

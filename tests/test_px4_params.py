@@ -213,9 +213,18 @@ def test_px4_velocity_limits_admit_what_flightd_commands(field):
     assert value(field, "MPC_XY_VEL_MAX") >= v.max_speed_m_s
     assert value(field, "MPC_Z_VEL_MAX_UP") >= v.max_vertical_speed_m_s
     assert value(field, "MPC_Z_VEL_MAX_DN") >= v.max_vertical_speed_m_s
-    # PX4's braking in Hold/Position after a hand-back is no softer than flightd's own ramp
-    assert value(field, "MPC_ACC_HOR") >= v.max_acc_m_s2
-    assert value(field, "MPC_ACC_HOR_MAX") >= v.max_acc_m_s2
+    # PX4's braking in Hold/Position after a hand-back is no softer than flightd's own ramp:
+    # the shipped policy's limit (the default takes it), or the limit without a policy
+    import onnx
+
+    from flightd.config import SHIPPED_POLICY
+    from flightd.contract import PolicyContract
+
+    meta = {p.key: p.value for p in onnx.load(str(SHIPPED_POLICY)).metadata_props}
+    acc = max(PolicyContract.from_metadata(meta).max_acc_m_s2, v.acc_limit_m_s2)
+    assert v.max_acc_m_s2 is None
+    assert value(field, "MPC_ACC_HOR") >= acc
+    assert value(field, "MPC_ACC_HOR_MAX") >= acc
     # the horizontal cap is PX4's: the manual and auto speeds must not exceed it, and the
     # "all limits at once" overrides must stay off (negative) or they rewrite the others
     assert value(field, "MPC_VEL_MANUAL") <= value(field, "MPC_XY_VEL_MAX")

@@ -13,10 +13,10 @@ pilot takes off, and once it hovers in HOLD flightd's own adapter
 OFFBOARD. Then each experiment: a desired body velocity along ``forward`` or ``left``, a
 ``step`` or a ``ramp`` (``--ramp-acc``) to each of ``--magnitudes``, held ``--hold`` s, back
 to 0 — through flightd's own limiter (``flightd.control.limit_speed`` at ``--max-speed``,
-``limit_acceleration`` at ``--max-acc``, default the daemon's ``vehicle.max_acc_m_s2``, at
-``--rate`` Hz as ``flightd.safety`` applies it once per LiDAR revolution) — and ``raw`` steps
-without the acceleration limit (the only input that could show one of PX4's own). Altitude is
-held as the daemon holds it.
+``limit_acceleration`` at ``--max-acc``, default the daemon's limit without a policy,
+``DEFAULT_MAX_ACC_M_S2``, at ``--rate`` Hz as ``flightd.safety`` applies it once per LiDAR
+revolution) — and ``raw`` steps without the acceleration limit (the only input that could
+show one of PX4's own). Altitude is held as the daemon holds it.
 
 ``traces.csv`` (time from the run's start): the commands as sent, the setpoints as the
 vehicle received them, the true body velocity (for the real PX4 SIH's state from
@@ -186,7 +186,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--raw-magnitudes", type=lambda t: _speeds(t) if t.strip() else [],
                     default=[1.5], help="raw steps (no acceleration limit); '' for none")
     ap.add_argument("--max-speed", type=_positive, default=1.5)
-    ap.add_argument("--max-acc", type=_positive, default=VehicleConfig().max_acc_m_s2)
+    ap.add_argument("--max-acc", type=_positive, default=VehicleConfig().acc_limit_m_s2)
     ap.add_argument("--ramp-acc", type=_positive, default=None,
                     help="slope of the ramps, m/s² (default: half of --max-acc)")
     ap.add_argument("--rate", type=_positive, default=10.0, help="command updates, Hz")
