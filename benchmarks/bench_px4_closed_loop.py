@@ -12,7 +12,9 @@ For each forest ``k`` of ``--seed`` (the forests ``forestsim evaluate --seed`` f
 * **fitted** — the virtual PX4 fitted to PX4 SITL: SIH's velocity response
   (``PX4_SIH_RESPONSE``, ``tools/fit_px4_response.py``) and PX4's estimate errors flown
   (``px4_matched``, ``tools/fit_px4_estimate.py``);
-* **sim** — ``forestsim.evaluate`` of the same ONNX file on the same forests and goal.
+* **sim** — ``forestsim.evaluate`` of the same ONNX file on the same forests and goal, in the
+  policy's own world and on the vehicle fitted to PX4 SITL with PX4's estimate errors flown
+  (``forestsim.modelcard.PX4_FITTED``, the "fitted sim" column).
 
 Each flight is appended to ``OUT/<vehicle>.jsonl`` as it ends, so an interrupted run keeps
 what it flew and ``--resume`` continues it; ``--report OUT`` prints the table from the files.
@@ -43,10 +45,10 @@ import numpy as np
 VEHICLES = ("real", "stock", "virtual", "fitted")
 
 
-def _world(policy: str, goal: float, max_time: float):
+def _world(policy: str, goal: float, max_time: float, items: list[str] | None = None):
     from forestsim.runs import world_for
 
-    w = world_for(policy, [], False)
+    w = world_for(policy, items or [], False)
     return replace(w, task=replace(w.task, goal_x_m=goal, max_time_s=max_time))
 
 
@@ -80,6 +82,7 @@ def fly_one(vehicle: str, k: int, a: argparse.Namespace, world) -> dict:
 
 def report(out: Path, a: argparse.Namespace) -> int:
     from forestsim.evaluate import evaluate, wilson
+    from forestsim.modelcard import PX4_FITTED
     from forestsim.runs import load_policy
 
     rows = {}
@@ -91,22 +94,29 @@ def report(out: Path, a: argparse.Namespace) -> int:
         print(f"bench: no results in {out}", file=sys.stderr)
         return 2
     n = max(max(r["episode"] for r in fl) + 1 for fl in rows.values())
-    sim = evaluate(load_policy(a.policy), _world(a.policy, a.goal, a.max_time), episodes=n,
-                   seed=a.seed, batch=min(n, 50), per_episode=True)
+    act = load_policy(a.policy)
+    sim = evaluate(act, _world(a.policy, a.goal, a.max_time), episodes=n, seed=a.seed,
+                   batch=min(n, 50), per_episode=True)
     sim_ok = {i: o == "success" for i, o in enumerate(sim["outcomes"])}
+    # the simulator's vehicle fitted to PX4 SITL, PX4's estimate errors flown
+    fit = evaluate(act, _world(a.policy, a.goal, a.max_time, PX4_FITTED), episodes=n,
+                   seed=a.seed, batch=min(n, 50), per_episode=True)
+    fit_ok = {i: o == "success" for i, o in enumerate(fit["outcomes"])}
     print(f"policy {a.policy}, seed {a.seed}, goal {a.goal:g} m\n")
     print(f"{'vehicle':10}{'flights':>8}{'success':>9}{'rate':>8}{'95 % CI':>14}{'collision':>10}"
-          f"{'timeout':>8}{'other':>7}{'sim, same forests':>19}{'boot→OFFBOARD':>15}")
+          f"{'timeout':>8}{'other':>7}{'sim, same forests':>19}{'fitted sim':>12}"
+          f"{'boot→OFFBOARD':>15}")
     for v, fl in rows.items():
         ok = sum(r["outcome"] == "success" for r in fl)
         col = sum(r["outcome"] == "collision" for r in fl)
         tmo = sum(r["outcome"] == "timeout" for r in fl)
         lo, hi = wilson(ok, len(fl))
         s_ok = sum(sim_ok[r["episode"]] for r in fl)
+        f_ok = sum(fit_ok[r["episode"]] for r in fl)
         boot = [r["boot_to_offboard_s"] for r in fl if r.get("boot_to_offboard_s")]
         print(f"{v:10}{len(fl):>8}{ok:>9}{100 * ok / len(fl):>7.1f}%"
               f"{f'{100 * lo:.0f}–{100 * hi:.0f} %':>14}{col:>10}{tmo:>8}"
-              f"{len(fl) - ok - col - tmo:>7}{f'{s_ok}/{len(fl)}':>19}"
+              f"{len(fl) - ok - col - tmo:>7}{f'{s_ok}/{len(fl)}':>19}{f'{f_ok}/{len(fl)}':>12}"
               f"{f'{np.median(boot):.1f} s' if boot else '-':>15}")
     for v, fl in rows.items():
         lat = [x for r in fl for x in r["latency_ms"]]

@@ -39,8 +39,11 @@ def test_model_card_carries_a_measured_table(policy):
     assert "<!-- eval:begin -->" in text and "<!-- eval:end -->" in text
     table = text.split("<!-- eval:begin -->")[1].split("<!-- eval:end -->")[0]
     assert "| 1000 |" in table and "success @30 m" in table
-    n = len(modelcard.CONDITIONS)  # the policy's worlds, each with both reference pilots
-    assert table.count("| shield only:") == n and table.count("| forward only:") == n
+    # the policy's worlds, each with both reference pilots (cards written before the PX4
+    # fitted world was added have the four others)
+    n = table.count("| shield only:")
+    assert n in (len(modelcard.CONDITIONS) - 1, len(modelcard.CONDITIONS))
+    assert table.count("| forward only:") == n
     assert "`--preset field`" in table
     assert f"{policy.stem} adds over shield-only: " in table and "not measured here" in table
 
@@ -64,7 +67,8 @@ def test_the_card_writer_puts_the_reference_pilots_beside_the_policy(tmp_path, c
     table = text.split(modelcard.BEGIN)[1].split(modelcard.END)[0]
     assert "--episodes 6 --seed 5" in table and "| 6 |" in table
     n = len(modelcard.CONDITIONS)
-    assert n == 4 and any(c[4] == "field" for c in modelcard.CONDITIONS)
+    assert n == 5 and any(c[4] == "field" for c in modelcard.CONDITIONS)
+    assert any("estimate.preset=px4_matched" in c[3] for c in modelcard.CONDITIONS)
     assert [r.get("pilot") for r in rows] == [None] * n + ["shield"] * n + ["forward"] * n
     for r in rows[n:]:  # the same worlds as the policy's rows
         line = next(ln for ln in table.splitlines()
