@@ -5,6 +5,7 @@ what the policy computes, and replays as a recording."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import io
 import json
@@ -88,9 +89,12 @@ def test_policy_output_is_what_the_policy_computes_from_the_recorded_observation
                     -1, 1)
         x = np.concatenate([np.asarray(o["obs"], np.float32), v.astype(np.float32)])[None]
         raw = sess.run([c.action_output], {c.obs_input: x})[0].reshape(-1)[:2]
-        np.testing.assert_allclose(m.data["raw"], raw, atol=1e-5)
-        want = np.clip(raw.astype(np.float64), c.action_low, c.action_high) * c.action_scale_m_s
-        np.testing.assert_allclose([m.data["forward"], m.data["left"]], want, atol=1e-5)
+        # another session's float32 rounding, amplified up to 50× where the shield's square
+        # root meets its standoff: 1e-4, not the 1e-6 of the networks alone
+        np.testing.assert_allclose(m.data["raw"], raw, atol=1e-4)
+        want = np.clip(np.asarray(m.data["raw"], np.float64), c.action_low, c.action_high) \
+            * c.action_scale_m_s
+        np.testing.assert_allclose([m.data["forward"], m.data["left"]], want, atol=1e-6)
 
 
 def test_metadata_has_the_policy_hash_and_the_config(flight) -> None:
@@ -101,6 +105,10 @@ def test_metadata_has_the_policy_hash_and_the_config(flight) -> None:
     assert pol["flightd.n_beams"] == "360"  # the contract, as the ONNX metadata map has it
     yaml_text = log.metadata[flightlog.META_CONFIG]["yaml"]
     cfg = load_config(None, overrides={"recorder.flush_s": "0.05"})
+    # the config as flown: the acceleration limit left to the policy is the policy's
+    assert cfg.vehicle.max_acc_m_s2 is None
+    acc = float(pol["flightd.max_acc_m_s2"])
+    cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle, max_acc_m_s2=acc))
     assert yaml_text == config_yaml(cfg) and parse_config(yaml_text) == cfg
 
 
