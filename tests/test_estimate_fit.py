@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from flightd.frames import ned_velocity_to_body_flu
 from forestsim.sim.config import EstimateConfig
-from forestsim.sitl.estimate_fit import command_frame, correlation_time, error_stats, fit_estimate
+from forestsim.sitl.estimate_fit import correlation_time, error_stats, fit_estimate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -44,9 +45,9 @@ def synthetic_flights(n_flights=24, seconds=40.0, dt=0.02, sf=0.06, sl=0.14, tau
     return out
 
 
-def test_command_frame_turns_north_east_into_forward_left():
+def test_the_error_is_turned_into_the_command_frame_as_flightd_turns_velocity():
     # heading east (90° clockwise from north): north is to the left, east is forward
-    f, le = command_frame(np.array([1.0, 0.0]), np.array([0.0, 1.0]), np.array([90.0, 90.0]))
+    f, le = zip(*(ned_velocity_to_body_flu(dn, de, 90.0) for dn, de in ((1.0, 0.0), (0.0, 1.0))))
     assert np.allclose(f, [0.0, 1.0]) and np.allclose(le, [1.0, 0.0])
 
 

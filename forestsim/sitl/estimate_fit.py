@@ -3,7 +3,8 @@ fitted to it (:class:`forestsim.sim.config.EstimateConfig`).
 
 The error is what the policy cannot see and PX4 flies (its velocity controller drives the
 *estimate* to the setpoint): estimate − truth, in the command frame (PX4's estimated heading:
-forward, left), sampled while PX4 is in OFFBOARD. One flight gives :func:`error_stats`; several
+forward, left, as :func:`flightd.frames.ned_velocity_to_body_flu` turns it), sampled while
+PX4 is in OFFBOARD. One flight gives :func:`error_stats`; several
 give :func:`fit_estimate`, the simulator's first-order Gauss–Markov model: a per-axis
 stationary std (forward, and left as a multiple of it), one correlation time, a per-flight
 constant bias and heading error. Pure functions, no I/O: the samples come in as arrays.
@@ -21,16 +22,6 @@ from forestsim.sim.config import EstimateConfig
 #: The delay of the velocity input is not fitted here (it needs the daemon's stamps); this
 #: is PX4's telemetry age as measured at the vehicle.
 VELOCITY_DELAY_S = 0.04
-
-
-def command_frame(dn: np.ndarray, de: np.ndarray, yaw_deg: np.ndarray) -> tuple[np.ndarray,
-                                                                                 np.ndarray]:
-    """A north/east vector turned into (forward, left) with heading ``yaw_deg`` (° clockwise
-    from north, PX4's convention)."""
-    y = np.radians(yaw_deg)
-    fwd = dn * np.cos(y) + de * np.sin(y)
-    right = -dn * np.sin(y) + de * np.cos(y)
-    return fwd, -right
 
 
 def correlation_time(t: np.ndarray, x: np.ndarray, max_lag_s: float = 6.0) -> float:
@@ -98,5 +89,4 @@ def fit_estimate(flights: Iterable[Mapping[str, float]], flown: bool = True) -> 
                           heading_error_std_deg=round(heading, 1), flown=flown)
 
 
-__all__ = ["VELOCITY_DELAY_S", "command_frame", "correlation_time", "error_stats",
-           "fit_estimate"]
+__all__ = ["VELOCITY_DELAY_S", "correlation_time", "error_stats", "fit_estimate"]

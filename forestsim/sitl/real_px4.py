@@ -49,6 +49,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from flightd.frames import ned_velocity_to_body_flu
 from forestsim.sitl.px4 import (
     MODES,
     ModeChange,
@@ -626,9 +627,8 @@ class RealPX4:
                 g = self._truth
                 if g is not None and self._mode == "OFFBOARD" and math.isfinite(yaw):
                     dyaw = (yaw - g.yaw_deg + 180.0) % 360.0 - 180.0
-                    c, sn = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
-                    dn, de = m.vx - g.vn, m.vy - g.ve
-                    self._est_err.append((now, dn * c + de * sn, dn * sn - de * c, dyaw))
+                    fwd, left = ned_velocity_to_body_flu(m.vx - g.vn, m.vy - g.ve, yaw)
+                    self._est_err.append((now, fwd, left, dyaw))
         elif ty == "ATTITUDE":
             with self._lock:
                 self._est = (*self._est[:6], math.degrees(m.yaw))

@@ -18,6 +18,7 @@ import math
 
 import numpy as np
 
+from flightd.frames import body_flu_to_ned_velocity
 from forestsim.sim.config import EstimateConfig
 
 
@@ -55,10 +56,8 @@ class FlownEstimate:
     def velocity_error_ned(self, est_yaw: float) -> tuple[float, float]:
         """The velocity error (estimate − truth) in north/east, the command frame's error
         turned with the estimated heading ``est_yaw`` (radians clockwise from north)."""
-        f = self.bias[0] + self.noise[0]
-        right = -(self.bias[1] + self.noise[1])
-        c, s = math.cos(est_yaw), math.sin(est_yaw)
-        return f * c - right * s, f * s + right * c
+        return body_flu_to_ned_velocity(self.bias[0] + self.noise[0],
+                                        self.bias[1] + self.noise[1], math.degrees(est_yaw))
 
 
 __all__ = ["FlownEstimate"]
