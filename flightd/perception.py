@@ -285,20 +285,31 @@ def close_gaps(ranges: np.ndarray, width_m: float, window_beams: int,
     return _close_rows(out, width_m, window_beams, range_max_m).reshape(r.shape)
 
 
+@lru_cache(maxsize=8)
+def beam_trig(n: int, K: int) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of beam ``k``'s angle ``k·2π/n`` for ``k < n + K`` (read-only): every
+    implementation of the gap closing takes the same numbers."""
+    th = np.arange(n + K) * (2.0 * np.pi / n)
+    cos, sin = np.cos(th), np.sin(th)
+    cos.flags.writeable = sin.flags.writeable = False
+    return cos, sin
+
+
 def _close_rows(r2: np.ndarray, width_m: float, window_beams: int,
                 range_max_m: float) -> np.ndarray:
-    """:func:`close_gaps` on ``(rows, n)``, in place, all pairs at once. Each return is paired
-    only up to the widest CCW offset at which a partner can be nearer than ``width_m`` —
-    ``4·r·r'·sin²(α/2) ≤ width²`` with ``r' ≥ r − width`` — so far returns, the most, cost a
-    few pairs each; a pair is kept only where a beam between reads beyond the line joining it
-    (a range-maximum table over the row), and only those fill their beams."""
+    """:func:`close_gaps` on ``(rows, n)``, in place, all pairs at once (the reference; the
+    simulator flies a compiled loop with the same answer, forestsim.sim.close_gaps). Each
+    return is paired only up to the widest CCW offset at which a partner can be nearer than
+    ``width_m`` — ``4·r·r'·sin²(α/2) ≤ width²`` with ``r' ≥ r − width`` — so far returns,
+    the most, cost a few pairs each; a pair is kept only where a beam between reads beyond
+    the line joining it (a range-maximum table over the row), and only those fill their
+    beams."""
     n = r2.shape[1]
     K = min(window_beams, n // 2 - 1)
     if K < 2 or width_m <= 0 or not r2.size:
         return r2
     dth = 2.0 * np.pi / n
-    th = np.arange(n + K) * dth
-    cos, sin = np.cos(th), np.sin(th)
+    cos, sin = beam_trig(n, K)
     L = n + K  # each row continued by its first K beams, so offsets never wrap
     ext = np.concatenate([r2, r2[:, :K]], axis=1)
     R = ext.reshape(-1)
@@ -380,9 +391,12 @@ def _normalise_inplace(x: np.ndarray, range_max_m: float, centred: bool = True) 
 
 
 def scan_to_ranges(
-    angle_cw_deg: np.ndarray, distance_m: np.ndarray, cfg: PerceptionConfig
+    angle_cw_deg: np.ndarray, distance_m: np.ndarray, cfg: PerceptionConfig,
+    close_rows=_close_rows,
 ) -> np.ndarray:
-    """Steps 1–5: raw revolution (sensor CW angles, metres, 0 = invalid) → beam ranges (m)."""
+    """Steps 1–5: raw revolution (sensor CW angles, metres, 0 = invalid) → beam ranges (m).
+    ``close_rows``: the gap closing's implementation (the simulator's is compiled, with the
+    same answer)."""
     dist = np.asarray(distance_m, dtype=np.float64)
     angle_body = np.asarray(
         lidar_cw_to_body_ccw_deg(angle_cw_deg, cfg.mount_yaw_deg, cfg.upside_down)
@@ -410,19 +424,20 @@ def scan_to_ranges(
     )
     _fill_rows(ranges, cfg.range_max_m, cfg.max_fill_gap_beams, always)
     if cfg.close_gaps_m:
-        _close_rows(ranges, cfg.close_gaps_m, cfg.close_gaps_window_beams, cfg.range_max_m)
+        close_rows(ranges, cfg.close_gaps_m, cfg.close_gaps_window_beams, cfg.range_max_m)
     ranges.clip(cfg.range_min_m, cfg.range_max_m, out=ranges)
     return ranges.reshape(*dist.shape[:-1], cfg.n_beams)
 
 
 def scan_to_observation(
-    angle_cw_deg: np.ndarray, distance_m: np.ndarray, cfg: PerceptionConfig
+    angle_cw_deg: np.ndarray, distance_m: np.ndarray, cfg: PerceptionConfig,
+    close_rows=_close_rows,
 ) -> np.ndarray:
     """The whole pipeline: raw revolution → float32 observation in [−1, 1]."""
     # scan_to_ranges returns a fresh array: normalise it in place
     return _normalise_inplace(
-        scan_to_ranges(angle_cw_deg, distance_m, cfg), cfg.range_max_m, centred=False
-    )
+        scan_to_ranges(angle_cw_deg, distance_m, cfg, close_rows), cfg.range_max_m,
+        centred=False)
 
 
 def valid_fraction(distance_m: np.ndarray) -> float:

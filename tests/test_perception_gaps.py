@@ -17,6 +17,7 @@ from flightd.perception import (
     PerceptionConfig,
     PerceptionError,
     close_gaps,
+    normalise,
     scan_to_ranges,
 )
 
@@ -188,3 +189,36 @@ def test_the_simulator_observes_through_the_worlds_gap_closing_and_exports_it() 
     assert WorldConfig.from_dict(w.to_dict()) == w
     with pytest.raises(PerceptionError, match="close_gaps_m"):
         WorldConfig.from_dict({"close_gaps_m": 5.0})
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.sampled_from([8, 36, 90, 360, 720]),
+       width=st.floats(0.05, 2.0), window=st.integers(0, 100), rows=st.integers(1, 5))
+def test_the_simulators_compiled_gap_closing_gives_the_references_bits(
+        seed: int, n: int, width: float, window: int, rows: int) -> None:
+    from flightd.perception import _close_rows
+    from forestsim.sim.close_gaps import close_rows
+
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(0.15, RMAX, (rows, n))
+    u = rng.random((rows, n))
+    r[u < 0.3] = RMAX  # open beams
+    r[u > 0.8] *= 0.1  # near returns: pairs up to the whole window
+    want = _close_rows(r.copy(), width, window, RMAX)
+    got = close_rows(r.copy(), width, window, RMAX)
+    np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def test_the_simulator_flies_the_compiled_gap_closing_with_the_daemons_answer() -> None:
+    from forestsim.sim.config import WorldConfig
+    from forestsim.sim.world import BatchWorld
+
+    w = BatchWorld(WorldConfig.from_dict({"close_gaps_m": 0.6}), 4)
+    w.reset_envs(range(4), range(4))
+    rev = w.last_rev
+    daemon = np.stack([scan_to_ranges(rev.angle_cw_deg[k], rev.distance_m[k], w.perception)
+                       for k in range(4)])
+    open_ = scan_to_ranges(rev.angle_cw_deg, rev.distance_m,
+                           dataclasses.replace(w.perception, close_gaps_m=0.0))
+    assert (daemon < open_).any()  # these forests have gaps it closes
+    np.testing.assert_array_equal(w.obs, normalise(daemon, w.perception.range_max_m))

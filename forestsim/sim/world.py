@@ -26,6 +26,7 @@ import numpy as np
 
 from flightd.perception import PerceptionConfig, scan_to_observation
 from forestsim.sim import kernel
+from forestsim.sim.close_gaps import close_rows
 from forestsim.sim.config import WorldConfig
 from forestsim.sim.forest import CHAIN_STEP, PAD_XY, GridSpec, generate_forest
 from forestsim.sim.kernel import (
@@ -342,7 +343,8 @@ class BatchWorld:
                          self._rev_quality[idx] if self.cfg.sensor.return_model else None)
         self.last_rev = rev
         self.last_rev_idx = idx
-        self.obs[idx] = scan_to_observation(rev.angle_cw_deg, rev.distance_m, self.perception)
+        self.obs[idx] = scan_to_observation(rev.angle_cw_deg, rev.distance_m, self.perception,
+                                            close_rows)
 
     @property
     def obs_size(self) -> int:
