@@ -65,6 +65,9 @@ class TrainConfig:
     log_std_schedule: list[float] | None = None
     target_kl: float | None = None  # stop an update's epochs early past this KL
     init_from: str | None = None  # another model's weights: a .zip, or an actor P.onnx#MEMBER
+    # > 0: pull the actor's mean action towards init_from's on every minibatch's states,
+    # this × mean squared distance added to PPO's loss (forestsim.learn.anchor); 0: off
+    anchor_coef: float = 0.0
     actor_freeze_steps: int = 0  # train only the critic this long, so it cannot wreck the actor
     use_sde: bool = False  # generalised state-dependent exploration (smooth, consistent noise)
     sde_sample_freq: int = -1  # resample the exploration matrix every n steps (-1: per rollout)
@@ -211,6 +214,12 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
             src = PPO.load(cfg.init_from, device="cpu")
             model.policy.load_state_dict(src.policy.state_dict())
         print(f"initialised from {cfg.init_from}", flush=True)
+    if cfg.anchor_coef:  # the anchor is init_from's actor, also when a run is resumed
+        if not cfg.init_from:
+            raise ValueError("anchor_coef needs init_from: the actor it anchors to")
+        from forestsim.learn.anchor import ActorAnchor, reference_actor
+
+        ActorAnchor(model.policy, reference_actor(model.policy, cfg.init_from), cfg.anchor_coef)
     actor_params = actor_parameters(model.policy)
     # the run folder is made once the model is built, so a bad setting leaves none behind
     (run / "checkpoints").mkdir(parents=True, exist_ok=True)
