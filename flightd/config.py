@@ -33,7 +33,7 @@ from flightd.telemetry import TelemetryConfig
 
 #: Where the shipped policy and sample recording live.
 DATA_DIR = Path(str(resources.files("flightd") / "data"))
-#: The policy flown by default; in the source tree a link to policies/forest_v4.onnx.
+#: The policy flown by default; in the source tree a link to policies/forest_v5.onnx.
 SHIPPED_POLICY = DATA_DIR / "policy.onnx"
 EXAMPLE_CONFIG = DATA_DIR / "flightd.example.yaml"
 

@@ -23,7 +23,7 @@ from forestsim.sim.world import BatchWorld
 
 ROOT = Path(__file__).resolve().parents[1]
 V2 = ROOT / "policies" / "forest_v2.onnx"
-SHIPPED = ROOT / "policies" / "forest_v4.onnx"  # the reference pilots' default reference
+SHIPPED = ROOT / "policies" / "forest_v5.onnx"  # the reference pilots' default reference
 PPO = ROOT / "policies" / "forest_ppo_v1.onnx"
 
 
@@ -44,15 +44,16 @@ def meta_of(path: Path) -> dict[str, str]:
 @pytest.mark.parametrize("name", ["forward", "shield"])
 def test_the_files_pass_flightds_contract_check(files, name):
     p = Policy(files[name], PerceptionConfig(), max_speed_m_s=1.0, scan_rate_hz=10.0,
-               max_acc_m_s2=0.6)
+               max_acc_m_s2=1.2)
     assert p.contract.obs_size == 362 and p.needs_velocity
     meta = meta_of(files[name])
     assert json.loads(meta["forestsim.baseline"]) == name
     assert json.loads(meta["forestsim.reference"]) == SHIPPED.name
     # the world it flies in is the shipped policy's, not the defaults: forest_v2's, seen
-    # through the shipped policy's gap closing
+    # through the shipped policy's gap closing, its commands ramped at 1.2 m/s²
+    v2 = world_for(str(V2))
     assert world_for(str(files[name])) == world_for(str(SHIPPED)) \
-        == replace(world_for(str(V2)), close_gaps_m=0.6)
+        == replace(v2, close_gaps_m=0.6, drone=replace(v2.drone, max_acc_m_s2=1.2))
 
 
 def test_forward_only_asks_for_full_speed_ahead_on_any_observation(files):

@@ -126,11 +126,11 @@ def test_placeholder_tool_writes_a_loadable_reflex_policy(tmp_path: Path) -> Non
 
 
 def test_the_shipped_policy_is_one_file_in_the_source_tree() -> None:
-    """flightd/data/policy.onnx links policies/forest_v4.onnx (the wheel copies its bytes)."""
+    """flightd/data/policy.onnx links policies/forest_v5.onnx (the wheel copies its bytes)."""
     repo = Path(__file__).resolve().parents[1]
     link = repo / "flightd" / "data" / "policy.onnx"
     assert link == SHIPPED_POLICY and link.is_symlink()
-    assert link.resolve() == (repo / "policies" / "forest_v4.onnx").resolve()
+    assert link.resolve() == (repo / "policies" / "forest_v5.onnx").resolve()
 
 
 def test_shipped_metadata_names_no_path() -> None:

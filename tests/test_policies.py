@@ -13,7 +13,7 @@ from forestsim import modelcard
 from forestsim.evaluate import evaluate
 from forestsim.runs import load_policy, world_for
 
-POLICY = Path(__file__).resolve().parents[1] / "policies" / "forest_v4.onnx"
+POLICY = Path(__file__).resolve().parents[1] / "policies" / "forest_v5.onnx"
 
 
 def test_the_daemon_ships_the_released_policy():
