@@ -22,7 +22,8 @@ validity mask and range clipping). Timing: best of ``--repeat`` rounds of a loop
 
 ``--close-gaps M`` also times step 5, the gap closing (``close_gaps``, off in the reference
 and by default), on the filled ranges of the same input, against the peer "rest": the whole
-``scan_to_observation`` without it, measured in the same rounds.
+``scan_to_observation`` without it, measured in the same rounds; then the simulator's compiled
+twin (``forestsim.sim.close_gaps``) against that numpy version.
 
 Run: ``python benchmarks/bench_perception.py [--rows 1 16 64] [--repeat 5] [--forestsim]
 [--close-gaps 0.6]``.
@@ -201,6 +202,18 @@ def main() -> int:
             print(f"{rows:>4}  {'close_gaps':<13}{t_gap:12.1f}{t_gap / rows:9.2f}"
                   f"{'rest':>12}{t_rest / rows:9.2f}{t_gap / t_rest:7.1f}x the rest "
                   f"({args.close_gaps} m, {k} beams)")
+            from forestsim.sim.close_gaps import close_rows  # the simulator's compiled twin
+
+            def compiled(r=ranges, k=k):
+                return close_rows(r.reshape(-1, r.shape[-1]).copy(), args.close_gaps, k,
+                                  cfg.range_max_m)
+
+            compiled()  # compiled (or loaded from numba's cache) before it is timed
+            t_jit, t_np = best_us([compiled, lambda r=ranges, k=k: close_gaps(
+                r, args.close_gaps, k, cfg.range_max_m)], args.repeat, args.round_ms)
+            print(f"{rows:>4}  {'  compiled':<13}{t_jit:12.1f}{t_jit / rows:9.2f}"
+                  f"{'numpy':>12}{t_np / rows:9.2f}{t_np / t_jit:7.1f}x faster than numpy "
+                  "(forestsim.sim.close_gaps, the same bits)")
     return 0
 
 
