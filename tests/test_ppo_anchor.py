@@ -64,3 +64,22 @@ def test_an_anchor_without_a_start_is_refused(tmp_path):
     with pytest.raises(ValueError, match="anchor_coef needs init_from"):
         train(cfg, tmp_path / "r")
     assert not (tmp_path / "r").exists()
+
+
+def test_the_shipped_fine_tune_flies_forest_v5s_world_on_the_px4_fitted_vehicle():
+    from dataclasses import replace
+
+    from forestsim.modelcard import PX4_FITTED
+    from forestsim.runs import world_for
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = TrainConfig.load(root / "forestsim" / "configs" / "finetune_px4.yaml")
+    assert cfg.anchor_coef > 0 and cfg.init_from is None  # the user names the student
+    got = cfg.world_config()
+    fitted = world_for(str(root / "policies" / "forest_v5.onnx"), PX4_FITTED)
+    # the same world but for what training adds: the shield in the loop, the critic's
+    # state, and the reward
+    assert got.shield is not None and got.critic_state
+    assert replace(got, shield=fitted.shield, critic_state=fitted.critic_state,
+                   task=fitted.task) == fitted
+    assert got.task.reward_collision == -300.0 and got.task.near_tree_m == 0.5
