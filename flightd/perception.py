@@ -285,6 +285,13 @@ def close_gaps(ranges: np.ndarray, width_m: float, window_beams: int,
     return _close_rows(out, width_m, window_beams, range_max_m).reshape(r.shape)
 
 
+def gap_window(r2: np.ndarray, width_m: float, window_beams: int) -> int:
+    """The widest CCW pair offset K that :func:`close_gaps` tests on rows ``r2`` (``(rows, n)``),
+    or 0 when nothing can close (offsets below 2 have no beam between them)."""
+    K = min(window_beams, r2.shape[1] // 2 - 1)
+    return K if K >= 2 and width_m > 0 and r2.size else 0
+
+
 @lru_cache(maxsize=8)
 def beam_trig(n: int, K: int) -> tuple[np.ndarray, np.ndarray]:
     """cos and sin of beam ``k``'s angle ``k·2π/n`` for ``k < n + K`` (read-only): every
@@ -304,10 +311,10 @@ def _close_rows(r2: np.ndarray, width_m: float, window_beams: int,
     the most, cost a few pairs each; a pair is kept only where a beam between reads beyond
     the line joining it (a range-maximum table over the row), and only those fill their
     beams."""
-    n = r2.shape[1]
-    K = min(window_beams, n // 2 - 1)
-    if K < 2 or width_m <= 0 or not r2.size:
+    K = gap_window(r2, width_m, window_beams)
+    if not K:
         return r2
+    n = r2.shape[1]
     dth = 2.0 * np.pi / n
     cos, sin = beam_trig(n, K)
     L = n + K  # each row continued by its first K beams, so offsets never wrap

@@ -37,7 +37,7 @@ def reference_actor(policy: Any, spec: str) -> Any:
 
 class ActorAnchor:
     """Attach to an SB3 ActorCriticPolicy (once): its PPO updates are pulled towards
-    ``reference``'s actor. ``last`` holds the latest minibatch's anchor loss."""
+    ``reference``'s actor."""
 
     def __init__(self, policy: Any, reference: Any, coef: float) -> None:
         import torch
@@ -46,7 +46,6 @@ class ActorAnchor:
             raise ValueError(f"anchor_coef must be > 0, got {coef}")
         self.coef = float(coef)
         self.reference = reference
-        self.last: float | None = None
         self._obs: Any = None
         evaluate = policy.evaluate_actions
         step = policy.optimizer.step
@@ -59,7 +58,6 @@ class ActorAnchor:
             if self._obs is not None and torch.is_grad_enabled():
                 loss = self.loss(policy, self._obs)
                 loss.backward()
-                self.last = float(loss.detach())
                 self._obs = None
             return step(*a, **kw)
 

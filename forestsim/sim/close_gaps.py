@@ -3,10 +3,12 @@
 Why: the numpy version builds every (return, partner) pair and every filled beam as arrays
 — at the policy's 0.6 m over 45°, about a hundred thousand entries per 64 revolutions, which
 made gap closing most of a batch's cost. This loop walks the same pairs in place. Same
-answer, bit for bit: the angles, ``cos``/``sin`` and each return's partner limit are computed
-by the numpy code they come from, and the loop does the same floating-point operations in
-the same order (tests compare the two on random and simulated scans). The numpy version
-stays the reference and the daemon's; the simulator hands this one to
+answer, bit for bit: the window and the beams' ``cos``/``sin`` come from the numpy code
+(``gap_window``, ``beam_trig``), every pair and filled beam is computed with the same
+floating-point operations in the same order, and each return's partners are bounded without
+the reference's arcsine by a bound 1e-9 looser, whose extra pairs all fail the distance test
+(tests compare the two on random and simulated scans). The numpy version stays the reference
+and the daemon's; the simulator hands this one to
 :func:`flightd.perception.scan_to_observation` as its ``close_rows``.
 """
 
@@ -17,7 +19,7 @@ from functools import lru_cache
 import numba
 import numpy as np
 
-from flightd.perception import beam_trig
+from flightd.perception import beam_trig, gap_window
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -76,10 +78,10 @@ def _sin_half(n: int, K: int) -> np.ndarray:
 def close_rows(r2: np.ndarray, width_m: float, window_beams: int,
                range_max_m: float) -> np.ndarray:
     """:func:`flightd.perception._close_rows`, compiled: ``r2`` (rows, n) float64, in place."""
-    n = r2.shape[1]
-    K = min(window_beams, n // 2 - 1)
-    if K < 2 or width_m <= 0 or not r2.size:
+    K = gap_window(r2, width_m, window_beams)
+    if not K:
         return r2
+    n = r2.shape[1]
     cos, sin = beam_trig(n, K)
     _close_loop(r2, cos, sin, _sin_half(n, K), K, float(width_m), float(range_max_m))
     return r2
