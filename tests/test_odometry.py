@@ -1,0 +1,121 @@
+"""flightd.odometry: point-to-line ICP between two revolutions, and the velocity trim."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from flightd.odometry import OdometryConfig, VelocityTrim, register, scan_points
+
+TREES = np.array([[3.0, 1.0, 0.3], [2.0, -2.5, 0.2], [-3.0, 0.5, 0.4], [5.0, -1.0, 0.25],
+                  [-1.0, 3.0, 0.35], [0.5, -4.0, 0.3], [6.0, 3.5, 0.5], [-4.5, -3.0, 0.3]])
+
+
+def cast(x: float, y: float, yaw: float, trees: np.ndarray = TREES, n: int = 360,
+         noise: float = 0.0, rng: np.random.Generator | None = None):
+    """A revolution (CW angles, metres, 0 = no return) from pose (x, y, yaw) among circles."""
+    cw = np.arange(n) * (360.0 / n)
+    th = yaw - np.radians(cw)  # RPLIDAR angles are clockwise from its 0° (= forward here)
+    ux, uy = np.cos(th), np.sin(th)
+    best = np.full(n, np.inf)
+    for cx, cy, r in trees:
+        wx, wy = cx - x, cy - y
+        b = wx * ux + wy * uy
+        disc = b * b - (wx * wx + wy * wy - r * r)
+        t = b - np.sqrt(np.maximum(disc, 0.0))
+        best = np.where((disc >= 0) & (t > 0) & (t < best), t, best)
+    if noise:
+        best = best + rng.normal(0.0, noise, n)
+    return cw, np.where(np.isfinite(best), best, 0.0)
+
+
+def test_points_are_body_flu_in_scan_order() -> None:
+    cfg = OdometryConfig()
+    # a return at 90° clockwise is on the right: body y < 0
+    p = scan_points(np.array([90.0, 0.0, 200.0]), np.array([2.0, 1.0, 30.0]), cfg)
+    assert p.shape == (2, 2)  # the 30 m return is beyond max_range_m
+    np.testing.assert_allclose(p, [[1.0, 0.0], [0.0, -2.0]], atol=1e-12)
+
+
+@pytest.mark.parametrize("dx,dy,dyaw_deg", [(0.1, 0.0, 0.0), (0.08, -0.05, 0.0),
+                                            (-0.03, 0.12, 1.5), (0.0, 0.0, 0.0)])
+def test_register_recovers_the_motion(dx: float, dy: float, dyaw_deg: float) -> None:
+    cfg = OdometryConfig()
+    prev = scan_points(*cast(0.0, 0.0, 0.0), cfg)
+    cur = scan_points(*cast(dx, dy, math.radians(dyaw_deg)), cfg)
+    # started from a guess 3 cm off, as from a drifting estimate
+    reg = register(prev, cur, (dx + 0.03, dy - 0.03), cfg)
+    assert reg.ok
+    assert abs(reg.x - dx) < 0.004 and abs(reg.y - dy) < 0.004
+    assert abs(math.degrees(reg.yaw_rad) - dyaw_deg) < 0.1
+
+
+def test_register_refuses_a_scene_that_fixes_no_position() -> None:
+    cfg = OdometryConfig()
+    one = np.array([[2.0, 0.0, 0.3]])  # one thin trunk: too few points
+    reg = register(scan_points(*cast(0, 0, 0, one), cfg),
+                   scan_points(*cast(0.1, 0, 0, one), cfg), (0.1, 0.0), cfg)
+    assert not reg.ok
+    empty = np.zeros((0, 2))
+    assert not register(empty, empty, (0.0, 0.0), cfg).ok
+
+
+def _fly(bias, seconds, rng, trim=None, scene=TREES, noise=0.01, v=(1.0, 0.2), t0=0.0):
+    """Fly straight at ``v`` for ``seconds``, revolutions at 10 Hz; the autopilot reports
+    ``v + bias``. Returns the trim after each revolution."""
+    cfg = OdometryConfig()
+    trim = trim or VelocityTrim(cfg)
+    out = []
+    for k in range(int(round(seconds * 10))):
+        t = t0 + 0.1 * k
+        x, y = v[0] * t - 1.0, v[1] * t - 0.3
+        pts = scan_points(*cast(x, y, 0.0, scene, noise=noise, rng=rng), cfg)
+        out.append(trim.update(pts, t, (v[0] + bias[0], v[1] + bias[1])))
+    return trim, np.array(out)
+
+
+def test_trim_converges_to_the_estimate_error() -> None:
+    rng = np.random.default_rng(3)
+    trim, out = _fly((0.05, -0.15), 2.0, rng)
+    np.testing.assert_allclose(out[-1], (0.05, -0.15), atol=0.02)
+    assert trim.lidar_velocity is not None
+    np.testing.assert_allclose(trim.lidar_velocity, (1.0, 0.2), atol=0.05)
+
+
+def test_trim_without_estimate_error_stays_small() -> None:
+    rng = np.random.default_rng(4)
+    _, out = _fly((0.0, 0.0), 2.0, rng)
+    assert np.abs(out).max() < 0.02
+
+
+def test_trim_is_bounded_and_ignores_an_outlier() -> None:
+    rng = np.random.default_rng(5)
+    _, out = _fly((0.9, 0.0), 3.0, rng)  # an error beyond the outlier gate: never believed
+    assert np.abs(out).max() == 0.0
+    cfg = OdometryConfig(outlier_m_s=2.0, max_trim_m_s=0.25)
+    _, out = _fly((0.9, 0.0), 3.0, rng, trim=VelocityTrim(cfg))
+    assert math.hypot(*out[-1]) == pytest.approx(0.25)
+
+
+def test_trim_holds_then_fades_without_measurements() -> None:
+    rng = np.random.default_rng(6)
+    trim, out = _fly((0.0, -0.2), 2.0, rng)
+    held = tuple(out[-1])
+    nothing = np.zeros((0, 2))
+    assert trim.update(nothing, 2.5, (1.0, 0.0)) == held  # within hold_s
+    assert trim.update(nothing, 2.85, (1.0, 0.0)) == held  # the last measurement: 1.9 s
+    faded = trim.update(nothing, 1.9 + 1.0 + 0.5, (1.0, 0.0))  # halfway through fade_s
+    np.testing.assert_allclose(faded, np.array(held) * 0.5, atol=1e-9)
+    assert trim.update(nothing, 4.0, (1.0, 0.0)) == (0.0, 0.0)
+    # and the first revolution after the gap measures nothing (no recent previous one)
+    assert trim.lidar_velocity is None
+
+
+@pytest.mark.parametrize("field,value", [("max_range_m", 0.1), ("iterations", 0),
+                                         ("gate_m", (0.1, 0.3)), ("huber_m", 0.0),
+                                         ("min_pairs", 2), ("max_trim_m_s", -1.0)])
+def test_config_refuses_nonsense(field: str, value) -> None:
+    with pytest.raises(ValueError, match=field):
+        OdometryConfig(**{field: value})
