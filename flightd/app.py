@@ -52,6 +52,7 @@ from flightd.dryrun import SAMPLE_RECORDING, DryRunVehicle, VirtualClock, paced
 from flightd.frames import ned_velocity_to_body_flu
 from flightd.lograte import RepeatLimiter
 from flightd.obstacle import ObstacleDistance, revolution_to_obstacle_distance
+from flightd.odometry import VelocityTrim, scan_points
 from flightd.perception import PerceptionError, normalise, scan_to_ranges
 from flightd.policy import Policy, PolicyFailure
 from flightd.replay import Revolution, count_revolutions, detect_format, open_replay
@@ -108,6 +109,11 @@ class Pipeline:
         self.obs: np.ndarray | None = None
         self.body_velocity: tuple[float, float] | None = None
         self.action: tuple[float, float] | None = None  # the policy's velocity, where it gave one
+        # the LiDAR velocity trim (flightd.odometry): on the command, off the policy's velocity
+        od = cfg.odometry
+        self.trimmer = (VelocityTrim(od) if od.enabled and policy is not None
+                        and policy.needs_velocity else None)
+        self.trim: tuple[float, float] = (0.0, 0.0)
 
     def on_revolution(self, rev: Revolution, t: float) -> list[Decision]:
         sup = self.supervisor
@@ -129,15 +135,25 @@ class Pipeline:
             # no vehicle state has arrived yet (start-up): nothing to fly, and not a policy
             # failure — the supervisor hovers without a policy output
             return self._count(out)
+        tx = ty = 0.0
         if self.policy.needs_velocity:
-            self.body_velocity = self._body_velocity()
+            reported = self._body_velocity()
+            if self.trimmer is not None:
+                pc = self.pcfg
+                pts = scan_points(rev.angle_cw_deg, rev.distance_m, self.trimmer.cfg,
+                                  pc.mount_yaw_deg, pc.upside_down, pc.range_min_m)
+                self.trim = tx, ty = self.trimmer.update(pts, rev.t, reported)
+            self.body_velocity = (None if reported is None
+                                  else (reported[0] - tx, reported[1] - ty))
         try:
             self.action = forward, left = self.policy.act(obs, self.body_velocity)
         except PolicyFailure as e:
             self.stats.policy_failures += 1
             out.append(sup.handle(PolicyFailureEvent(t, str(e))))
         else:
-            out.append(sup.handle(PolicyOutput(t, forward, left)))
+            # the autopilot meets the setpoint with its estimate: ask for the policy's
+            # velocity plus what the estimate is off by, so the truth meets the policy's
+            out.append(sup.handle(PolicyOutput(t, forward + tx, left + ty)))
         return self._count(out)
 
     def _body_velocity(self) -> tuple[float, float] | None:

@@ -27,6 +27,7 @@ import yaml
 
 from flightd import overrides
 from flightd.obstacle import CollisionPreventionConfig
+from flightd.odometry import OdometryConfig
 from flightd.perception import PerceptionConfig
 from flightd.recorder import RecorderConfig
 from flightd.telemetry import TelemetryConfig
@@ -243,8 +244,9 @@ class SafetyConfig:
 class Config:
     """The whole configuration. Build it with :func:`load_config`.
 
-    ``perception`` and ``telemetry`` are the modules' own dataclasses; the fields named in
-    :attr:`DERIVED` are not keys of their YAML section but copied from elsewhere in the file.
+    ``perception``, ``telemetry`` and ``odometry`` are the modules' own dataclasses; the
+    fields named in :attr:`DERIVED` are not keys of their YAML section but copied from
+    elsewhere in the file.
     """
 
     vehicle_id: str = TelemetryConfig.vehicle_id
@@ -259,6 +261,7 @@ class Config:
     collision_prevention: CollisionPreventionConfig = field(
         default_factory=CollisionPreventionConfig)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
 
     #: section → {field: where its value comes from}
     DERIVED: typing.ClassVar[dict[str, dict[str, str]]] = {

@@ -33,6 +33,16 @@ from flightd.frames import lidar_cw_to_body_ccw_deg
 
 #: previous points kept per current point after the first iteration's full search
 CANDIDATES = 4
+#: the revolution period's low-pass gain per revolution
+PERIOD_GAIN = 0.1
+
+
+class OdometryError(ValueError):
+    """A setting of :class:`OdometryConfig` out of range; ``field_name`` names it."""
+
+    def __init__(self, message: str, field_name: str) -> None:
+        super().__init__(message)
+        self.field_name = field_name
 
 
 @dataclass(frozen=True)
@@ -55,20 +65,21 @@ class OdometryConfig:
 
     def __post_init__(self) -> None:
         if not 0.5 <= self.max_range_m <= 40.0:
-            raise ValueError(f"max_range_m must be in [0.5, 40], got {self.max_range_m}")
+            raise OdometryError(f"max_range_m must be in [0.5, 40], got {self.max_range_m}",
+                                "max_range_m")
         if self.iterations < 1:
-            raise ValueError(f"iterations must be >= 1, got {self.iterations}")
+            raise OdometryError(f"iterations must be >= 1, got {self.iterations}", "iterations")
         if len(self.gate_m) != 2 or not 0.0 < self.gate_m[1] <= self.gate_m[0]:
-            raise ValueError(f"gate_m must be (first, last) with 0 < last <= first, "
-                             f"got {self.gate_m!r}")
+            raise OdometryError(f"gate_m must be [first, last] with 0 < last <= first, "
+                                f"got {list(self.gate_m)!r}", "gate_m")
         for name in ("neighbour_m", "huber_m", "time_constant_s", "outlier_m_s"):
             if not getattr(self, name) > 0.0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+                raise OdometryError(f"{name} must be > 0, got {getattr(self, name)}", name)
         for name in ("max_trim_m_s", "hold_s", "fade_s", "min_information"):
             if not getattr(self, name) >= 0.0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise OdometryError(f"{name} must be >= 0, got {getattr(self, name)}", name)
         if self.min_pairs < 3:
-            raise ValueError(f"min_pairs must be >= 3, got {self.min_pairs}")
+            raise OdometryError(f"min_pairs must be >= 3, got {self.min_pairs}", "min_pairs")
 
 
 def scan_points(angle_cw_deg: np.ndarray, distance_m: np.ndarray, cfg: OdometryConfig,
@@ -188,6 +199,7 @@ class VelocityTrim:
         self._prev_t: float | None = None
         self._last_good: float | None = None
         self._held = (0.0, 0.0)
+        self._period: float | None = None
 
     def reset(self) -> None:
         """Forget everything (a new flight, or the LiDAR came back after a gap)."""
@@ -202,7 +214,14 @@ class VelocityTrim:
         self._prev, self._prev_t = points, t
         self.lidar_velocity = None
         dt = None if prev_t is None else t - prev_t
-        if prev is not None and reported is not None and dt is not None and 0.02 < dt < 0.5:
+        if dt is not None and 0.02 < dt < 0.5:
+            # the scanner's period: two points at one angle are one turn apart, and a
+            # host's stamps of a revolution jitter by milliseconds, so they are averaged
+            p = self._period
+            self._period = dt = dt if p is None else p + PERIOD_GAIN * (dt - p)
+        else:
+            dt = None
+        if prev is not None and reported is not None and dt is not None:
             vx, vy = float(reported[0]), float(reported[1])
             tx, ty = self.trim
             # the LiDAR's motion over dt, guessed from the velocity the trim says is true

@@ -68,7 +68,7 @@ def _fly(bias, seconds, rng, trim=None, scene=TREES, noise=0.01, v=(1.0, 0.2), t
     cfg = OdometryConfig()
     trim = trim or VelocityTrim(cfg)
     out = []
-    for k in range(int(round(seconds * 10))):
+    for k in range(round(seconds * 10)):
         t = t0 + 0.1 * k
         x, y = v[0] * t - 1.0, v[1] * t - 0.3
         pts = scan_points(*cast(x, y, 0.0, scene, noise=noise, rng=rng), cfg)
@@ -119,3 +119,40 @@ def test_trim_holds_then_fades_without_measurements() -> None:
 def test_config_refuses_nonsense(field: str, value) -> None:
     with pytest.raises(ValueError, match=field):
         OdometryConfig(**{field: value})
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_the_daemon_trims_the_command_and_the_policys_velocity(enabled: bool) -> None:
+    """The pipeline, the shipped policy, a drone flying north at (1.0, 0.2) m/s body FLU
+    while the autopilot reports (1.05, 0.05): the estimate is 0.15 m/s off across."""
+    from flightd.app import Pipeline
+    from flightd.config import SHIPPED_POLICY, defaults, with_overrides
+    from flightd.policy import Policy
+    from flightd.replay import Revolution
+    from flightd.safety import PolicyOutput
+    from flightd.vehicle_state import at_origin
+
+    cfg = with_overrides(defaults(), odometry={"enabled": enabled})
+    p = Pipeline(cfg, Policy(SHIPPED_POLICY, cfg.perception_config()))
+    sent = []
+    handle = p.supervisor.handle
+    p.supervisor.handle = lambda ev: (sent.append(ev) if isinstance(ev, PolicyOutput)
+                                      else None) or handle(ev)
+    rng = np.random.default_rng(7)
+    for k in range(20):
+        t = 0.1 * k
+        # FLU left 0.05 reported = NED east −0.05 at heading north
+        p.on_vehicle(at_origin(t, vn=1.05, ve=-0.05, in_air=True))
+        cw, d = cast(1.0 * t - 1.0, 0.2 * t - 0.3, 0.0, noise=0.01, rng=rng)
+        p.on_revolution(Revolution(t, cw, d), t)
+    assert len(sent) == 20
+    if enabled:
+        np.testing.assert_allclose(p.trim, (0.05, -0.15), atol=0.02)
+        np.testing.assert_allclose(p.body_velocity, (1.0, 0.2), atol=0.02)
+        last = sent[-1]
+        assert (last.forward, last.left) == pytest.approx(
+            (p.action[0] + p.trim[0], p.action[1] + p.trim[1]))
+    else:
+        assert p.trim == (0.0, 0.0)
+        assert p.body_velocity == pytest.approx((1.05, 0.05))
+        assert (sent[-1].forward, sent[-1].left) == pytest.approx(p.action)

@@ -271,8 +271,16 @@ class WorldConfig:
     # most close_gaps_window_deg apart read as closed; 0 = off (the paper's observation).
     close_gaps_m: float = 0.0
     close_gaps_window_deg: float = CLOSE_GAPS_WINDOW_DEG
+    # Fly as the daemon does with its LiDAR velocity trim on (flightd.odometry, the
+    # daemon's ``odometry.enabled``): the trim from each two revolutions is added to the
+    # command and taken from the velocity input, so a flight controller's estimate error
+    # (``estimate``) is corrected as on the drone. Needs observe_velocity. Off: the
+    # figures measured before the daemon had it.
+    lidar_trim: bool = False
 
     def __post_init__(self) -> None:
+        if self.lidar_trim and not self.observe_velocity:
+            raise ValueError("lidar_trim corrects the velocity input: set observe_velocity=true")
         self.velocity_delay_steps  # noqa: B018 - validates the delay
         f = self.forest
         for name, low in (("terrain_grade", 0), ("terrain_undulation_m", 0),
@@ -341,6 +349,7 @@ class WorldConfig:
             shield=None if d.get("shield") is None else ShieldConfig(**d["shield"]),
             close_gaps_m=float(d.get("close_gaps_m", 0.0)),
             close_gaps_window_deg=float(d.get("close_gaps_window_deg", CLOSE_GAPS_WINDOW_DEG)),
+            lidar_trim=bool(d.get("lidar_trim", False)),
         )
 
     def with_(self, **sections: Any) -> WorldConfig:
@@ -349,7 +358,7 @@ class WorldConfig:
         kw: dict[str, Any] = {}
         for name, changes in sections.items():
             if name in ("action_repeat", "observe_velocity", "critic_state", "shield",
-                        "close_gaps_m", "close_gaps_window_deg") \
+                        "close_gaps_m", "close_gaps_window_deg", "lidar_trim") \
                     or isinstance(changes, type(getattr(self, name))):
                 kw[name] = changes
             else:

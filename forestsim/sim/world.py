@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flightd.odometry import OdometryConfig, VelocityTrim, scan_points
 from flightd.perception import PerceptionConfig, scan_to_observation
 from forestsim.sim import kernel
 from forestsim.sim.close_gaps import close_rows
@@ -127,6 +128,10 @@ class BatchWorld:
         p = self._params()  # sample j's nominal body offset from the mount: sign·j·res
         off = np.deg2rad(p.sign * p.res_deg * np.arange(M))
         self._ray_cos, self._ray_sin = np.cos(off), np.sin(off)
+        # the daemon's LiDAR velocity trim (WorldConfig.lidar_trim), per world, m/s body FLU
+        self.trim = np.zeros((n, 2))
+        self._odo = OdometryConfig()
+        self._trims = [VelocityTrim(self._odo) for _ in range(n)] if cfg.lidar_trim else []
         self.last_rev: Revolution | None = None  # the latest revolution, for worlds
         self.last_rev_idx = np.zeros(0, dtype=np.int64)  # ... last_rev_idx
 
@@ -254,6 +259,11 @@ class BatchWorld:
             self._scan(idx)
             if self._estimate:
                 kernel.measure_velocities(idx, self._state(), self._estimate_state())
+            if self._trims:
+                self.trim[idx] = 0.0
+                for i in idx.tolist():
+                    self._trims[i].reset()
+                self._update_trims(idx)
 
     def _reset_state(self, i: int, seed: np.random.SeedSequence | int) -> None:
         ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
@@ -346,6 +356,17 @@ class BatchWorld:
         self.obs[idx] = scan_to_observation(rev.angle_cw_deg, rev.distance_m, self.perception,
                                             close_rows)
 
+    def _update_trims(self, idx: np.ndarray) -> None:
+        """Worlds ``idx`` just took a revolution: their trims take it in, with the velocity
+        the flight controller reports now, as the daemon's do (flightd.odometry)."""
+        pc, dt = self.perception, self.cfg.drone.dt_s
+        vel = self.vel_meas if self._estimate else self.vel
+        for i in idx.tolist():
+            pts = scan_points(self._rev_angle[i], self._rev_dist[i], self._odo,
+                              pc.mount_yaw_deg, pc.upside_down, pc.range_min_m)
+            self.trim[i] = self._trims[i].update(pts, float(self.steps[i]) * dt,
+                                                 (float(vel[i, 0]), float(vel[i, 1])))
+
     @property
     def obs_size(self) -> int:
         return self.perception.n_beams + (2 if self.cfg.observe_velocity else 0)
@@ -357,6 +378,8 @@ class BatchWorld:
         if not self.cfg.observe_velocity:
             return self.obs.copy()
         vel = self.vel_meas if self._estimate else self.vel
+        if self._trims:
+            vel = vel - self.trim
         v = np.clip(vel / self.cfg.drone.max_speed_m_s, -1.0, 1.0).astype(np.float32)
         return np.concatenate([self.obs, v], axis=1)
 
@@ -387,12 +410,16 @@ class BatchWorld:
             a = shield_numpy(self.observation(), np.clip(a, -1.0, 1.0), cfg.shield,
                              self.perception.n_beams, self.perception.half_range_m,
                              dc.max_speed_m_s, cfg.observe_velocity)
+        if self._trims:  # the daemon adds its trim after the policy (and its shield)
+            a = np.clip(a, -1.0, 1.0) + self.trim / dc.max_speed_m_s
         # the kernel clips each action to the box, scales it and limits the speed's norm
         fn = kernel.advance_parallel if self.threads else kernel.advance
         fn(self._params(), self._state(), a, self._reward, self._scanned, self._estimate_state())
         due = np.flatnonzero(self._scanned)
         if len(due):
             self._perceive(due)
+            if self._trims:
+                self._update_trims(due[self.outcome[due] == RUNNING])
         reward = self._reward.copy()
         terminated = (self.outcome != RUNNING) & (self.outcome != TIMEOUT)
         truncated = self.outcome == TIMEOUT
