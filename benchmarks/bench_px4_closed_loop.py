@@ -75,7 +75,8 @@ def fly_one(vehicle: str, k: int, a: argparse.Namespace, world) -> dict:
         est_err = None if virtual else f.world.vehicle.estimate_errors()
         f.daemon.stop()
         events = [f"{e['kind']}: {e['reason']}" for e in f.daemon.events()]
-    return {"episode": k, **r, "reason": reason, "latency_ms": lat,
+        odometry = (f.daemon.summary() or {}).get("odometry")
+    return {"episode": k, **r, "reason": reason, "latency_ms": lat, "odometry": odometry,
             "boot_to_offboard_s": None if first is None else first - t0,
             "wall_s": time.monotonic() - t0, "estimate_error": est_err, "daemon_events": events}
 

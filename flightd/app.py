@@ -114,6 +114,8 @@ class Pipeline:
         self.trimmer = (VelocityTrim(od) if od.enabled and policy is not None
                         and policy.needs_velocity else None)
         self.trim: tuple[float, float] = (0.0, 0.0)
+        self.trim_measured = 0  # revolutions that measured the LiDAR's velocity
+        self.trim_peak = 0.0  # the trim's largest magnitude, m/s
 
     def on_revolution(self, rev: Revolution, t: float) -> list[Decision]:
         sup = self.supervisor
@@ -143,6 +145,8 @@ class Pipeline:
                 pts = scan_points(rev.angle_cw_deg, rev.distance_m, self.trimmer.cfg,
                                   pc.mount_yaw_deg, pc.upside_down, pc.range_min_m)
                 self.trim = tx, ty = self.trimmer.update(pts, rev.t, reported)
+                self.trim_measured += self.trimmer.lidar_velocity is not None
+                self.trim_peak = max(self.trim_peak, math.hypot(tx, ty))
             self.body_velocity = (None if reported is None
                                   else (reported[0] - tx, reported[1] - ty))
         try:
@@ -155,6 +159,14 @@ class Pipeline:
             # velocity plus what the estimate is off by, so the truth meets the policy's
             out.append(sup.handle(PolicyOutput(t, forward + tx, left + ty)))
         return self._count(out)
+
+    def odometry_record(self) -> dict | None:
+        """The trim's record so far (None: no trim): revolutions that measured the LiDAR's
+        velocity, the trim now and its largest magnitude (m/s)."""
+        if self.trimmer is None:
+            return None
+        return {"measured": self.trim_measured, "trim_m_s": [round(v, 4) for v in self.trim],
+                "peak_trim_m_s": round(self.trim_peak, 4)}
 
     def _body_velocity(self) -> tuple[float, float] | None:
         s = self.last_state
@@ -271,6 +283,8 @@ class Summary:
     obstacle_messages: int = 0  # OBSTACLE_DISTANCE messages handed to MAVSDK
     flight_logs: list[str] = field(default_factory=list)  # the flight log files written
     recorder_dropped: int = 0  # messages the recorder could not keep up with
+    # the LiDAR velocity trim: revolutions that measured, the last trim and its peak (m/s)
+    odometry: dict | None = None
     events: list[dict] = field(default_factory=list)
 
     def as_json_dict(self) -> dict[str, Any]:
@@ -573,6 +587,7 @@ class Daemon:
              "obstacle_messages": self.obstacle_messages}
         if self.policy is not None:
             d.update(self.policy.timing())
+        d["odometry"] = self.pipeline.odometry_record()
         d.update(self.pipeline.supervisor.snapshot())
         return d
 
@@ -704,6 +719,7 @@ class Daemon:
             obstacle_messages=self.obstacle_messages,
             flight_logs=flight_files(self.recorder_stats),
             recorder_dropped=int(self.recorder_stats.get("dropped", 0) or 0),
+            odometry=self.pipeline.odometry_record(),
             events=[e.as_dict() for e in s.events])
 
 
