@@ -14,7 +14,8 @@ For each forest ``k`` of ``--seed`` (the forests ``forestsim evaluate --seed`` f
   (``px4_matched``, ``tools/fit_px4_estimate.py``);
 * **sim** — ``forestsim.evaluate`` of the same ONNX file on the same forests and goal, in the
   policy's own world and on the vehicle fitted to PX4 SITL with PX4's estimate errors flown
-  (``forestsim.modelcard.PX4_FITTED``, the "fitted sim" column).
+  (``forestsim.modelcard.PX4_FITTED``, the "fitted sim" column), the daemon's LiDAR velocity
+  trim flown as the flights had it (``--no-trim``: the daemon and that world without it).
 
 Each flight is appended to ``OUT/<vehicle>.jsonl`` as it ends, so an interrupted run keeps
 what it flew and ``--resume`` continues it; ``--report OUT`` prints the table from the files.
@@ -65,7 +66,8 @@ def fly_one(vehicle: str, k: int, a: argparse.Namespace, world) -> dict:
                        px4="virtual" if virtual else "real",
                        ekf2="stock" if vehicle == "stock" else "matched", engage_timeout_s=90.0,
                        **fitted)
-    config = {"policy": {"path": str(Path(a.policy).resolve())}}
+    config = {"policy": {"path": str(Path(a.policy).resolve())},
+              "odometry": {"enabled": not a.no_trim}}
     t0 = time.monotonic()
     with Flight(opts, PilotPlan(engagement="auto"), config=config) as f:
         reason = f.run_to_outcome(a.max_time + 90.0)
@@ -83,7 +85,7 @@ def fly_one(vehicle: str, k: int, a: argparse.Namespace, world) -> dict:
 
 def report(out: Path, a: argparse.Namespace) -> int:
     from forestsim.evaluate import evaluate, wilson
-    from forestsim.modelcard import PX4_FITTED
+    from forestsim.modelcard import PX4_FITTED, PX4_FITTED_UNTRIMMED
     from forestsim.runs import load_policy
 
     rows = {}
@@ -99,11 +101,14 @@ def report(out: Path, a: argparse.Namespace) -> int:
     sim = evaluate(act, _world(a.policy, a.goal, a.max_time), episodes=n, seed=a.seed,
                    batch=min(n, 50), per_episode=True)
     sim_ok = {i: o == "success" for i, o in enumerate(sim["outcomes"])}
-    # the simulator's vehicle fitted to PX4 SITL, PX4's estimate errors flown
-    fit = evaluate(act, _world(a.policy, a.goal, a.max_time, PX4_FITTED), episodes=n,
+    # the simulator's vehicle fitted to PX4 SITL, PX4's estimate errors flown, and the
+    # daemon's LiDAR velocity trim as the flights had it
+    fitted = PX4_FITTED_UNTRIMMED if a.no_trim else PX4_FITTED
+    fit = evaluate(act, _world(a.policy, a.goal, a.max_time, fitted), episodes=n,
                    seed=a.seed, batch=min(n, 50), per_episode=True)
     fit_ok = {i: o == "success" for i, o in enumerate(fit["outcomes"])}
-    print(f"policy {a.policy}, seed {a.seed}, goal {a.goal:g} m\n")
+    print(f"policy {a.policy}, seed {a.seed}, goal {a.goal:g} m, the daemon's LiDAR velocity "
+          f"trim {'off' if a.no_trim else 'on'}\n")
     print(f"{'vehicle':10}{'flights':>8}{'success':>9}{'rate':>8}{'95 % CI':>14}{'collision':>10}"
           f"{'timeout':>8}{'other':>7}{'sim, same forests':>19}{'fitted sim':>12}"
           f"{'boot→OFFBOARD':>15}")
@@ -156,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policy", help="ONNX policy (default: flightd's shipped one)")
     ap.add_argument("--out", type=Path, default=Path("runs/px4bench"))
     ap.add_argument("--resume", action="store_true", help="skip forests already in OUT")
+    ap.add_argument("--no-trim", action="store_true",
+                    help="the daemon without its LiDAR velocity trim (odometry.enabled: false), "
+                         "the fitted sim likewise; use another OUT")
     ap.add_argument("--report", type=Path, metavar="OUT", help="only print the table of OUT")
     a = ap.parse_args(argv)
     if a.policy is None:

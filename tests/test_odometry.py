@@ -156,3 +156,32 @@ def test_the_daemon_trims_the_command_and_the_policys_velocity(enabled: bool) ->
         assert p.trim == (0.0, 0.0)
         assert p.body_velocity == pytest.approx((1.05, 0.05))
         assert (sent[-1].forward, sent[-1].left) == pytest.approx(p.action)
+
+
+def test_the_simulator_flies_the_trim_as_the_daemon_does() -> None:
+    """forestsim's ``lidar_trim``: a flight controller whose velocity estimate is off by a
+    per-flight bias (flown, as PX4 flies it) drifts by that bias; with the trim the drone
+    flies what was asked and the policy is given the true velocity."""
+    from forestsim.sim.config import WorldConfig
+    from forestsim.sim.world import RUNNING, BatchWorld
+
+    base = WorldConfig(action_repeat=5, observe_velocity=True).with_(
+        estimate={"velocity_bias_std_m_s": 0.15, "flown": True})
+    with pytest.raises(ValueError, match="observe_velocity"):
+        WorldConfig(lidar_trim=True)
+    out = {}
+    for trim in (False, True):
+        w = BatchWorld(base.with_(lidar_trim=trim), 6)
+        w.reset_envs(range(6), range(6))
+        for _ in range(30):  # 3 s at 0.8 m/s forward
+            w.step(np.tile([0.8, 0.0], (6, 1)))
+        live = w.outcome == RUNNING
+        assert live.sum() >= 3
+        out[trim] = (w.vel[live], w.vel_bias[live], w.trim[live], w.observation()[live, -2:])
+    vel, bias, trim, obs_v = out[True]
+    np.testing.assert_allclose(trim, bias, atol=0.03)
+    np.testing.assert_allclose(vel, np.tile([0.8, 0.0], (len(vel), 1)), atol=0.04)
+    np.testing.assert_allclose(obs_v, vel, atol=0.04)  # max_speed 1 m/s: the input is m/s
+    vel, bias, _, _ = out[False]
+    np.testing.assert_allclose(vel, np.array([0.8, 0.0]) - bias, atol=0.04)
+    assert np.abs(bias).max() > 0.08  # the check above is not vacuous
