@@ -31,8 +31,9 @@ import numpy as np
 
 from flightd.frames import lidar_cw_to_body_ccw_deg
 
-#: previous points kept per current point after the first iteration's full search
-CANDIDATES = 4
+#: scan-order offsets of the previous points each current point is matched among after
+#: the first iteration's full search
+NEIGHBOURS = np.arange(-2, 3)
 #: the revolution period's low-pass gain per revolution
 PERIOD_GAIN = 0.1
 
@@ -149,12 +150,13 @@ def register(prev: np.ndarray, cur: np.ndarray, guess_xy: tuple[float, float],
         qx = c * cur[:, 0] - s * cur[:, 1] + x
         qy = s * cur[:, 0] + c * cur[:, 1] + y
         if cand is None:
-            # brute force once (a few hundred points each); later iterations move the
-            # points by millimetres, so their nearest stays among the first few found
-            d2 = (qx[:, None] - P[None, :, 0]) ** 2 + (qy[:, None] - P[None, :, 1]) ** 2
-            k = min(CANDIDATES, len(P))
-            cand = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < len(P) else \
-                np.broadcast_to(np.arange(len(P)), d2.shape)
+            # brute force once (a few hundred points each): |q|² − 2 q·p + |p|². Later
+            # iterations move the points by millimetres, so each one's nearest stays the
+            # first one found or one of its neighbours along the previous scan
+            d2 = (qx * qx + qy * qy)[:, None] - 2.0 * (np.stack([qx, qy], axis=1) @ P.T)
+            d2 += (P * P).sum(axis=1)[None, :]
+            j0 = np.argmin(d2, axis=1)
+            cand = (j0[:, None] + NEIGHBOURS[None, :]) % len(P)
         d2 = (qx[:, None] - P[cand, 0]) ** 2 + (qy[:, None] - P[cand, 1]) ** 2
         best = np.argmin(d2, axis=1)
         rows = np.arange(len(best))
