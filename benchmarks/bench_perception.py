@@ -25,8 +25,13 @@ and by default), on the filled ranges of the same input, against the peer "rest"
 ``scan_to_observation`` without it, measured in the same rounds; then the simulator's compiled
 twin (``forestsim.sim.close_gaps``) against that numpy version.
 
+``--odometry`` also times the daemon's other per-revolution step, the LiDAR velocity
+(``flightd.odometry``: the revolution's points and their registration onto the previous
+revolution), on consecutive revolutions of a forestsim world flying forward at 1 m/s
+(realistic sensor), against the peer "perception": ``scan_to_observation`` of one of them.
+
 Run: ``python benchmarks/bench_perception.py [--rows 1 16 64] [--repeat 5] [--forestsim]
-[--close-gaps 0.6]``.
+[--close-gaps 0.6] [--odometry]``.
 Takes a few seconds. The machine is shared: the figures are a best case, the ratio is
 the robust number.
 """
@@ -164,6 +169,8 @@ def main() -> int:
                     help="real forestsim revolutions instead of synthetic ones")
     ap.add_argument("--close-gaps", type=float, default=0.0, metavar="M",
                     help="also time the gap closing of gaps under M metres (0: not timed)")
+    ap.add_argument("--odometry", action="store_true",
+                    help="also time the LiDAR velocity's registration of two revolutions")
     args = ap.parse_args()
     cfg = PerceptionConfig(n_beams=args.beams)
     src = "forestsim (realistic sensor)" if args.forestsim else "synthetic"
@@ -214,7 +221,46 @@ def main() -> int:
             print(f"{rows:>4}  {'  compiled':<13}{t_jit:12.1f}{t_jit / rows:9.2f}"
                   f"{'numpy':>12}{t_np / rows:9.2f}{t_np / t_jit:7.1f}x faster than numpy "
                   "(forestsim.sim.close_gaps, the same bits)")
+    if args.odometry:
+        odometry(cfg, args.repeat, args.round_ms)
     return 0
+
+
+def odometry(cfg: PerceptionConfig, repeat: int, round_ms: float) -> None:
+    """The LiDAR velocity per revolution against perception per revolution (one row)."""
+    import dataclasses
+
+    from flightd.odometry import OdometryConfig, register, scan_points
+    from forestsim.sim.config import WorldConfig, realistic_sensor
+    from forestsim.sim.world import BatchWorld
+
+    ocfg = OdometryConfig()
+    world = BatchWorld(dataclasses.replace(WorldConfig(action_repeat=5),
+                                           sensor=realistic_sensor()), 8)
+    world.reset_envs(np.arange(8), list(range(8)))
+    for _ in range(20):  # on its way at 1 m/s
+        world.step(np.tile([1.0, 0.0], (8, 1)))
+    revs = []
+    for _ in range(2):
+        world.step(np.tile([1.0, 0.0], (8, 1)))
+        revs.append((world._rev_angle.copy(), world._rev_dist.copy()))
+    (a0, d0), (a1, d1) = revs
+    guess = (0.1, 0.0)  # 1 m/s over one revolution
+    t_odo, t_perc = [], []
+    for i in range(8):
+        prev = scan_points(a0[i], d0[i], ocfg)
+
+        def odo(i=i, prev=prev):
+            return register(prev, scan_points(a1[i], d1[i], ocfg), guess, ocfg)
+
+        t = best_us([odo, lambda i=i: scan_to_observation(a1[i], d1[i], cfg)], repeat, round_ms)
+        t_odo.append(t[0])
+        t_perc.append(t[1])
+        npts = len(prev)
+    print(f"\nLiDAR velocity (flightd.odometry: points + ICP onto the previous revolution), "
+          f"8 forests, {npts} points in the last: median {np.median(t_odo):.0f} µs per "
+          f"revolution (max {max(t_odo):.0f}); perception (scan_to_observation, one row) "
+          f"{np.median(t_perc):.0f} µs: {np.median(t_odo) / np.median(t_perc):.1f}× perception")
 
 
 if __name__ == "__main__":
