@@ -14,8 +14,9 @@ For each forest ``k`` of ``--seed`` (the forests ``forestsim evaluate --seed`` f
   (``px4_matched``, ``tools/fit_px4_estimate.py``);
 * **sim** — ``forestsim.evaluate`` of the same ONNX file on the same forests and goal, in the
   policy's own world and on the vehicle fitted to PX4 SITL with PX4's estimate errors flown
-  (``forestsim.modelcard.PX4_FITTED``, the "fitted sim" column), the daemon's LiDAR velocity
-  trim flown as the flights had it (``--no-trim``: the daemon and that world without it).
+  (``forestsim.modelcard.PX4_FITTED_TRIMMED``, the "fitted sim" column: the daemon's LiDAR
+  velocity trim flown as the flights had it; ``--no-trim``: the daemon and that world without
+  it, ``PX4_FITTED``).
 
 Each flight is appended to ``OUT/<vehicle>.jsonl`` as it ends, so an interrupted run keeps
 what it flew and ``--resume`` continues it; ``--report OUT`` prints the table from the files.
@@ -85,7 +86,7 @@ def fly_one(vehicle: str, k: int, a: argparse.Namespace, world) -> dict:
 
 def report(out: Path, a: argparse.Namespace) -> int:
     from forestsim.evaluate import evaluate, wilson
-    from forestsim.modelcard import PX4_FITTED, PX4_FITTED_UNTRIMMED
+    from forestsim.modelcard import PX4_FITTED, PX4_FITTED_TRIMMED
     from forestsim.runs import load_policy
 
     rows = {}
@@ -103,7 +104,7 @@ def report(out: Path, a: argparse.Namespace) -> int:
     sim_ok = {i: o == "success" for i, o in enumerate(sim["outcomes"])}
     # the simulator's vehicle fitted to PX4 SITL, PX4's estimate errors flown, and the
     # daemon's LiDAR velocity trim as the flights had it
-    fitted = PX4_FITTED_UNTRIMMED if a.no_trim else PX4_FITTED
+    fitted = PX4_FITTED if a.no_trim else PX4_FITTED_TRIMMED
     fit = evaluate(act, _world(a.policy, a.goal, a.max_time, fitted), episodes=n,
                    seed=a.seed, batch=min(n, 50), per_episode=True)
     fit_ok = {i: o == "success" for i, o in enumerate(fit["outcomes"])}

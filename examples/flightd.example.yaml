@@ -103,6 +103,7 @@ recorder:                     # the onboard flight log: one MCAP file per flight
 odometry:                     # LiDAR velocity trim: the autopilot flies its *estimated* velocity,
                               # the trees do not move — two revolutions give the true one
   enabled: true               # add the trim to the command, take it from the policy's velocity
+                              # (a dry-run never trims: its vehicle moves, the LiDAR does not)
   max_range_m: 8.0            # returns used for the fit (farther: sparse, noisy, the ground's)
   neighbour_m: 0.3            # a point's surface line runs through scan neighbours this close
   gate_m: [0.3, 0.08]         # pairs farther apart are dropped: first and last ICP iteration
@@ -110,7 +111,7 @@ odometry:                     # LiDAR velocity trim: the autopilot flies its *es
   huber_m: 0.03               # residuals beyond this weigh less (range noise ≈ 1–2 cm)
   min_pairs: 40               # fewer matched points: no measurement this revolution
   min_information: 8.0        # a scene that fixes a direction more weakly gives none either
-  time_constant_s: 0.5        # the trim's low-pass (PX4's estimate error drifts over ≈ 1 s)
+  time_constant_s: 0.3        # the trim's low-pass (PX4's estimate error drifts over ≈ 1 s)
   outlier_m_s: 0.4            # a measurement this far from the trim is not believed
   max_trim_m_s: 0.4           # the trim's magnitude at most
   hold_s: 1.0                 # without measurements the trim holds this long ...

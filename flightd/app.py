@@ -304,6 +304,11 @@ class Daemon:
             cfg.policy.resolved_path, cfg.perception_config(),
             max_speed_m_s=cfg.vehicle.max_speed_m_s, max_acc_m_s2=cfg.vehicle.max_acc_m_s2,
             scan_rate_hz=cfg.lidar.scan_rate_hz)
+        if opts.dry_run and cfg.odometry.enabled:
+            # the dry-run vehicle moves on the commands alone, and no LiDAR sees it move:
+            # a trim measured between the two would be the difference of unrelated motions
+            cfg = dataclasses.replace(cfg, odometry=dataclasses.replace(cfg.odometry,
+                                                                        enabled=False))
         self.pipeline = Pipeline(cfg, self.policy)
         self.cfg = cfg = self.pipeline.cfg  # with the policy's acceleration limit
         if opts.dry_run:
@@ -413,7 +418,8 @@ class Daemon:
         bb.revolution(t, rev.angle_cw_deg, rev.distance_m, rev.quality, p.ranges)
         if p.obs is not None:
             ran = self.policy is not None and self.policy.last_raw is not None
-            bb.policy(t, p.obs, p.body_velocity, self.policy.last_raw if ran else None, p.action)
+            bb.policy(t, p.obs, p.body_velocity, self.policy.last_raw if ran else None, p.action,
+                      p.trim if p.trimmer is not None else None)
 
     def _bridge_revolution(self, rev: Revolution) -> None:
         """Bridge mode: the revolution's ranges for telemetry and the status line only."""

@@ -85,13 +85,17 @@ class BlackBox:
             "intensities": []})
 
     def policy(self, t: float, obs: np.ndarray, body_velocity: Sequence[float] | None,
-               raw: Sequence[float] | None, action: tuple[float, float] | None) -> None:
-        """What the policy saw, and what it said (``raw`` None: no inference ran)."""
+               raw: Sequence[float] | None, action: tuple[float, float] | None,
+               trim: Sequence[float] | None = None) -> None:
+        """What the policy saw, and what it said (``raw`` None: no inference ran);
+        ``trim``: the LiDAR velocity trim then (taken from the reported velocity to give
+        ``body_velocity``, added to the command), None without one."""
         if not self.on:
             return
         self.rec.record("/policy/observation", t, {
             "t": t, "obs": obs,
-            "body_velocity": None if body_velocity is None else [float(v) for v in body_velocity]})
+            "body_velocity": None if body_velocity is None else [float(v) for v in body_velocity],
+            "trim": None if trim is None else [float(v) for v in trim]})
         if raw is not None:
             forward, left = action if action is not None else (math.nan, math.nan)
             self.rec.record("/policy/output", t, {"t": t, "raw": list(raw), "forward": forward,

@@ -76,7 +76,8 @@ TOPICS: dict[str, tuple[str, dict[str, Any]]] = {
         "start_angle": _NUM, "end_angle": _NUM, "ranges": _NUMS, "intensities": _NUMS,
     }, ("timestamp", "frame_id", "ranges"))),
     "/policy/observation": ("flightd.Observation", _obj({
-        "t": _NUM, "obs": _NUMS, "body_velocity": {"type": ["array", "null"]}})),
+        "t": _NUM, "obs": _NUMS, "body_velocity": {"type": ["array", "null"]},
+        "trim": {"type": ["array", "null"]}})),
     "/policy/output": ("flightd.PolicyOutput", _obj({
         "t": _NUM, "raw": _NUMS, "forward": _NUM, "left": _NUM})),
     "/command/limited": ("flightd.Command", _obj({"t": _NUM, "kind": _STR, **_VEL})),

@@ -58,7 +58,7 @@ class OdometryConfig:
     huber_m: float = 0.03  # residuals beyond weigh as |r| (range noise ≈ 1–2 cm)
     min_pairs: int = 40  # fewer matched points: no measurement
     min_information: float = 8.0  # least eigenvalue of the xy normal matrix (pairs of unit normals)
-    time_constant_s: float = 0.5  # the trim's low-pass: the estimate drifts over ≈ 1 s
+    time_constant_s: float = 0.3  # the trim's low-pass: the estimate drifts over ≈ 1 s
     outlier_m_s: float = 0.4  # a measurement this far from the trim is not believed
     max_trim_m_s: float = 0.4  # the trim's magnitude, at most
     hold_s: float = 1.0  # without measurements the trim holds this long, then fades
@@ -91,7 +91,7 @@ def scan_points(angle_cw_deg: np.ndarray, distance_m: np.ndarray, cfg: OdometryC
     d = np.asarray(distance_m, dtype=np.float64)
     a = lidar_cw_to_body_ccw_deg(np.asarray(angle_cw_deg, dtype=np.float64), mount_yaw_deg,
                                  upside_down)
-    ok = np.isfinite(d) & (d >= range_min_m) & (d <= cfg.max_range_m)
+    ok = np.isfinite(d) & np.isfinite(a) & (d >= range_min_m) & (d <= cfg.max_range_m)
     a, d = np.radians(a[ok]), d[ok]
     order = np.argsort(a, kind="stable")
     a, d = a[order], d[order]
@@ -202,6 +202,7 @@ class VelocityTrim:
         self._last_good: float | None = None
         self._held = (0.0, 0.0)
         self._period: float | None = None
+        self._prev_reported: tuple[float, float] | None = None
 
     def reset(self) -> None:
         """Forget everything (a new flight, or the LiDAR came back after a gap)."""
@@ -209,11 +210,18 @@ class VelocityTrim:
 
     def update(self, points: np.ndarray, t: float,
                reported: tuple[float, float] | None) -> tuple[float, float]:
-        """One revolution: ``points`` (n, 2) body FLU, completed at ``t`` (s), while the
+        """One revolution: ``points`` (n, 2) body FLU, completed at ``t`` (s), when the
         autopilot reported body velocity ``reported`` (None: not known). Returns the trim."""
         cfg = self.cfg
         prev, prev_t = self._prev, self._prev_t
+        # the LiDAR's velocity is the mean over the two revolutions' samples, one turn
+        # apart: a window centred one period before this revolution's end, when the
+        # previous revolution ended. The reported velocity of that moment is the one to
+        # compare (this one's leads by a period: 0.1 m/s at 1 m/s², in every manoeuvre)
+        then = self._prev_reported
         self._prev, self._prev_t = points, t
+        self._prev_reported = (None if reported is None or not all(map(math.isfinite, reported))
+                               else (float(reported[0]), float(reported[1])))
         self.lidar_velocity = None
         dt = None if prev_t is None else t - prev_t
         if dt is not None and 0.02 < dt < 0.5:
@@ -223,8 +231,8 @@ class VelocityTrim:
             self._period = dt = dt if p is None else p + PERIOD_GAIN * (dt - p)
         else:
             dt = None
-        if prev is not None and reported is not None and dt is not None:
-            vx, vy = float(reported[0]), float(reported[1])
+        if prev is not None and then is not None and dt is not None:
+            vx, vy = then
             tx, ty = self.trim
             # the LiDAR's motion over dt, guessed from the velocity the trim says is true
             reg = register(prev, points, ((vx - tx) * dt, (vy - ty) * dt), cfg)

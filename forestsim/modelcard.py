@@ -31,12 +31,11 @@ SITL_VEHICLE = ["drone.vehicle=px4", "drone.velocity_tau_s=0.3",
 # The vehicle fitted to PX4 SITL (SIH; velocity loop tuned, 0.4 s lag) with PX4's estimate
 # errors flown as PX4 flies them (``px4_matched``, tools/fit_px4_estimate.py): the closest the
 # simulator comes to the real autopilot (benchmarks/bench_px4_closed_loop.py flies that).
-# The daemon corrects those errors with its LiDAR velocity trim (flightd.odometry, on by
-# default), so this world flies it too; PX4_FITTED_UNTRIMMED is the same without it.
-PX4_FITTED_UNTRIMMED = ["drone.vehicle=px4", "drone.velocity_tau_s=0.4",
-                        "drone.velocity_tau_range_s=null", "drone.max_action_delay_steps=4",
-                        "estimate.preset=px4_matched"]
-PX4_FITTED = [*PX4_FITTED_UNTRIMMED, "lidar_trim=true"]
+PX4_FITTED = ["drone.vehicle=px4", "drone.velocity_tau_s=0.4", "drone.velocity_tau_range_s=null",
+              "drone.max_action_delay_steps=4", "estimate.preset=px4_matched"]
+# ... with the daemon's LiDAR velocity trim correcting those errors (flightd.odometry), as the
+# daemon flies by default
+PX4_FITTED_TRIMMED = [*PX4_FITTED, "lidar_trim=true"]
 
 
 # (row label, short name, clean sensor, world overrides, world preset)
@@ -49,8 +48,7 @@ CONDITIONS = (
     ("trained sensor realism, `--preset field` (the real forest's switches)", "field", False,
      [], "field"),
     ("trained sensor realism, PX4 SITL's vehicle and estimate errors (px4 model, lag 0.4 s, "
-     "≤ 80 ms delay, `px4_matched` flown), the daemon's LiDAR velocity trim on", "PX4 fitted",
-     False, PX4_FITTED, None),
+     "≤ 80 ms delay, `px4_matched` flown)", "PX4 fitted", False, PX4_FITTED, None),
 )
 PAPER = ("*LiDAR-based drone navigation with reinforcement learning* (P. Miera, H. Szolc, "
          "T. Kryjak, 2022)")

@@ -13,15 +13,16 @@ TREES = np.array([[3.0, 1.0, 0.3], [2.0, -2.5, 0.2], [-3.0, 0.5, 0.4], [5.0, -1.
                   [-1.0, 3.0, 0.35], [0.5, -4.0, 0.3], [6.0, 3.5, 0.5], [-4.5, -3.0, 0.3]])
 
 
-def cast(x: float, y: float, yaw: float, trees: np.ndarray = TREES, n: int = 360,
+def cast(x, y, yaw: float, trees: np.ndarray = TREES, n: int = 360,
          noise: float = 0.0, rng: np.random.Generator | None = None):
-    """A revolution (CW angles, metres, 0 = no return) from pose (x, y, yaw) among circles."""
+    """A revolution (CW angles, metres, 0 = no return) from pose (x, y, yaw) among circles;
+    ``x``, ``y`` may be arrays, one origin per sample (a LiDAR moving while it turns)."""
     cw = np.arange(n) * (360.0 / n)
     th = yaw - np.radians(cw)  # RPLIDAR angles are clockwise from its 0° (= forward here)
     ux, uy = np.cos(th), np.sin(th)
     best = np.full(n, np.inf)
     for cx, cy, r in trees:
-        wx, wy = cx - x, cy - y
+        wx, wy = cx - np.asarray(x), cy - np.asarray(y)
         b = wx * ux + wy * uy
         disc = b * b - (wx * wx + wy * wy - r * r)
         t = b - np.sqrt(np.maximum(disc, 0.0))
@@ -185,3 +186,56 @@ def test_the_simulator_flies_the_trim_as_the_daemon_does() -> None:
     vel, bias, _, _ = out[False]
     np.testing.assert_allclose(vel, np.array([0.8, 0.0]) - bias, atol=0.04)
     assert np.abs(bias).max() > 0.08  # the check above is not vacuous
+
+
+def test_the_flight_log_keeps_each_decisions_trim(tmp_path) -> None:
+    from flightd import flightlog
+    from flightd.blackbox import BlackBox
+
+    bb = BlackBox(None, 16.0)
+    seen = []
+    bb.rec = type("Rec", (), {"record": lambda self, topic, t, data: seen.append((topic, data))})()
+    bb.on = True
+    bb.policy(1.0, np.zeros(360, np.float32), (1.0, 0.2), (0.5, 0.1), (0.5, 0.1), (0.05, -0.15))
+    bb.policy(1.1, np.zeros(360, np.float32), (1.0, 0.2), (0.5, 0.1), (0.5, 0.1))
+    obs = [d for topic, d in seen if topic == "/policy/observation"]
+    assert [o["trim"] for o in obs] == [[0.05, -0.15], None]
+    schema = flightlog.TOPICS["/policy/observation"][1]
+    assert "trim" in schema["properties"]
+
+
+def test_unknown_velocities_and_bad_samples_measure_nothing() -> None:
+    cfg = OdometryConfig()
+    cw, d = cast(0.0, 0.0, 0.0)
+    cw[::7] = np.nan  # a sample whose angle is lost
+    pts = scan_points(cw, d, cfg)
+    assert np.isfinite(pts).all() and len(pts) > 40
+    trim = VelocityTrim(cfg)
+    # the vehicle's velocity is not known yet (NaN until PX4 reports it) at the first
+    # revolution, whose moment the second one's LiDAR velocity is compared at
+    trim.update(pts, 0.0, (math.nan, 0.0))
+    cw2, d2 = cast(0.1, 0.0, 0.0)
+    assert trim.update(scan_points(cw2, d2, cfg), 0.1, (1.0, 0.0)) == (0.0, 0.0)
+    assert trim.lidar_velocity is None
+    cw3, d3 = cast(0.2, 0.0, 0.0)
+    trim.update(scan_points(cw3, d3, cfg), 0.2, (1.0, 0.0))
+    assert trim.lidar_velocity == pytest.approx((1.0, 0.0), abs=0.01)
+
+
+def test_an_accelerating_drone_with_an_exact_estimate_needs_no_trim() -> None:
+    """The LiDAR's velocity is the mean over one turn between the two revolutions; compared
+    with the velocity reported at the revolution's end, an acceleration of 1 m/s² would read
+    as a 0.1 m/s estimate error."""
+    cfg = OdometryConfig()
+    trim = VelocityTrim(cfg)
+    rng = np.random.default_rng(8)
+    a = 1.0  # m/s² forward, from rest
+    out = []
+    for k in range(16):
+        t = 0.1 * k
+        ts = t - 0.1 + np.arange(1, 361) * (0.1 / 360)  # each sample at its own time
+        x = 0.5 * a * np.maximum(ts, 0.0) ** 2 - 1.0
+        pts = scan_points(*cast(x, np.full(360, -0.3), 0.0, noise=0.005, rng=rng), cfg)
+        out.append(trim.update(pts, t, (a * t, 0.0)))  # reported = the truth at t
+    assert trim.lidar_velocity is not None
+    assert np.abs(np.array(out)).max() < 0.03

@@ -69,15 +69,14 @@ def test_an_anchor_without_a_start_is_refused(tmp_path):
 def test_the_shipped_fine_tune_flies_forest_v5s_world_on_the_px4_fitted_vehicle():
     from dataclasses import replace
 
-    from forestsim.modelcard import PX4_FITTED_UNTRIMMED
+    from forestsim.modelcard import PX4_FITTED
     from forestsim.runs import world_for
 
     root = Path(__file__).resolve().parents[1]
     cfg = TrainConfig.load(root / "forestsim" / "configs" / "finetune_px4.yaml")
     assert cfg.anchor_coef > 0 and cfg.init_from is None  # the user names the student
     got = cfg.world_config()
-    # (trained without the daemon's LiDAR velocity trim: the fine-tune learns the drift)
-    fitted = world_for(str(root / "policies" / "forest_v5.onnx"), PX4_FITTED_UNTRIMMED)
+    fitted = world_for(str(root / "policies" / "forest_v5.onnx"), PX4_FITTED)
     # the same world but for what training adds: the shield in the loop, the critic's
     # state, and the reward
     assert got.shield is not None and got.critic_state

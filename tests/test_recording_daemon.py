@@ -95,6 +95,9 @@ def test_policy_output_is_what_the_policy_computes_from_the_recorded_observation
         want = np.clip(np.asarray(m.data["raw"], np.float64), c.action_low, c.action_high) \
             * c.action_scale_m_s
         np.testing.assert_allclose([m.data["forward"], m.data["left"]], want, atol=1e-6)
+    # a dry-run flies without the LiDAR velocity trim (nothing it replays moves with the
+    # dry-run vehicle), and its log says so
+    assert all(o["trim"] is None for o in by_t.values())
 
 
 def test_metadata_has_the_policy_hash_and_the_config(flight) -> None:
@@ -109,6 +112,8 @@ def test_metadata_has_the_policy_hash_and_the_config(flight) -> None:
     assert cfg.vehicle.max_acc_m_s2 is None
     acc = float(pol["flightd.max_acc_m_s2"])
     cfg = dataclasses.replace(cfg, vehicle=dataclasses.replace(cfg.vehicle, max_acc_m_s2=acc))
+    # ... and a dry-run flies without the LiDAR velocity trim
+    cfg = dataclasses.replace(cfg, odometry=dataclasses.replace(cfg.odometry, enabled=False))
     assert yaml_text == config_yaml(cfg) and parse_config(yaml_text) == cfg
 
 
