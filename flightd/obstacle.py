@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flightd.errors import SettingError
 from flightd.frames import lidar_cw_to_body_ccw_deg, wrap_deg
 from flightd.perception import PerceptionConfig, in_sectors
 
@@ -37,12 +38,8 @@ MAV_DISTANCE_SENSOR_LASER = 0
 _BLANK_PROBE_DEG = 0.5
 
 
-class ObstacleConfigError(ValueError):
+class ObstacleConfigError(SettingError):
     """A bad ``collision_prevention`` setting; ``field_name`` names it."""
-
-    def __init__(self, message: str, field_name: str) -> None:
-        super().__init__(message)
-        self.field_name = field_name
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flightd.errors import SettingError
 from flightd.frames import lidar_cw_to_body_ccw_deg
 
 #: scan-order offsets of the previous points each current point is matched among after
@@ -38,12 +39,8 @@ NEIGHBOURS = np.arange(-2, 3)
 PERIOD_GAIN = 0.1
 
 
-class OdometryError(ValueError):
+class OdometryError(SettingError):
     """A setting of :class:`OdometryConfig` out of range; ``field_name`` names it."""
-
-    def __init__(self, message: str, field_name: str) -> None:
-        super().__init__(message)
-        self.field_name = field_name
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from flightd import __version__, flightlog
+from flightd.errors import SettingError
 from flightd.lograte import RepeatLimiter
 
 logger = logging.getLogger(__name__)
@@ -50,12 +51,8 @@ _WAKE = object()
 _STOP = object()
 
 
-class RecorderConfigError(ValueError):
+class RecorderConfigError(SettingError):
     """A bad ``recorder:`` setting; ``field_name`` names it."""
-
-    def __init__(self, message: str, field_name: str) -> None:
-        super().__init__(message)
-        self.field_name = field_name
 
 
 @dataclass(frozen=True)

@@ -45,6 +45,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from flightd.errors import SettingError
 from flightd.perception import PerceptionConfig
 
 log = logging.getLogger("flightd.telemetry")
@@ -67,12 +68,8 @@ _ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|unixsock-stream|ws)/.+")
 
 
-class TelemetryConfigError(ValueError):
+class TelemetryConfigError(SettingError):
     """A bad telemetry setting; ``field_name`` names it."""
-
-    def __init__(self, message: str, field_name: str) -> None:
-        super().__init__(message)
-        self.field_name = field_name
 
 
 @dataclass(frozen=True)
