@@ -113,7 +113,6 @@ class Pipeline:
         od = cfg.odometry
         self.trimmer = (VelocityTrim(od) if od.enabled and policy is not None
                         and policy.needs_velocity else None)
-        self.trim: tuple[float, float] = (0.0, 0.0)
         self.trim_measured = 0  # revolutions that measured the LiDAR's velocity
         self.trim_peak = 0.0  # the trim's largest magnitude, m/s
 
@@ -144,7 +143,7 @@ class Pipeline:
                 pc = self.pcfg
                 pts = scan_points(rev.angle_cw_deg, rev.distance_m, self.trimmer.cfg,
                                   pc.mount_yaw_deg, pc.upside_down, pc.range_min_m)
-                self.trim = tx, ty = self.trimmer.update(pts, rev.t, reported)
+                tx, ty = self.trimmer.update(pts, rev.t, reported)
                 self.trim_measured += self.trimmer.lidar_velocity is not None
                 self.trim_peak = max(self.trim_peak, math.hypot(tx, ty))
             self.body_velocity = (None if reported is None
@@ -159,6 +158,11 @@ class Pipeline:
             # velocity plus what the estimate is off by, so the truth meets the policy's
             out.append(sup.handle(PolicyOutput(t, forward + tx, left + ty)))
         return self._count(out)
+
+    @property
+    def trim(self) -> tuple[float, float]:
+        """The LiDAR velocity trim now, m/s body FLU (zero without a trim)."""
+        return self.trimmer.trim if self.trimmer is not None else (0.0, 0.0)
 
     def odometry_record(self) -> dict | None:
         """The trim's record so far (None: no trim): revolutions that measured the LiDAR's

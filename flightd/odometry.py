@@ -140,7 +140,7 @@ def register(prev: np.ndarray, cur: np.ndarray, guess_xy: tuple[float, float],
         return Registration(x, y, th, 0, 0.0, False)
     g0, g1 = cfg.gate_m
     pairs, info = 0, 0.0
-    cand = None  # (n_cur, CANDIDATES) indices into P: each current point's nearest at first
+    cand = None  # (n_cur, len(NEIGHBOURS)) indices into P: about each one's first nearest
     for it in range(cfg.iterations):
         gate = g0 * (g1 / g0) ** (it / max(cfg.iterations - 1, 1))
         c, s = math.cos(th), math.sin(th)
