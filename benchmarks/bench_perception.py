@@ -20,6 +20,9 @@ Stages: ``frames`` (``lidar_cw_to_body_ccw_deg``), ``bin_min``, ``fill_invalid``
 validity mask and range clipping). Timing: best of ``--repeat`` rounds of a loop of
 ≈ ``--round-ms`` each, new and reference interleaved, so a noisy neighbour hurts both alike.
 
+``steps 1-4`` times the simulator's compiled twin of the frames, binning and filling
+(``forestsim.sim.bin_fill``) against the numpy version the daemon runs.
+
 ``--close-gaps M`` also times step 5, the gap closing (``close_gaps``, off in the reference
 and by default), on the filled ranges of the same input, against the peer "rest": the whole
 ``scan_to_observation`` without it, measured in the same rounds; then the simulator's compiled
@@ -197,6 +200,16 @@ def main() -> int:
                   for f in (scan_to_observation, ref.scan_to_observation)]
         print(f"      ({zeros:.0%} zero distances; observations identical to the reference; "
               f"minor page faults per call: new {faults[0]:.0f}, reference {faults[1]:.0f})")
+        from flightd.perception import _bin_fill_rows
+        from forestsim.sim.bin_fill import bin_fill_rows  # the simulator's compiled twin
+
+        bin_fill_rows(angle, dist, cfg)  # compiled (or loaded from numba's cache) first
+        t_jit, t_np = best_us([lambda a=angle, d=dist: bin_fill_rows(a, d, cfg),
+                               lambda a=angle, d=dist: _bin_fill_rows(a, d, cfg)],
+                              args.repeat, args.round_ms)
+        print(f"{rows:>4}  {'steps 1-4':<13}{t_jit:12.1f}{t_jit / rows:9.2f}"
+              f"{'numpy':>12}{t_np / rows:9.2f}{t_np / t_jit:7.1f}x faster than numpy "
+              "(forestsim.sim.bin_fill: frames, binning, filling; the same bits)")
         if args.close_gaps > 0:
             ranges = ref.fill_invalid(ref.bin_min(
                 ref.lidar_cw_to_body_ccw_deg(angle), dist, np.isfinite(dist) & (dist > 0.0),

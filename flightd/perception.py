@@ -383,10 +383,13 @@ def normalise(ranges_m: np.ndarray, range_max_m: float) -> np.ndarray:
     return _normalise_inplace(x, range_max_m)
 
 
-def _normalise_inplace(x: np.ndarray, range_max_m: float, centred: bool = True) -> np.ndarray:
+def _normalise_inplace(x: np.ndarray, range_max_m: float, centred: bool = True,
+                       bounded: bool = False) -> np.ndarray:
     """:func:`normalise` on a float64 scratch array, which is overwritten; ``centred``:
     ``h`` was already subtracted. Dividing by a power of two ``h`` (16 m → 8) is a
-    multiplication by its exact reciprocal: the same correctly rounded result, cheaper."""
+    multiplication by its exact reciprocal: the same correctly rounded result, cheaper.
+    ``bounded``: ``x`` already lies in [0, range_max] (not centred), so the result lies in
+    [−1, 1] without the clip — rounding is monotonic, and ``range_max − h`` is ``h``."""
     h = range_max_m / 2.0
     if not centred:
         x -= h
@@ -394,16 +397,16 @@ def _normalise_inplace(x: np.ndarray, range_max_m: float, centred: bool = True) 
         x *= 1.0 / h
     else:
         x /= h
-    return x.clip(-1.0, 1.0, out=x).astype(np.float32)
+    if not bounded:
+        x.clip(-1.0, 1.0, out=x)
+    return x.astype(np.float32)
 
 
-def scan_to_ranges(
-    angle_cw_deg: np.ndarray, distance_m: np.ndarray, cfg: PerceptionConfig,
-    close_rows=_close_rows,
-) -> np.ndarray:
-    """Steps 1–5: raw revolution (sensor CW angles, metres, 0 = invalid) → beam ranges (m).
-    ``close_rows``: the gap closing's implementation (the simulator's is compiled, with the
-    same answer)."""
+def _bin_fill_rows(
+    angle_cw_deg: np.ndarray, distance_m: np.ndarray, cfg: PerceptionConfig
+) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Steps 1–4 on ``(..., samples)`` arrays → ``(ranges, lead)``: the filled beam ranges
+    (rows, n_beams) in metres, a fresh array with no ``inf`` left, and the leading shape."""
     dist = np.asarray(distance_m, dtype=np.float64)
     angle_body = np.asarray(
         lidar_cw_to_body_ccw_deg(angle_cw_deg, cfg.mount_yaw_deg, cfg.upside_down)
@@ -430,21 +433,33 @@ def scan_to_ranges(
         else None
     )
     _fill_rows(ranges, cfg.range_max_m, cfg.max_fill_gap_beams, always)
+    return ranges, dist.shape[:-1]
+
+
+def scan_to_ranges(
+    angle_cw_deg: np.ndarray, distance_m: np.ndarray, cfg: PerceptionConfig,
+    close_rows=_close_rows, bin_fill_rows=_bin_fill_rows,
+) -> np.ndarray:
+    """Steps 1–5: raw revolution (sensor CW angles, metres, 0 = invalid) → beam ranges (m).
+    ``close_rows`` and ``bin_fill_rows``: the implementations of step 5 and of steps 1–4
+    (the simulator's are compiled, with the same answer)."""
+    ranges, lead = bin_fill_rows(angle_cw_deg, distance_m, cfg)
     if cfg.close_gaps_m:
         close_rows(ranges, cfg.close_gaps_m, cfg.close_gaps_window_beams, cfg.range_max_m)
     ranges.clip(cfg.range_min_m, cfg.range_max_m, out=ranges)
-    return ranges.reshape(*dist.shape[:-1], cfg.n_beams)
+    return ranges.reshape(*lead, cfg.n_beams)
 
 
 def scan_to_observation(
     angle_cw_deg: np.ndarray, distance_m: np.ndarray, cfg: PerceptionConfig,
-    close_rows=_close_rows,
+    close_rows=_close_rows, bin_fill_rows=_bin_fill_rows,
 ) -> np.ndarray:
     """The whole pipeline: raw revolution → float32 observation in [−1, 1]."""
-    # scan_to_ranges returns a fresh array: normalise it in place
+    # scan_to_ranges returns a fresh array, clipped to [range_min ≥ 0, range_max]:
+    # normalise it in place
     return _normalise_inplace(
-        scan_to_ranges(angle_cw_deg, distance_m, cfg, close_rows), cfg.range_max_m,
-        centred=False)
+        scan_to_ranges(angle_cw_deg, distance_m, cfg, close_rows, bin_fill_rows),
+        cfg.range_max_m, centred=False, bounded=True)
 
 
 def valid_fraction(distance_m: np.ndarray) -> float:

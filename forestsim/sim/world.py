@@ -27,6 +27,7 @@ import numpy as np
 from flightd.odometry import OdometryConfig, VelocityTrim, scan_points
 from flightd.perception import PerceptionConfig, scan_to_observation
 from forestsim.sim import kernel
+from forestsim.sim.bin_fill import bin_fill_rows
 from forestsim.sim.close_gaps import close_rows
 from forestsim.sim.config import WorldConfig
 from forestsim.sim.forest import CHAIN_STEP, PAD_XY, GridSpec, generate_forest
@@ -354,7 +355,7 @@ class BatchWorld:
         self.last_rev = rev
         self.last_rev_idx = idx
         self.obs[idx] = scan_to_observation(rev.angle_cw_deg, rev.distance_m, self.perception,
-                                            close_rows)
+                                            close_rows, bin_fill_rows)
 
     def _update_trims(self, idx: np.ndarray) -> None:
         """Worlds ``idx`` just took a revolution: their trims take it in, with the velocity
