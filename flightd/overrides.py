@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import re
 import types
 import typing
 from collections.abc import Iterable, Mapping
@@ -30,12 +31,21 @@ def split(item: str, *, flag: str = "--set") -> tuple[str, str]:
     return key, raw
 
 
+# YAML 1.1 (PyYAML) reads 1e-4 as text: it wants a dot in the mantissa. YAML 1.2 and
+# every other tool read it as a number, so a user's ``lr=1e-4`` means one
+_EXPONENT_FLOAT = re.compile(r"[-+]?(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)[eE][-+]?[0-9]+")
+
+
 def parse_value(raw: str) -> Any:
-    """The YAML value of ``raw``; text that is not valid YAML is kept as a string."""
+    """The YAML value of ``raw`` (``1e-4`` a float, as in YAML 1.2); text that is not valid
+    YAML is kept as a string."""
     try:
-        return yaml.safe_load(raw)
+        value = yaml.safe_load(raw)
     except yaml.YAMLError:
         return raw
+    if isinstance(value, str) and _EXPONENT_FLOAT.fullmatch(raw.strip()):
+        return float(value)
+    return value
 
 
 def parse(items: Iterable[str] | None, *, flag: str = "--set") -> dict[str, str]:

@@ -116,3 +116,56 @@ def test_asymmetric_critic_actor_ignores_privileged_inputs(tmp_path):
     assert contract.obs_size == 362
     actor = actor_module(PPO.load(tmp_path / "m.zip", device="cpu"))
     assert actor(obs[:, :362]).shape == (5, 2)
+
+
+def test_proximity_features_hand_computed():
+    import gymnasium as gym
+    import torch
+
+    from forestsim.learn.networks import Proximity
+
+    space = gym.spaces.Box(-2.0, 2.0, (4 + 2 + 1,))
+    f = Proximity(space, n_beams=4, half_range_m=8.0, reach_m=4.0, n_privileged=1)
+    # beams at 0.6 m, 2 m, 4 m and 16 m; two velocity inputs; one privileged input
+    x = torch.tensor([[0.6 / 8 - 1, 2 / 8 - 1, 4 / 8 - 1, 1.0, 0.5, -0.5, 1.7]])
+    out = f(x)
+    assert out.shape == (1, 11) and f.features_dim == 11
+    torch.testing.assert_close(out[0, :7], torch.tensor([*x[0, :6], 0.0]))  # privileged: 0
+    torch.testing.assert_close(out[0, 7:], torch.tensor([0.85, 0.5, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="proximity reach"):
+        Proximity(space, n_beams=4, reach_m=0.0)
+
+
+@pytest.mark.parametrize("critic_state", [False, True])
+def test_a_proximity_run_exports_and_starts_at_its_initial_action(tmp_path, critic_state):
+    import torch
+    from stable_baselines3 import PPO
+
+    from forestsim.learn.export import actor_module
+
+    d = tmp_path / "run"
+    sets = [a for s in [*TINY, "world.observe_velocity=true", "features=proximity",
+                        f"world.critic_state={str(critic_state).lower()}", "n_epochs=1",
+                        "total_timesteps=512", "eval_every=512", "learning_rate=1e-9",
+                        "init_action=[0.6,-0.2]", "world.shield=null"] for a in ("--set", s)]
+    run("train", "--run-dir", str(d), *sets)
+    model = PPO.load(d / "latest.zip", device="cpu")
+    extractor = model.policy.pi_features_extractor
+    assert type(extractor).__name__ == "Proximity"
+    actor = actor_module(model)
+    obs = torch.rand(64, 362) * 2 - 1
+    with torch.no_grad():
+        mean = actor(obs).mean(0)
+    # the last layer's weights start near 0 (SB3's gain 0.01): the mean action is its bias
+    torch.testing.assert_close(mean, torch.tensor([0.6, -0.2]), atol=0.05, rtol=0)
+    run("export", str(d / "latest.zip"), "--out", str(tmp_path / "p.onnx"))
+    sess = ort.InferenceSession(str(tmp_path / "p.onnx"))
+    name = sess.get_inputs()[0].name
+    got = sess.run(None, {name: obs.numpy()})[0]
+    np.testing.assert_allclose(got, actor(obs).detach().numpy(), atol=1e-5)
+
+
+def test_init_action_is_checked():
+    out = run("train", "--run-dir", "/nonexistent/x", "--set", "init_action=[2,0]",
+              check=False)
+    assert out.returncode == 2 and "init_action" in out.stderr

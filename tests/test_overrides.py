@@ -24,6 +24,16 @@ def test_values_are_yaml_and_a_later_item_wins():
     assert got == {"a": {"k": 1, "b": True}, "c": {"d": [1, 2]}, "e": "x: ["}
 
 
+@pytest.mark.parametrize("raw, value", [("1e-4", 1e-4), ("-2E3", -2000.0), ("3.0e-4", 3e-4),
+                                        (".5e1", 5.0), ("1e", "1e"), ("e5", "e5"),
+                                        ("'1e-4'", "1e-4")])
+def test_exponent_floats_are_numbers_as_in_yaml_1_2(raw, value):
+    got = apply_to_dict({}, [f"x={raw}"])["x"]
+    assert got == value and type(got) is type(value)
+    if isinstance(value, float):
+        assert apply_to_dataclass(_Cfg(), [f"lr={raw.lstrip('-')}"]).lr == abs(value)
+
+
 @pytest.mark.parametrize("item", ["novalue", "=1", "a..b=1", ".a=1"])
 def test_malformed_items_name_themselves(item):
     with pytest.raises(OverrideError, match=r"--set .*expected KEY=VALUE"):

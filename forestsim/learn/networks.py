@@ -6,6 +6,12 @@ and a tree at 40° should mean nearly the same thing, and a convolution shares i
 weights across bearings, where an MLP must learn every bearing separately. The scan
 wraps at 360°, so padding is circular. Any extra inputs after the beams (the measured
 velocity) bypass the convolution and join the flattened features.
+``"proximity"``: the observation as it is, plus each beam's proximity
+``max(0, 1 − r / reach)`` (r in metres, from the observation itself). Why: in the contract's
+``(r − 8) / 8`` a trunk at 0.6 m and one at 2 m differ by 0.18 of the input's span of 2,
+while the open beams at +1 dominate every first-layer sum; as proximity they differ by 0.35
+of 1, and open beams read 0. The transform is a fixed part of the network, so an exported
+policy still takes the contract's observation.
 """
 
 from __future__ import annotations
@@ -75,20 +81,60 @@ class ActorMask(BaseFeaturesExtractor):
         return obs.flatten(1) * self.mask
 
 
+class Proximity(BaseFeaturesExtractor):
+    """The observation (its last ``n_privileged`` inputs zeroed, as :class:`ActorMask`
+    does) followed by the first ``n_beams`` inputs as proximities ``max(0, 1 − r / reach_m)``,
+    ``r = (x + 1) · half_range_m`` the beam's range in metres."""
+
+    def __init__(self, observation_space: gym.spaces.Box, n_beams: int = 360,
+                 half_range_m: float = 8.0, reach_m: float = 4.0,
+                 n_privileged: int = 0) -> None:
+        n = int(observation_space.shape[0])
+        super().__init__(observation_space, n + n_beams)
+        if not 0.0 < reach_m <= 2.0 * half_range_m:
+            raise ValueError(f"proximity reach must be in (0, {2 * half_range_m:g}] m, "
+                             f"not {reach_m!r}")
+        self.n_beams = n_beams
+        # r / reach = (x + 1) · h / reach: one scale and one offset on the input
+        self.scale = half_range_m / reach_m
+        mask = torch.ones(n)
+        if n_privileged:
+            mask[n - n_privileged:] = 0.0
+        self.register_buffer("mask", mask)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs.flatten(1) * self.mask
+        near = torch.clamp(1.0 - (x[:, : self.n_beams] + 1.0) * self.scale, min=0.0)
+        return torch.cat([x, near], dim=1)
+
+
 class AsymmetricActorCriticPolicy(ActorCriticPolicy):
-    def __init__(self, *args, n_privileged: int = 3, **kwargs) -> None:
+    """The critic sees the whole observation, the actor all but the last ``n_privileged``
+    inputs; with ``proximity`` (the :class:`Proximity` keyword arguments but
+    ``n_privileged``) both see the beams' proximities as well."""
+
+    def __init__(self, *args, n_privileged: int = 3, proximity: dict | None = None,
+                 **kwargs) -> None:
         self.n_privileged = n_privileged
+        self.proximity = proximity
         kwargs["share_features_extractor"] = False
         super().__init__(*args, **kwargs)
 
     def _build(self, lr_schedule) -> None:
         # swap in the masked actor view before the networks and the optimiser are built
-        self.features_extractor = ActorMask(self.observation_space, self.n_privileged)
+        if self.proximity is not None:
+            self.features_extractor = Proximity(self.observation_space, **self.proximity,
+                                                n_privileged=self.n_privileged)
+            self.vf_features_extractor = Proximity(self.observation_space, **self.proximity)
+        else:
+            self.features_extractor = ActorMask(self.observation_space, self.n_privileged)
+            self.vf_features_extractor = FlattenExtractor(self.observation_space)
         self.pi_features_extractor = self.features_extractor
-        self.vf_features_extractor = FlattenExtractor(self.observation_space)
+        self.features_dim = self.features_extractor.features_dim
         super()._build(lr_schedule)
 
     def _get_constructor_parameters(self) -> dict:
         data = super()._get_constructor_parameters()
         data["n_privileged"] = self.n_privileged
+        data["proximity"] = self.proximity
         return data

@@ -65,6 +65,10 @@ class TrainConfig:
     log_std_schedule: list[float] | None = None
     target_kl: float | None = None  # stop an update's epochs early past this KL
     init_from: str | None = None  # another model's weights: a .zip, or an actor P.onnx#MEMBER
+    # [vx, vy] in [-1, 1]: a fresh actor's mean action starts here (its last layer's bias)
+    # instead of at rest — a prior, not a teacher: zero-mean exploration at rest earns the
+    # backward penalty and learns to hover before it ever meets a tree
+    init_action: list[float] | None = None
     # > 0: pull the actor's mean action towards init_from's on every minibatch's states,
     # this × mean squared distance added to PPO's loss (forestsim.learn.anchor); 0: off
     anchor_coef: float = 0.0
@@ -74,7 +78,10 @@ class TrainConfig:
     pi_layers: list[int] = field(default_factory=lambda: [128, 128])  # policy MLP (the paper's)
     vf_layers: list[int] = field(default_factory=lambda: [256, 256])  # value MLP (the paper's)
     activation: str = "relu"  # "relu" or "tanh"
-    features: str = "mlp"  # "mlp" (the paper's) or "cnn" (circular conv over the beams)
+    # "mlp" (the paper's), "cnn" (circular conv over the beams) or "proximity" (the MLP
+    # also gets each beam's max(0, 1 − r / proximity_reach_m): forestsim.learn.networks)
+    features: str = "mlp"
+    proximity_reach_m: float = 4.0  # features "proximity": beams nearer than this count
     normalize_reward: bool = True  # VecNormalize on rewards only; observations stay raw
     seed: int = 1  # training forests and network initialisation
     torch_threads: int = 1  # torch's intra-op threads
@@ -147,19 +154,29 @@ def policy_kwargs(cfg: TrainConfig) -> dict[str, Any]:
         "net_arch": {"pi": list(cfg.pi_layers), "vf": list(cfg.vf_layers)},
         "activation_fn": act, "log_std_init": cfg.log_std_init,
     }
-    if cfg.world_config().critic_state:
+    world = cfg.world_config()
+    proximity = {"n_beams": 360, "half_range_m": world.sensor.range_max_m / 2.0,
+                 "reach_m": cfg.proximity_reach_m}
+    if world.critic_state:
         from forestsim.sim.world import BatchWorld
 
-        if cfg.features != "mlp":
-            raise ValueError("critic_state needs features='mlp'")
+        if cfg.features not in ("mlp", "proximity"):
+            raise ValueError("critic_state needs features='mlp' or 'proximity'")
         kw["n_privileged"] = BatchWorld.N_CRITIC
+        if cfg.features == "proximity":
+            kw["proximity"] = proximity
+    elif cfg.features == "proximity":
+        from forestsim.learn.networks import Proximity
+
+        kw["features_extractor_class"] = Proximity
+        kw["features_extractor_kwargs"] = proximity
     if cfg.features == "cnn":
         from forestsim.learn.networks import ScanCNN
 
         kw["features_extractor_class"] = ScanCNN
         kw["features_extractor_kwargs"] = {"n_beams": 360}
-    elif cfg.features != "mlp":
-        raise ValueError(f"features must be 'mlp' or 'cnn', got {cfg.features!r}")
+    elif cfg.features not in ("mlp", "proximity"):
+        raise ValueError(f"features must be 'mlp', 'cnn' or 'proximity', got {cfg.features!r}")
     return kw
 
 
@@ -205,6 +222,14 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
             policy_kwargs=policy_kwargs(cfg),
         )
 
+    if cfg.init_action is not None and not resume:
+        if cfg.init_from:
+            raise ValueError("init_action and init_from both set the actor: choose one")
+        if len(cfg.init_action) != 2 or not all(-1.0 <= float(v) <= 1.0
+                                                for v in cfg.init_action):
+            raise ValueError(f"init_action must be [vx, vy] in [-1, 1], not {cfg.init_action!r}")
+        with torch.no_grad():
+            model.policy.action_net.bias.copy_(torch.tensor(cfg.init_action))
     if cfg.init_from and not resume:
         from forestsim.learn.warmstart import is_onnx_spec, load_onnx_actor
 
