@@ -214,6 +214,26 @@ def test_reward_near_tree_measured_from_the_body(clearance, expected):
     assert w.min_clearance[0] == pytest.approx(clearance, abs=1e-12)
 
 
+@pytest.mark.parametrize(("clearance", "expected"), [(0.10, -1.0 * (1 - 0.10 / 0.8)),
+                                                     (0.40, -0.5), (0.79, -1.0 * (1 - 0.79 / 0.8)),
+                                                     (0.81, 0.0)])
+def test_graded_near_tree_term_grows_as_the_bark_nears(clearance, expected):
+    cfg = CFG.with_(task={"near_tree_m": 0.8, "reward_near_tree": -1.0,
+                          "near_tree_graded": True})
+    rt = 0.3
+    w = make_world(cfg, trees=[(0.0, R_BODY + rt + clearance, rt)])
+    _, rew, term, _ = w.step(np.array([[0.0, 0.0]]))
+    assert float(rew[0]) == pytest.approx(expected, abs=1e-12)
+    assert not term[0]
+
+
+@pytest.mark.parametrize("task", [{"near_tree_graded": "yes"},
+                                  {"near_tree_graded": True, "near_tree_m": 0.0}])
+def test_graded_near_tree_settings_are_checked(task):
+    with pytest.raises(ValueError, match="near_tree_graded"):
+        WorldConfig.from_dict({"task": task})
+
+
 def test_reward_near_tree_counts_once_per_step_not_per_tree():
     """Two trunks both within 0.15 m: the paper's term is a single −0.25."""
     rt = 0.2

@@ -80,7 +80,8 @@ class ForestEnv(gym.Env):
     ## Rewards
     Summed every physics step (``drone.dt_s``, 20 ms): ``reward_speed`` × vx (tripled by
     ``reward_backward_factor`` when vx < 0), ``reward_off_centre`` × |y|,
-    ``reward_near_tree`` when the body is within ``near_tree_m`` of a trunk, and
+    ``reward_near_tree`` when the body is within ``near_tree_m`` of a trunk (with
+    ``near_tree_graded`` scaled by ``1 − clearance / near_tree_m``), and
     ``reward_collision`` once on a collision (all in ``task``).
 
     ## Episode End

@@ -185,10 +185,21 @@ class TaskConfig:
     max_time_s: float = 90.0
     near_tree_m: float = 0.15
     reward_near_tree: float = -0.25
+    # true: the near-tree term grows as the bark nears, reward_near_tree × (1 − clearance /
+    # near_tree_m), instead of switching on at near_tree_m: a gradient towards clearance
+    near_tree_graded: bool = False
     reward_collision: float = -1.5
     reward_off_centre: float = -0.1  # × |y|
     reward_speed: float = 0.8  # × vx
     reward_backward_factor: float = 3.0  # vx < 0: 0.8·vx·3
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.near_tree_graded, bool):
+            raise ValueError(f"task.near_tree_graded must be true or false, "
+                             f"not {self.near_tree_graded!r}")
+        if self.near_tree_graded and not self.near_tree_m > 0:
+            raise ValueError(f"task.near_tree_graded needs task.near_tree_m > 0, "
+                             f"not {self.near_tree_m!r}")
 
 
 @dataclass(frozen=True)

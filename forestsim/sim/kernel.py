@@ -96,6 +96,7 @@ class Params(NamedTuple):
     x_min: float
     near_tree_m: float
     r_near: float
+    near_graded: bool  # r_near × (1 − clearance / near_tree_m) inside near_tree_m
     r_collision: float
     r_off_centre: float
     r_speed: float
@@ -678,7 +679,7 @@ def _advance_world(i: int, p: Params, s: State, actions: np.ndarray, reward: np.
         rw = p.r_speed * nvx * (p.r_backward if nvx < 0 else 1.0)
         rw += p.r_off_centre * abs(ny)
         if clearance < p.near_tree_m:
-            rw += p.r_near
+            rw += p.r_near * (1.0 - clearance / p.near_tree_m if p.near_graded else 1.0)
         if collided:
             rw += p.r_collision
         reward[i] += rw

@@ -152,6 +152,7 @@ class BatchWorld:
             goal_x=float(t.goal_x_m), milestone_x=float(self.milestone_x_m),
             half_width=float(t.corridor_half_width_m), x_min=float(t.x_min_m),
             near_tree_m=float(t.near_tree_m), r_near=float(t.reward_near_tree),
+            near_graded=bool(t.near_tree_graded),
             r_collision=float(t.reward_collision), r_off_centre=float(t.reward_off_centre),
             r_speed=float(t.reward_speed), r_backward=float(t.reward_backward_factor),
             samples=int(s.samples_per_rev), res_deg=360.0 / s.samples_per_rev,
