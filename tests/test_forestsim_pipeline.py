@@ -136,8 +136,9 @@ def test_proximity_features_hand_computed():
         Proximity(space, n_beams=4, reach_m=0.0)
 
 
-@pytest.mark.parametrize("critic_state", [False, True])
-def test_a_proximity_run_exports_and_starts_at_its_initial_action(tmp_path, critic_state):
+@pytest.mark.parametrize("critic_state, bounded", [(False, True), (True, False)])
+def test_a_proximity_run_exports_and_starts_at_its_initial_action(tmp_path, critic_state,
+                                                                  bounded):
     import torch
     from stable_baselines3 import PPO
 
@@ -147,16 +148,19 @@ def test_a_proximity_run_exports_and_starts_at_its_initial_action(tmp_path, crit
     sets = [a for s in [*TINY, "world.observe_velocity=true", "features=proximity",
                         f"world.critic_state={str(critic_state).lower()}", "n_epochs=1",
                         "total_timesteps=512", "eval_every=512", "learning_rate=1e-9",
-                        "init_action=[0.6,-0.2]", "world.shield=null"] for a in ("--set", s)]
+                        "init_action=[0.6,-0.2]", "world.shield=null",
+                        f"bounded_mean={str(bounded).lower()}"] for a in ("--set", s)]
     run("train", "--run-dir", str(d), *sets)
     model = PPO.load(d / "latest.zip", device="cpu")
     extractor = model.policy.pi_features_extractor
     assert type(extractor).__name__ == "Proximity"
+    assert isinstance(model.policy.action_net, torch.nn.Sequential) == bounded
     actor = actor_module(model)
     obs = torch.rand(64, 362) * 2 - 1
     with torch.no_grad():
         mean = actor(obs).mean(0)
     # the last layer's weights start near 0 (SB3's gain 0.01): the mean action is its bias
+    # (bounded: tanh of it)
     torch.testing.assert_close(mean, torch.tensor([0.6, -0.2]), atol=0.05, rtol=0)
     run("export", str(d / "latest.zip"), "--out", str(tmp_path / "p.onnx"))
     sess = ort.InferenceSession(str(tmp_path / "p.onnx"))
@@ -169,3 +173,21 @@ def test_init_action_is_checked():
     out = run("train", "--run-dir", "/nonexistent/x", "--set", "init_action=[2,0]",
               check=False)
     assert out.returncode == 2 and "init_action" in out.stderr
+
+
+def test_a_bounded_mean_stays_inside_the_box():
+    import gymnasium as gym
+    import torch
+
+    from forestsim.learn.networks import BoundedMeanPolicy
+
+    space = gym.spaces.Box(-1.0, 1.0, (8,))
+    pol = BoundedMeanPolicy(space, gym.spaces.Box(-1.0, 1.0, (2,)), lambda _: 3e-4)
+    head = pol.action_net[0]
+    with torch.no_grad():
+        head.weight.fill_(10.0)  # far past the box unbounded
+        assert (pol.get_distribution(torch.ones(4, 8)).distribution.mean <= 1.0).all()
+        head.weight.zero_()
+        head.bias.fill_(0.5)
+        mean = pol.get_distribution(torch.ones(4, 8)).distribution.mean
+    torch.testing.assert_close(mean, torch.full((4, 2), float(np.tanh(0.5))))

@@ -108,15 +108,34 @@ class Proximity(BaseFeaturesExtractor):
         return torch.cat([x, near], dim=1)
 
 
+def bound_mean(policy: ActorCriticPolicy) -> None:
+    """The Gaussian's mean through tanh, so it stays inside the action box. Why: unbounded,
+    PPO's mean runs past the box (measured: median forward command 1.4, a quarter above
+    2.0, where the vehicle flies 1.0), every sample there is clipped to the same command, and
+    the gradient that would slow the drone down is gone. The Linear stays inside, so the
+    optimiser already holds its parameters; an export takes ``action_net`` whole."""
+    policy.action_net = nn.Sequential(policy.action_net, nn.Tanh())
+
+
+class BoundedMeanPolicy(ActorCriticPolicy):
+    """SB3's MLP policy with :func:`bound_mean`."""
+
+    def _build(self, lr_schedule) -> None:
+        super()._build(lr_schedule)
+        bound_mean(self)
+
+
 class AsymmetricActorCriticPolicy(ActorCriticPolicy):
     """The critic sees the whole observation, the actor all but the last ``n_privileged``
     inputs; with ``proximity`` (the :class:`Proximity` keyword arguments but
-    ``n_privileged``) both see the beams' proximities as well."""
+    ``n_privileged``) both see the beams' proximities as well; ``bounded_mean``:
+    :func:`bound_mean`."""
 
     def __init__(self, *args, n_privileged: int = 3, proximity: dict | None = None,
-                 **kwargs) -> None:
+                 bounded_mean: bool = False, **kwargs) -> None:
         self.n_privileged = n_privileged
         self.proximity = proximity
+        self.bounded_mean = bounded_mean
         kwargs["share_features_extractor"] = False
         super().__init__(*args, **kwargs)
 
@@ -132,9 +151,12 @@ class AsymmetricActorCriticPolicy(ActorCriticPolicy):
         self.pi_features_extractor = self.features_extractor
         self.features_dim = self.features_extractor.features_dim
         super()._build(lr_schedule)
+        if self.bounded_mean:
+            bound_mean(self)
 
     def _get_constructor_parameters(self) -> dict:
         data = super()._get_constructor_parameters()
         data["n_privileged"] = self.n_privileged
         data["proximity"] = self.proximity
+        data["bounded_mean"] = self.bounded_mean
         return data

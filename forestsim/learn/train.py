@@ -69,6 +69,9 @@ class TrainConfig:
     # instead of at rest — a prior, not a teacher: zero-mean exploration at rest earns the
     # backward penalty and learns to hover before it ever meets a tree
     init_action: list[float] | None = None
+    # the action mean through tanh, inside the box (forestsim.learn.networks.bound_mean);
+    # unbounded it drifts past the box, where clipping hides every sample's effect
+    bounded_mean: bool = False
     # > 0: pull the actor's mean action towards init_from's on every minibatch's states,
     # this × mean squared distance added to PPO's loss (forestsim.learn.anchor); 0: off
     anchor_coef: float = 0.0
@@ -143,6 +146,10 @@ def policy_class(cfg: TrainConfig) -> Any:
         from forestsim.learn.networks import AsymmetricActorCriticPolicy
 
         return AsymmetricActorCriticPolicy
+    if cfg.bounded_mean:
+        from forestsim.learn.networks import BoundedMeanPolicy
+
+        return BoundedMeanPolicy
     return "MlpPolicy"
 
 
@@ -163,6 +170,7 @@ def policy_kwargs(cfg: TrainConfig) -> dict[str, Any]:
         if cfg.features not in ("mlp", "proximity"):
             raise ValueError("critic_state needs features='mlp' or 'proximity'")
         kw["n_privileged"] = BatchWorld.N_CRITIC
+        kw["bounded_mean"] = cfg.bounded_mean
         if cfg.features == "proximity":
             kw["proximity"] = proximity
     elif cfg.features == "proximity":
@@ -228,8 +236,12 @@ def train(cfg: TrainConfig, run_dir: str | Path, resume: bool = False) -> Path:
         if len(cfg.init_action) != 2 or not all(-1.0 <= float(v) <= 1.0
                                                 for v in cfg.init_action):
             raise ValueError(f"init_action must be [vx, vy] in [-1, 1], not {cfg.init_action!r}")
+        bias = torch.tensor(cfg.init_action, dtype=torch.float32)
+        head = model.policy.action_net
+        if cfg.bounded_mean:  # tanh(bias) is the mean: ±1 is out of its reach
+            head, bias = head[0], torch.atanh(bias.clamp(-0.999, 0.999))
         with torch.no_grad():
-            model.policy.action_net.bias.copy_(torch.tensor(cfg.init_action))
+            head.bias.copy_(bias)
     if cfg.init_from and not resume:
         from forestsim.learn.warmstart import is_onnx_spec, load_onnx_actor
 
