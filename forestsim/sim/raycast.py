@@ -207,9 +207,9 @@ _hit_beams_r = (_numba.njit(cache=True, nogil=True, inline="always")(_hit_beams_
                 if _numba is not None else None)
 
 
-def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_deg, sign,
-                   res_deg, margin, tx, ty, tr, n_trees, range_max, out,
-                   hit_r):  # pragma: no cover
+def _cast_body_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_deg, sign,
+                  res_deg, margin, tx, ty, tr, n_trees, range_max, out,
+                  hit_r):  # pragma: no cover
     """One world: ``n_trees`` trees (centres ``tx``, ``ty``, radii ``tr``) against its
     ``M`` samples (unit vectors ``ux``/``uy``, origins ``ox``/``oy`` when ``use_origins``
     else the point ``mx, my``). Writes ranges into ``out`` (M,), ``inf`` where nothing
@@ -283,6 +283,44 @@ def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_d
     for j in range(M):
         if out[j] > range_max:
             out[j] = np.inf
+
+
+# inlined (numba IR) into one function per value of ``use_origins``, where it is a constant
+_cast_body = (_numba.njit(cache=True, nogil=True, inline="always")(_cast_body_py)
+              if _numba is not None else None)
+
+
+def _cast_from_origins_py(mx, my, move, ox, oy, ux, uy, mount_deg, phase_deg, sign, res_deg,
+                          margin, tx, ty, tr, n_trees, range_max, out,
+                          hit_r):  # pragma: no cover - compiled
+    _cast_body(mx, my, move, ox, oy, True, ux, uy, mount_deg, phase_deg, sign, res_deg, margin,
+               tx, ty, tr, n_trees, range_max, out, hit_r)
+
+
+def _cast_from_point_py(mx, my, move, ox, oy, ux, uy, mount_deg, phase_deg, sign, res_deg,
+                        margin, tx, ty, tr, n_trees, range_max, out,
+                        hit_r):  # pragma: no cover - compiled
+    _cast_body(mx, my, move, ox, oy, False, ux, uy, mount_deg, phase_deg, sign, res_deg, margin,
+               tx, ty, tr, n_trees, range_max, out, hit_r)
+
+
+_cast_from_origins = (_numba.njit(cache=True, nogil=True)(_cast_from_origins_py)
+                      if _numba is not None else None)
+_cast_from_point = (_numba.njit(cache=True, nogil=True)(_cast_from_point_py)
+                    if _numba is not None else None)
+
+
+def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_deg, sign,
+                   res_deg, margin, tx, ty, tr, n_trees, range_max, out,
+                   hit_r):  # pragma: no cover - compiled
+    """:func:`_cast_body`, compiled once per value of ``use_origins``. Why: with the flag a
+    run-time value, the simulator's cast ran 1.5–3× slower (measured in its step)."""
+    if use_origins:
+        _cast_from_origins(mx, my, move, ox, oy, ux, uy, mount_deg, phase_deg, sign, res_deg,
+                           margin, tx, ty, tr, n_trees, range_max, out, hit_r)
+    else:
+        _cast_from_point(mx, my, move, ox, oy, ux, uy, mount_deg, phase_deg, sign, res_deg,
+                         margin, tx, ty, tr, n_trees, range_max, out, hit_r)
 
 
 _cast_world = (_numba.njit(cache=True, nogil=True)(_cast_world_py)
