@@ -191,3 +191,25 @@ def test_a_bounded_mean_stays_inside_the_box():
         head.bias.fill_(0.5)
         mean = pol.get_distribution(torch.ones(4, 8)).distribution.mean
     torch.testing.assert_close(mean, torch.full((4, 2), float(np.tanh(0.5))))
+
+
+def test_the_scratch_config_is_the_unshielded_recipe_and_trains(tmp_path):
+    from pathlib import Path
+
+    from stable_baselines3 import PPO
+
+    from forestsim.learn.train import TrainConfig
+
+    path = Path(__file__).parents[1] / "forestsim" / "configs" / "ppo_scratch.yaml"
+    cfg = TrainConfig.load(path)
+    world = cfg.world_config()
+    assert world.shield is None and world.critic_state and world.task.near_tree_graded
+    assert cfg.features == "proximity" and cfg.init_action == [0.6, 0.0]
+    assert cfg.pi_layers == [128, 128] and cfg.vf_layers == [256, 256]  # the paper's
+    d = tmp_path / "run"
+    sets = [a for s in [*TINY, "total_timesteps=512", "eval_every=512", "n_epochs=1"]
+            for a in ("--set", s)]
+    run("train", "--config", str(path), "--run-dir", str(d), *sets)
+    model = PPO.load(d / "latest.zip", device="cpu")
+    assert type(model.policy.pi_features_extractor).__name__ == "Proximity"
+    assert (d / "evals.jsonl").read_text().count("\n") == 1
