@@ -1,7 +1,8 @@
 """PPO from scratch on this machine: wall time to a success rate, and training throughput.
 
 Runs ``forestsim train`` (SB3 PPO, ``forestsim/configs/ppo.yaml``, the paper's networks) from
-scratch, shielded (the shipped configuration) and unshielded (``world.shield=null``), one
+scratch, shielded (the shipped configuration) and unshielded (``world.shield=null``), and the
+unshielded recipe ``forestsim/configs/ppo_scratch.yaml`` (``scratch``, docs/training.md), one
 after the other or side by side (``--parallel``), each for at most ``--minutes`` of wall time,
 then stops it as a user would (Ctrl-C: the run keeps what it did). From each run's
 ``evals.jsonl`` (the held-out evaluation every ``--eval-every`` decisions, ``eval_episodes``
@@ -34,14 +35,23 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_forestsim import ORIGINAL_STEPS_PER_S
 
-VARIANTS = {"shielded": [], "unshielded": ["world.shield=null"]}
+CONFIGS = Path(__file__).resolve().parents[1] / "forestsim" / "configs"
+# name → (configuration, --set overrides, decisions unless --max-decisions): the shipped
+# shielded run and the same unshielded, run until the budget ends, and the unshielded recipe
+# from scratch (docs/training.md) at its own length, which its σ schedule spans
+VARIANTS = {"shielded": (CONFIGS / "ppo.yaml", [], 20_000_000),
+            "unshielded": (CONFIGS / "ppo.yaml", ["world.shield=null"], 20_000_000),
+            "scratch": (CONFIGS / "ppo_scratch.yaml", [], None)}
 
 
 def start(name: str, out: Path, a: argparse.Namespace) -> subprocess.Popen:
-    sets = [*VARIANTS[name], f"eval_every={a.eval_every}", f"total_timesteps={a.max_decisions}",
-            f"seed={a.seed}", "progress_bar=false"]
-    cmd = [sys.executable, "-m", "forestsim.cli", "train", "--run-dir", str(out / name),
-           *(x for s in sets for x in ("--set", s))]
+    config, extra, total = VARIANTS[name]
+    total = a.max_decisions or total
+    sets = [*extra, f"eval_every={a.eval_every}", f"seed={a.seed}", "progress_bar=false"]
+    if total:
+        sets.append(f"total_timesteps={total}")
+    cmd = [sys.executable, "-m", "forestsim.cli", "train", "--config", str(config),
+           "--run-dir", str(out / name), *(x for s in sets for x in ("--set", s))]
     with open(out / f"{name}.log", "w") as log:  # the child keeps its own copy of the file
         return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
 
@@ -92,7 +102,8 @@ def main() -> int:
                     help="run the variants side by side (each then has one core)")
     ap.add_argument("--target", type=float, nargs="+", default=[0.91, 0.98])
     ap.add_argument("--eval-every", type=int, default=100_000, help="decisions")
-    ap.add_argument("--max-decisions", type=int, default=20_000_000)
+    ap.add_argument("--max-decisions", type=int, default=None,
+                    help="every run's total_timesteps (default: 20 M, scratch its config's)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", type=Path, default=Path("runs/bench_training"))
     ap.add_argument("--report", action="store_true", help="only print the table of --out")
@@ -108,9 +119,9 @@ def main() -> int:
         else:
             for n in a.variants:
                 wait(start(n, a.out, a), time.monotonic() + budget)
-    print(f"PPO from scratch (forestsim train, configs/ppo.yaml), budget {a.minutes:g} min per "
-          f"run{' side by side' if a.parallel else ''}; evaluation: 100 held-out forests every "
-          f"{a.eval_every:,} decisions")
+    print(f"PPO from scratch (forestsim train: configs/ppo.yaml; scratch: ppo_scratch.yaml), "
+          f"budget {a.minutes:g} min per run{' side by side' if a.parallel else ''}; "
+          f"evaluation: 100 held-out forests every {a.eval_every:,} decisions")
     heads = "".join(f"  to {100 * t:.0f} % (min, decisions)" for t in a.target)
     print(f"{'run':<11}{heads}  best (at)             decisions/s  env-steps/s  × peer")
     for n in a.variants:
