@@ -744,17 +744,10 @@ def scan_worlds(idx: np.ndarray, p: Params, s: State) -> None:
         scan_world(idx[q], p, s)
 
 
-# Worlds are handed to the threads a few at a time, not in one equal share each: a world
-# deep in the forest costs several times one at its start, so equal shares wait on the slower.
-PARALLEL_CHUNK = 4
-
-
 @numba.njit(cache=True, nogil=True, parallel=True)
 def scan_worlds_parallel(idx: np.ndarray, p: Params, s: State) -> None:
-    before = numba.set_parallel_chunksize(PARALLEL_CHUNK)
     for q in numba.prange(idx.shape[0]):
         scan_world(idx[q], p, s)
-    numba.set_parallel_chunksize(before)
 
 
 @_jit
@@ -771,7 +764,5 @@ def advance(p: Params, s: State, actions: np.ndarray, reward: np.ndarray,
 def advance_parallel(p: Params, s: State, actions: np.ndarray, reward: np.ndarray,
                      scanned: np.ndarray, est: Estimate | None = None) -> None:
     """:func:`advance` with the worlds spread over numba's threads."""
-    before = numba.set_parallel_chunksize(PARALLEL_CHUNK)
     for i in numba.prange(actions.shape[0]):
         _advance_world(i, p, s, actions, reward, scanned, est)
-    numba.set_parallel_chunksize(before)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from flightd.odometry import OdometryConfig, VelocityTrim, scan_points
@@ -41,6 +42,11 @@ from forestsim.sim.kernel import (
     TIMEOUT,
 )
 from forestsim.sim.shield import shield_numpy
+
+# With threads, worlds are handed out a few at a time, not in one equal share per thread: a
+# world deep in the forest costs several times one at its start, so equal shares wait on the
+# slower.
+PARALLEL_CHUNK = 4
 
 OUTCOMES = {RUNNING: "running", SUCCESS: "success", COLLISION: "collision",
             OUT_OF_BOUNDS: "out_of_bounds", TIMEOUT: "timeout"}
@@ -345,8 +351,11 @@ class BatchWorld:
     def _scan(self, idx: np.ndarray) -> None:
         """Take a revolution for worlds ``idx`` now: refresh their near trees and observation."""
         idx = np.asarray(idx, dtype=np.int64)
-        fn = kernel.scan_worlds_parallel if self.threads else kernel.scan_worlds
-        fn(idx, self._params(), self._state())
+        if self.threads:
+            with numba.parallel_chunksize(PARALLEL_CHUNK):
+                kernel.scan_worlds_parallel(idx, self._params(), self._state())
+        else:
+            kernel.scan_worlds(idx, self._params(), self._state())
         self._perceive(idx)
 
     def _perceive(self, idx: np.ndarray) -> None:
@@ -415,8 +424,13 @@ class BatchWorld:
         if self._trims:  # the daemon adds its trim after the policy (and its shield)
             a = np.clip(a, -1.0, 1.0) + self.trim / dc.max_speed_m_s
         # the kernel clips each action to the box, scales it and limits the speed's norm
-        fn = kernel.advance_parallel if self.threads else kernel.advance
-        fn(self._params(), self._state(), a, self._reward, self._scanned, self._estimate_state())
+        args = (self._params(), self._state(), a, self._reward, self._scanned,
+                self._estimate_state())
+        if self.threads:
+            with numba.parallel_chunksize(PARALLEL_CHUNK):
+                kernel.advance_parallel(*args)
+        else:
+            kernel.advance(*args)
         due = np.flatnonzero(self._scanned)
         if len(due):
             self._perceive(due)
