@@ -2,7 +2,8 @@
 
 Runs ``forestsim train`` (SB3 PPO, ``forestsim/configs/ppo.yaml``, the paper's networks) from
 scratch, shielded (the shipped configuration) and unshielded (``world.shield=null``), and the
-unshielded recipe ``forestsim/configs/ppo_scratch.yaml`` (``scratch``, docs/training.md), one
+unshielded recipe ``forestsim/configs/ppo_scratch.yaml`` (``scratch``, docs/training.md) and
+the same with the shield in the loop (``scratch-shielded``), one
 after the other or side by side (``--parallel``), each for at most ``--minutes`` of wall time,
 then stops it as a user would (Ctrl-C: the run keeps what it did). From each run's
 ``evals.jsonl`` (the held-out evaluation every ``--eval-every`` decisions, ``eval_episodes``
@@ -38,10 +39,12 @@ from bench_forestsim import ORIGINAL_STEPS_PER_S
 CONFIGS = Path(__file__).resolve().parents[1] / "forestsim" / "configs"
 # name → (configuration, --set overrides, decisions unless --max-decisions): the shipped
 # shielded run and the same unshielded, run until the budget ends, and the unshielded recipe
-# from scratch (docs/training.md) at its own length, which its σ schedule spans
+# from scratch (docs/training.md) at its own length, which its σ schedule spans, bare and
+# with the shield in the loop
 VARIANTS = {"shielded": (CONFIGS / "ppo.yaml", [], 20_000_000),
             "unshielded": (CONFIGS / "ppo.yaml", ["world.shield=null"], 20_000_000),
-            "scratch": (CONFIGS / "ppo_scratch.yaml", [], None)}
+            "scratch": (CONFIGS / "ppo_scratch.yaml", [], None),
+            "scratch-shielded": (CONFIGS / "ppo_scratch.yaml", ["world.shield={}"], None)}
 
 
 def start(name: str, out: Path, a: argparse.Namespace) -> subprocess.Popen:
@@ -123,11 +126,11 @@ def main() -> int:
           f"budget {a.minutes:g} min per run{' side by side' if a.parallel else ''}; "
           f"evaluation: 100 held-out forests every {a.eval_every:,} decisions")
     heads = "".join(f"  to {100 * t:.0f} % (min, decisions)" for t in a.target)
-    print(f"{'run':<11}{heads}  best (at)             decisions/s  env-steps/s  × peer")
+    print(f"{'run':<17}{heads}  best (at)             decisions/s  env-steps/s  × peer")
     for n in a.variants:
         s = summary(a.out / n, a.target)
         if not s["evals"]:
-            print(f"{n:<11}  no evaluation yet (see {a.out / n}.log)")
+            print(f"{n:<17}  no evaluation yet (see {a.out / n}.log)")
             continue
         cells = ""
         for t in a.target:
@@ -135,7 +138,7 @@ def main() -> int:
             cells += (f"{'  not reached':<26}" if hit is None
                       else f"  {hit['wall_s'] / 60:5.1f} min, {hit['decisions']:>13,}")
         steps = s["decisions_per_s"] * s["action_repeat"]
-        print(f"{n:<11}{cells}  {100 * s['best']:5.1f} % ({s['best_at']:>10,})"
+        print(f"{n:<17}{cells}  {100 * s['best']:5.1f} % ({s['best_at']:>10,})"
               f"  {s['decisions_per_s']:11,.0f}  {steps:11,.0f}"
               f"  {steps / ORIGINAL_STEPS_PER_S:5.2f}")
     print(f"peer: SB3 PPO on the original simulator, at most ≈ {ORIGINAL_STEPS_PER_S:.0f} "
