@@ -179,6 +179,22 @@ def test_pilot_script_anchored_on_offboard_flips_mode_switch():
     assert m.mode_log[-1].t == pytest.approx(t_off + 1.0, abs=0.03)
 
 
+def test_a_refused_pilot_flip_to_offboard_is_tried_again_each_second():
+    # the pilot flips before the daemon streams (a slow daemon start): refused, then again
+    m = Px4Model(now=0.0, script=parse_script("arm@0.1,takeoff@0.2,offboard@airborne+0.5"))
+    t = run(m, 0.0, 6.0)
+    assert m.mode == "HOLD"
+    refusals = [s for _, s in m.statustexts if s.startswith("pilot offboard: refused")]
+    assert len(refusals) >= 3
+    t = run(m, t, t + 2.5, stream=sp_msg(mavlink.MAV_FRAME_BODY_NED, 0, 0, 0))
+    assert m.mode == "OFFBOARD"
+    n = len(m.statustexts)
+    m.pilot("mode", "POSCTL")  # a takeover: the pilot does not flip back
+    run(m, t, t + 3.0, stream=sp_msg(mavlink.MAV_FRAME_BODY_NED, 0, 0, 0))
+    assert m.mode == "POSCTL"
+    assert not [s for _, s in m.statustexts[n:] if s.startswith("pilot offboard")]
+
+
 def test_geofence_breach_holds():
     m, t = offboard_model(params={"GF_MAX_HOR_DIST": 3.0})
     run(m, t, t + 6.0, stream=sp_msg(mavlink.MAV_FRAME_BODY_NED, 2.0, 0, 0))

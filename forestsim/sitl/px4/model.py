@@ -321,9 +321,16 @@ class Px4Model(MavlinkIO):
             if i in self._done_steps or step.anchor not in self.events:
                 continue
             if self.t >= self.events[step.anchor] + step.delay_s:
-                self._done_steps.add(i)
                 result = self.pilot(step.action, step.arg)
                 self.statustexts.append((self.t, f"pilot {step.action}: {result}"))
+                if (step.action == "offboard" and result.startswith("refused")
+                        and "offboard" not in self.events):
+                    # refused before the daemon streams: the pilot flips the switch again a
+                    # second later, as the real-PX4 backend's pilot does
+                    self.events[f"retry{i}"] = self.t
+                    self.script[i] = PilotStep(step.action, step.arg, f"retry{i}", 1.0)
+                else:
+                    self._done_steps.add(i)
 
     # -- physics --------------------------------------------------------------------------------
     def _hold_velocity(self, target: tuple[float, float, float], lim: float = 2.0):
