@@ -314,7 +314,7 @@ def _cast_world_py(mx, my, move, ox, oy, use_origins, ux, uy, mount_deg, phase_d
                    res_deg, margin, tx, ty, tr, n_trees, range_max, out,
                    hit_r):  # pragma: no cover - compiled
     """:func:`_cast_body`, compiled once per value of ``use_origins``. Why: with the flag a
-    run-time value, the simulator's cast ran 1.5–3× slower (measured in its step)."""
+    run-time value, a ``field`` revolution of the simulator took 1.3–1.7× as long."""
     if use_origins:
         _cast_from_origins(mx, my, move, ox, oy, ux, uy, mount_deg, phase_deg, sign, res_deg,
                            margin, tx, ty, tr, n_trees, range_max, out, hit_r)

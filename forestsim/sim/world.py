@@ -347,15 +347,20 @@ class BatchWorld:
         ``BRANCH`` or ``SHRUB``."""
         return self.tree_kind[i][self.tree_r[i] > 0]
 
+    def _kernel(self, serial, parallel, *args) -> None:
+        """A batch loop of the kernel: ``serial``, or with threads its ``parallel`` build."""
+        if not self.threads:
+            serial(*args)
+            return
+        with numba.parallel_chunksize(PARALLEL_CHUNK):
+            parallel(*args)
+
     # ------------------------------------------------------------------ sensing
     def _scan(self, idx: np.ndarray) -> None:
         """Take a revolution for worlds ``idx`` now: refresh their near trees and observation."""
         idx = np.asarray(idx, dtype=np.int64)
-        if self.threads:
-            with numba.parallel_chunksize(PARALLEL_CHUNK):
-                kernel.scan_worlds_parallel(idx, self._params(), self._state())
-        else:
-            kernel.scan_worlds(idx, self._params(), self._state())
+        self._kernel(kernel.scan_worlds, kernel.scan_worlds_parallel, idx, self._params(),
+                     self._state())
         self._perceive(idx)
 
     def _perceive(self, idx: np.ndarray) -> None:
@@ -424,13 +429,8 @@ class BatchWorld:
         if self._trims:  # the daemon adds its trim after the policy (and its shield)
             a = np.clip(a, -1.0, 1.0) + self.trim / dc.max_speed_m_s
         # the kernel clips each action to the box, scales it and limits the speed's norm
-        args = (self._params(), self._state(), a, self._reward, self._scanned,
-                self._estimate_state())
-        if self.threads:
-            with numba.parallel_chunksize(PARALLEL_CHUNK):
-                kernel.advance_parallel(*args)
-        else:
-            kernel.advance(*args)
+        self._kernel(kernel.advance, kernel.advance_parallel, self._params(), self._state(), a,
+                     self._reward, self._scanned, self._estimate_state())
         due = np.flatnonzero(self._scanned)
         if len(due):
             self._perceive(due)

@@ -59,6 +59,7 @@ from forestsim.sitl.px4 import (
     custom_mode,
     mode_from_custom,
     parse_script,
+    retry_step,
 )
 
 __all__ = [
@@ -674,8 +675,8 @@ class RealPX4:
                 if done or step.action not in ("arm", "offboard"):
                     self._done.add(i)
                 else:  # repeated every second until PX4 takes it (pre-flight checks)
-                    self.events[f"retry{i}"] = now
-                    self._script[i] = PilotStep(step.action, step.arg, f"retry{i}", 1.0)
+                    anchor, self._script[i] = retry_step(i, step)
+                    self.events[anchor] = now
 
     def _relay_loop(self) -> None:
         px4, fd = self._relay_px4, self._relay_fd

@@ -57,7 +57,7 @@ from forestsim.sitl.px4.model import PX4_SIH_RESPONSE, PX4_SIH_STOCK_RESPONSE, P
 from forestsim.sitl.px4.process import Px4Control, Px4Process, main
 from forestsim.sitl.px4.protocol import DEFAULT_PARAMS, MODES, custom_mode, mode_from_custom
 from forestsim.sitl.px4.records import ModeChange, Setpoint, Snapshot
-from forestsim.sitl.px4.script import PilotStep, parse_script
+from forestsim.sitl.px4.script import PilotStep, parse_script, retry_step
 
 __all__ = [
     "DEFAULT_PARAMS",
@@ -76,4 +76,5 @@ __all__ = [
     "main",
     "mode_from_custom",
     "parse_script",
+    "retry_step",
 ]

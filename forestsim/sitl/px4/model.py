@@ -28,7 +28,7 @@ from forestsim.sitl.px4.protocol import (
     MODES,
 )
 from forestsim.sitl.px4.records import ModeChange, Setpoint, Snapshot
-from forestsim.sitl.px4.script import PilotStep
+from forestsim.sitl.px4.script import PilotStep, retry_step
 
 _YAW_RATE_TAU_S = 0.15  # the yaw rate's lag
 
@@ -327,8 +327,8 @@ class Px4Model(MavlinkIO):
                         and "offboard" not in self.events):
                     # refused before the daemon streams: the pilot flips the switch again a
                     # second later, as the real-PX4 backend's pilot does
-                    self.events[f"retry{i}"] = self.t
-                    self.script[i] = PilotStep(step.action, step.arg, f"retry{i}", 1.0)
+                    anchor, self.script[i] = retry_step(i, step)
+                    self.events[anchor] = self.t
                 else:
                     self._done_steps.add(i)
 

@@ -19,6 +19,16 @@ class PilotStep:
     delay_s: float
 
 
+RETRY_S = 1.0  # a pilot action PX4 refused is tried again this much later
+
+
+def retry_step(i: int, step: PilotStep) -> tuple[str, PilotStep]:
+    """Script item ``i`` (``step``, refused now) tried again :data:`RETRY_S` later: the
+    event to stamp with the time now, and the step that replaces item ``i``."""
+    anchor = f"retry{i}"
+    return anchor, PilotStep(step.action, step.arg, anchor, RETRY_S)
+
+
 _ACTIONS = {
     "arm",
     "disarm",
